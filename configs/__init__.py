@@ -1,0 +1,1 @@
+"""Experiment configs: Python modules with ``get_config()``, installed as ``frappe_jax.configs``."""
