@@ -1,5 +1,21 @@
-"""Body model: rotations, alignment, kinematics, skinning, model I/O, centre of mass (a leaf)."""
+"""Body model: rotations, alignment, kinematics, skinning, model I/O, centre of mass (a leaf).
 
+Conventions (DESIGN.md §1): metres; SMPL's canonical body frame (y-up, facing +z, left = +x) until
+``global_orient`` and ``transl`` place the body in the world; rotations act on column vectors; 6D is
+the interleaved layout; arrays take arbitrary leading dims.
+"""
+
+from .alignment import align, kabsch_rotation, similarity_transform
+from .builtin import builtin_body_model
+from .io import load_body_model, save_body_model
+from .mass import (
+  SEGMENT_NAMES,
+  center_of_mass,
+  de_leva_fractions,
+  mesh_volume,
+  segment_centroids,
+  segment_masses,
+)
 from .model import (
   EXTRA_JOINT_NAMES,
   SMPL_JOINT_NAMES,

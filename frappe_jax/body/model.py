@@ -362,23 +362,27 @@ def forward(model: BodyModel, betas, pose, transl=None, *, num_joints: int = 24)
   if num_joints == 45 and model.landmark_ids is None:
     raise ValueError(f"model {model.name!r} has no landmark_ids, so num_joints=45 is unavailable")
   rot, betas, transl, lead = _inputs(model, betas, pose, transl)
-  v_shaped = shaped_vertices(model, betas)
-  j_rest = rest_joints(model, betas)
+  n, n_betas = model.num_vertices, model.num_betas
+  # Vertex arrays run "vertex-minor", (..., 3, V), inside: every per-vertex product then
+  # vectorises along V, where a trailing axis of 3 would not; one transpose at the end.
+  shapedirs = jnp.transpose(model.shapedirs, (2, 1, 0)).reshape(n_betas, 3 * n)
+  v_posed = model.v_template.T.reshape(3 * n) + betas @ shapedirs
   if model.has_posedirs:
     eye = jnp.eye(3, dtype=rot.dtype)
     feature = (rot[..., 1:, :, :] - eye).reshape(rot.shape[:-3] + (NUM_POSE_FEATURES,))
-    v_posed = v_shaped + jnp.einsum("...p,vcp->...vc", feature, model.posedirs)
-  else:
-    v_posed = v_shaped
+    posedirs = jnp.transpose(model.posedirs, (2, 1, 0)).reshape(NUM_POSE_FEATURES, 3 * n)
+    v_posed = v_posed + feature @ posedirs
+  v_posed = v_posed.reshape(v_posed.shape[:-1] + (3, n))
+  j_rest = rest_joints(model, betas)
   g_r, g_t = forward_kinematics(rot, j_rest, model.parents)
   # A_j = [G_R | G_t - G_R J_rest]: the transform that takes rest-pose points to posed points.
   a_t = g_t - _matvec3(g_r, jnp.broadcast_to(j_rest, g_t.shape))
   a = jnp.concatenate([g_r, a_t[..., None]], axis=-1)
-  a = a.reshape(a.shape[:-3] + (NUM_JOINTS * 12,)).reshape(a.shape[:-3] + (NUM_JOINTS, 12))
-  blended = jnp.einsum("vj,...jk->...vk", model.weights, a)
-  blended = blended.reshape(blended.shape[:-1] + (3, 4))
-  v_posed = jnp.broadcast_to(v_posed, blended.shape[:-2] + (3,))
-  verts = _matvec3(blended[..., :3], v_posed) + blended[..., 3]
+  a = jnp.swapaxes(a.reshape(a.shape[:-3] + (NUM_JOINTS, 12)), -1, -2)
+  # One blended 3x4 transform per vertex, (..., 3, 4, V), applied row by row.
+  blended = (a @ model.weights.T).reshape(a.shape[:-2] + (3, 4, n))
+  verts = blended[..., 3, :] + sum(blended[..., k, :] * v_posed[..., None, k, :] for k in range(3))
+  verts = jnp.swapaxes(verts, -1, -2)
   verts = jnp.broadcast_to(verts, lead + verts.shape[-2:])
   joints = jnp.broadcast_to(g_t, lead + g_t.shape[-2:])
   if num_joints == 45:

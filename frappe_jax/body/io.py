@@ -1,0 +1,223 @@
+"""Body-model files: SMPL ``.pkl`` (chumpy inside, chumpy not needed), smplx-style and our ``.npz``.
+
+Reading rules (DESIGN.md §2.1, SMPL.md §1): a pickle is untrusted and goes through the restricted
+unpickler of ``frappe_jax._pickle``; an ``.npz`` is read with ``allow_pickle=False``. Only the seven
+arrays smplx's SMPL consumes are read (``v_template``, ``shapedirs``, ``posedirs``,
+``J_regressor``, ``weights``, ``kintree_table``, ``f``); other keys (``J``, ``bs_style``, priors,
+strings stored as 0-d arrays) are ignored. Our own ``.npz`` (``save_body_model``) stores the same
+seven keys plus the model's name, landmark and foot vertex ids and a format version.
+"""
+
+import os
+import secrets
+
+import numpy as np
+
+from .._pickle import UnsafePickleError, safe_load_pickle
+from .model import BodyModel, make_body_model
+
+FORMAT_VERSION = 1
+_VERSION_KEY = "frappe_body_model_version"
+_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table", "f")
+_OWN_KEYS = ("name", "landmark_ids", "foot_ids")
+_ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")  # a zip's first local header, or an empty zip
+
+
+def _check_keys(source: str, keys) -> None:
+  missing = [k for k in _KEYS if k not in keys]
+  if len(missing) == len(_KEYS):
+    found = ", ".join(sorted(map(str, keys))[:12]) or "none"
+    raise ValueError(
+      f"{source}: not an SMPL-layout body model: expected the keys {', '.join(_KEYS)}, "
+      f"found {found}"
+    )
+  if missing:
+    raise ValueError(
+      f"{source}: missing key{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
+      f"(an SMPL-layout body model has {', '.join(_KEYS)})"
+    )
+
+
+def _read_pickle(f, source: str) -> dict:
+  try:
+    obj = safe_load_pickle(f, source=source, encoding="latin1")
+  except UnsafePickleError:
+    raise
+  except ValueError as e:
+    cause = e.__cause__ or e
+    raise ValueError(
+      f"{source}: not a body model file: expected an SMPL .pkl (a pickled dict) or an .npz "
+      f"archive ({type(cause).__name__}: {cause})"
+    ) from e
+  if not isinstance(obj, dict):
+    raise ValueError(
+      f"{source}: expected a pickled dict of SMPL arrays ({', '.join(_KEYS)}), "
+      f"got {type(obj).__name__}"
+    )
+  _check_keys(source, obj)
+  return obj
+
+
+def _read_npz(source: str) -> dict:
+  # Zip and zlib errors come in many types (BadZipFile, zlib.error, EOFError, struct.error, ...).
+  try:
+    archive = np.load(source, allow_pickle=False)
+  except Exception as e:
+    raise ValueError(f"{source}: not a readable .npz archive ({type(e).__name__}: {e})") from e
+  with archive:
+    _check_keys(source, archive.files)
+    wanted = _KEYS + ((_VERSION_KEY,) + _OWN_KEYS if _VERSION_KEY in archive.files else ())
+    data = {}
+    for key in wanted:
+      if key in archive.files:
+        try:
+          data[key] = archive[key]
+        except Exception as e:
+          raise ValueError(f"{source}: cannot read key {key!r} ({type(e).__name__}: {e})") from e
+  return data
+
+
+def _array(source: str, key: str, value) -> np.ndarray:
+  # chumpy and scipy.sparse stubs convert through __array__, which raises for derived chumpy nodes.
+  try:
+    return np.asarray(value)
+  except Exception as e:
+    raise ValueError(f"{source}: key {key!r} cannot be read as an array ({e})") from e
+
+
+def _build(data: dict, source: str, num_betas: int | None) -> BodyModel:
+  a = {key: _array(source, key, data[key]) for key in _KEYS}
+  shapedirs = a["shapedirs"]
+  if num_betas is not None and shapedirs.ndim == 3:  # other ranks: make_body_model reports them
+    if shapedirs.shape[-1] < num_betas:
+      raise ValueError(
+        f"{source}: key 'shapedirs' holds {shapedirs.shape[-1]} shape directions, fewer than "
+        f"num_betas={num_betas}"
+      )
+    shapedirs = shapedirs[:, :, :num_betas]
+  kintree = a["kintree_table"]
+  if not np.issubdtype(kintree.dtype, np.number):
+    raise ValueError(f"{source}: key 'kintree_table' must be numeric, got dtype {kintree.dtype}")
+  if kintree.ndim != 2 or kintree.shape[0] != 2:
+    raise ValueError(
+      f"{source}: key 'kintree_table' has shape {kintree.shape}, expected (2, 24) (row 0 = parents)"
+    )
+  own = {}
+  if _VERSION_KEY in data:
+    try:
+      version = int(np.asarray(data[_VERSION_KEY]))
+    except (TypeError, ValueError):
+      raise ValueError(f"{source}: key {_VERSION_KEY!r} is not an integer") from None
+    if not 1 <= version <= FORMAT_VERSION:
+      raise ValueError(
+        f"{source}: body-model format version {version}; this frappe_jax reads versions up to "
+        f"{FORMAT_VERSION}"
+      )
+    own = {k: _array(source, k, data[k]) for k in _OWN_KEYS if k in data}
+  return make_body_model(
+    a["v_template"],
+    shapedirs,
+    a["posedirs"],
+    a["J_regressor"],
+    a["weights"],
+    a["f"],
+    parents=kintree[0],
+    name=str(own["name"]) if "name" in own else os.path.basename(source),
+    landmark_ids=own.get("landmark_ids"),
+    foot_ids=own.get("foot_ids"),
+    source=source,
+  )
+
+
+def load_body_model(path, num_betas: int | None = 10) -> BodyModel:
+  """Load an SMPL-layout body model file.
+
+  Accepts SMPL's ``.pkl`` as distributed (Python-2 pickles with chumpy objects and a
+  ``scipy.sparse`` ``J_regressor``; neither chumpy nor scipy is imported), smplx-style ``.npz``
+  archives and the ``.npz`` that ``save_body_model`` writes. The format is recognised from the
+  content, not the file name.
+
+  Args:
+    path: the model file.
+    num_betas: shape directions to keep (``shapedirs[:, :, :num_betas]``; SMPL v1.1.0 files hold
+      300); None keeps all of them.
+
+  Returns:
+    The validated ``BodyModel`` (float32 arrays, int32 faces, root parent -1), named after the file
+    (e.g. ``"SMPL_NEUTRAL.pkl"``) or, for our own ``.npz``, with the name it was saved with.
+
+  Raises:
+    UnsafePickleError: a pickle names code outside the restricted unpickler's allowlist.
+    ValueError: naming the file (and the key) when it is not a body model, is truncated or
+      corrupt, lacks a key, holds a non-numeric or wrongly shaped array, or has fewer than
+      ``num_betas`` shape directions.
+  """
+  if num_betas is not None and (
+    isinstance(num_betas, bool) or not isinstance(num_betas, (int, np.integer)) or num_betas < 1
+  ):
+    raise ValueError(f"num_betas must be a positive int or None, got {num_betas!r}")
+  source = os.fspath(path)
+  with open(source, "rb") as f:
+    is_zip = f.read(4) in _ZIP_MAGICS
+    if not is_zip:
+      f.seek(0)
+      data = _read_pickle(f, source)
+  if is_zip:
+    data = _read_npz(source)
+  return _build(data, source, num_betas)
+
+
+def save_body_model(model: BodyModel, path) -> None:
+  """Write ``model`` to an ``.npz`` that ``load_body_model`` reads back exactly.
+
+  The file is written atomically: to a temporary file in the same directory, flushed to disk,
+  then renamed over ``path``, so a crash never leaves a half-written model behind.
+
+  Args:
+    model: the body model.
+    path: the target file; it must end in ``.npz`` (which also keeps a licensed SMPL ``.pkl`` from
+      being overwritten by mistake).
+
+  Raises:
+    TypeError: ``model`` is not a ``BodyModel``.
+    ValueError: ``path`` does not end in ``.npz``.
+  """
+  if not isinstance(model, BodyModel):
+    raise TypeError(f"model must be a BodyModel, got {type(model).__name__}")
+  target = os.fspath(path)
+  if not target.endswith(".npz"):
+    raise ValueError(f"path must end in .npz, got {target!r}")
+  parents = np.asarray(model.parents, dtype=np.int64)
+  arrays = {
+    _VERSION_KEY: np.asarray(FORMAT_VERSION, dtype=np.int64),
+    "name": np.asarray(model.name),
+    "v_template": np.asarray(model.v_template),
+    "shapedirs": np.asarray(model.shapedirs),
+    "posedirs": np.asarray(model.posedirs),
+    "J_regressor": np.asarray(model.J_regressor),
+    "weights": np.asarray(model.weights),
+    "kintree_table": np.stack([parents, np.arange(parents.size)]),
+    "f": np.asarray(model.faces),
+  }
+  for key in ("landmark_ids", "foot_ids"):
+    ids = getattr(model, key)
+    if ids is not None:
+      arrays[key] = np.asarray(ids, dtype=np.int64)
+  directory = os.path.dirname(os.path.abspath(target))
+  tmp = os.path.join(directory, f".{os.path.basename(target)}.{secrets.token_hex(6)}.tmp")
+  try:
+    with open(tmp, "xb") as f:  # exclusive create, with the usual umask-derived permissions
+      np.savez_compressed(f, **arrays)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, target)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.unlink(tmp)
+    raise
+  if os.name == "posix":  # make the rename itself durable
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+      os.fsync(fd)
+    finally:
+      os.close(fd)

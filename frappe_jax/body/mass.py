@@ -1,0 +1,137 @@
+"""Segment masses, volume and centre of mass of a body model (de Leva 1996 segments).
+
+Works on any SMPL-layout model: a vertex belongs to the segment of the joint with its largest
+skin weight, a face to the segment of the joint with the largest mean weight over its corners
+(order-free, so mirror-image faces land in mirror-image segments). For the built-in model the segments follow
+its parts; for a loaded SMPL file they follow SMPL's skinning.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import model as body_model
+
+SEGMENT_NAMES = (
+  "head", "upper_trunk", "middle_trunk", "lower_trunk",
+  "left_upper_arm", "right_upper_arm", "left_forearm", "right_forearm", "left_hand", "right_hand",
+  "left_thigh", "right_thigh", "left_shank", "right_shank", "left_foot", "right_foot",
+)  # fmt: skip
+# SMPL joint -> segment: the body part each joint's rotation moves.
+JOINT_SEGMENT = np.array([
+  3, 10, 11, 2, 12, 13, 2, 14, 15, 1, 14, 15, 0, 1, 1, 0, 4, 5, 6, 7, 8, 9, 8, 9,
+], dtype=np.int32)  # fmt: skip
+# de Leva (1996), adjusted Zatsiorsky-Seluyanov segment masses in % of body mass (male, female);
+# the trunk in its upper, middle and lower parts; the head includes the neck.
+_DE_LEVA = {
+  "head": (6.94, 6.68), "upper_trunk": (15.96, 15.45), "middle_trunk": (16.33, 14.65),
+  "lower_trunk": (11.17, 12.47), "upper_arm": (2.71, 2.55), "forearm": (1.62, 1.38),
+  "hand": (0.61, 0.56), "thigh": (14.16, 14.78), "shank": (4.33, 4.81), "foot": (1.37, 1.29),
+}  # fmt: skip
+
+
+def de_leva_fractions(table: str = "neutral") -> np.ndarray:
+  """``(16,)`` mass fractions in ``SEGMENT_NAMES`` order, summing to 1.
+
+  ``table`` is ``"male"``, ``"female"`` or ``"neutral"`` (their mean).
+  """
+  col = {"male": [0], "female": [1], "neutral": [0, 1]}
+  if table not in col:
+    raise ValueError(f"table must be 'male', 'female' or 'neutral', got {table!r}")
+  f = np.array([np.mean([_DE_LEVA[n.removeprefix("left_").removeprefix("right_")][i]
+                         for i in col[table]]) for n in SEGMENT_NAMES])  # fmt: skip
+  return f / f.sum()
+
+
+def _segments(model: body_model.BodyModel):
+  to_segment = jnp.asarray(JOINT_SEGMENT)
+  vertex_segment = to_segment[jnp.argmax(model.weights, axis=-1)]
+  face_weights = jnp.mean(model.weights[model.faces], axis=1)
+  return vertex_segment, to_segment[jnp.argmax(face_weights, axis=-1)]
+
+
+def _segment_sum(x, ids):
+  """``x (..., N, k)`` summed over the groups ``ids (N,)`` of axis -2: ``(..., S, k)``."""
+  return jnp.moveaxis(jax.ops.segment_sum(jnp.moveaxis(x, -2, 0), ids, len(SEGMENT_NAMES)), 0, -2)
+
+
+def _cone_volumes(vertices, faces, apex, face_segment):
+  """Per-segment volume of the cones from each segment's apex to its faces, ``(..., S)``."""
+  tri = vertices[..., faces, :]  # (..., F, 3, 3)
+  rel = tri - apex[..., face_segment, None, :]
+  vol = jnp.sum(rel[..., 0, :] * jnp.cross(rel[..., 1, :], rel[..., 2, :]), -1) / 6.0
+  return _segment_sum(vol[..., None], face_segment)[..., 0], vol
+
+
+def _rest_apexes(model, vertex_segment):
+  counts = jax.ops.segment_sum(jnp.ones(model.num_vertices), vertex_segment, len(SEGMENT_NAMES))
+  sums = jax.ops.segment_sum(model.v_template, vertex_segment, len(SEGMENT_NAMES))
+  return sums / jnp.maximum(counts, 1.0)[:, None]
+
+
+def mesh_volume(model: body_model.BodyModel, betas):
+  """``(..., L) -> (...,)`` enclosed volume (m^3) of the shaped rest mesh, by the divergence theorem.
+
+  On the built-in model (closed parts that overlap at the joints) this is the sum of the part
+  volumes, so the overlaps count twice; the synthetic generator matches mass to this number.
+  """
+  v = body_model.shaped_vertices(model, betas)
+  tri = v[..., model.faces, :]
+  return jnp.sum(tri[..., 0, :] * jnp.cross(tri[..., 1, :], tri[..., 2, :]), (-1, -2)) / 6.0
+
+
+def segment_masses(model: body_model.BodyModel, betas, mass, *, table: str = "neutral"):
+  """Mass of each of the 16 segments (``SEGMENT_NAMES``), kilograms, ``(..., 16)``.
+
+  de Leva's fractions hold at betas = 0; for other shapes each fraction is scaled by how much its
+  segment's volume changed (volumes of cones from the segment's rest centroid to its faces), then
+  all are renormalised to ``mass``.
+
+  Args:
+    model: the body model.
+    betas: ``(..., L)`` shape coefficients.
+    mass: ``(...)`` total body mass in kg, broadcast against betas' leading dims.
+    table: de Leva's ``"male"``, ``"female"`` or ``"neutral"`` (mean) fractions.
+  """
+  betas = jnp.asarray(betas)
+  vertex_segment, face_segment = _segments(model)
+  apex = _rest_apexes(model, vertex_segment)
+  rest, _ = _cone_volumes(model.v_template, model.faces, apex, face_segment)
+  shaped, _ = _cone_volumes(body_model.shaped_vertices(model, betas), model.faces, apex, face_segment)
+  ratio = jnp.where(rest > 0, shaped / jnp.where(rest > 0, rest, 1.0), 1.0)
+  w = jnp.asarray(de_leva_fractions(table), dtype=ratio.dtype) * ratio
+  return jnp.asarray(mass)[..., None] * w / jnp.sum(w, -1, keepdims=True)
+
+
+def segment_centroids(model: body_model.BodyModel, vertices):
+  """``(..., V, 3) -> (..., 16, 3)``: centroid of each segment's solid from posed vertices.
+
+  Two passes: the area-weighted centroid of the segment's faces is the apex of cones to those
+  faces, and the volume-weighted cone centroids give the solid's centroid (exact for a closed
+  segment, a close approximation for an open patch of a tube).
+  """
+  _, face_segment = _segments(model)
+  tri = vertices[..., model.faces, :]
+  edge1, edge2 = tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :]
+  area = 0.5 * jnp.linalg.norm(jnp.cross(edge1, edge2), axis=-1)
+  centre = jnp.mean(tri, axis=-2)
+  num = _segment_sum(area[..., None] * centre, face_segment)
+  den = _segment_sum(area[..., None], face_segment)
+  apex = num / jnp.maximum(den, 1e-12)
+  seg_vol, vol = _cone_volumes(vertices, model.faces, apex, face_segment)
+  cone_centre = (jnp.sum(tri, axis=-2) + apex[..., face_segment, :]) / 4.0
+  vol_num = _segment_sum(vol[..., None] * cone_centre, face_segment)
+  ok = jnp.abs(seg_vol[..., None]) > 1e-12  # a flat or empty segment keeps its surface centroid
+  return jnp.where(ok, vol_num / jnp.where(ok, seg_vol[..., None], 1.0), apex)
+
+
+def center_of_mass(model: body_model.BodyModel, betas, pose, transl=None, *, table: str = "neutral"):
+  """Whole-body centre of mass, ``(..., 3)`` metres, in the frame of ``forward``'s output.
+
+  The mass-weighted mean of the segment centroids (``segment_centroids``) with the segment masses of
+  ``segment_masses`` (the total mass cancels). Arguments as for ``forward``.
+  """
+  verts = body_model.forward(model, betas, pose, transl).vertices
+  masses = segment_masses(model, betas, 1.0, table=table)
+  c = segment_centroids(model, verts)
+  return jnp.sum(masses[..., None] * c, -2) / jnp.sum(masses, -1)[..., None]

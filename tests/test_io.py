@@ -1,0 +1,583 @@
+"""Restricted unpickling (frappe_jax._pickle) and body-model files (frappe_jax.body.io).
+
+SMPL ``.pkl`` files are imitated without chumpy: stand-in classes that pickle under chumpy's names
+(registered in ``sys.modules`` only while dumping), real scipy sparse matrices, and a Python-2 style
+pickler that writes byte strings as Python 2 wrote ``str`` and uses Python 2's module names.
+"""
+
+import codecs
+import contextlib
+import io
+import os
+import pickle
+import struct
+import sys
+import types
+from collections import OrderedDict
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from frappe_jax._pickle import (
+  ChumpyStub,
+  SparseMatrixStub,
+  UnsafePickleError,
+  load_pickled_npy,
+  safe_load_pickle,
+)
+from frappe_jax.body.io import load_body_model, save_body_model
+from frappe_jax.body.model import (
+  SMPL_FOOT_IDS,
+  SMPL_LANDMARK_IDS,
+  SMPL_NUM_VERTICES,
+  SMPL_PARENTS,
+  make_body_model,
+)
+
+V = 50  # vertices of the small random SMPL-layout model
+L = 16  # stored shape directions (SMPL v1.1.0 has 300)
+SENTINEL = 4294967295  # the root's kintree entry in SMPL files (uint32 -1)
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+class _FakeCh:
+  """Pickles like ``chumpy.ch.Ch``: its ``__dict__`` minus the weak-reference caches."""
+
+  def __init__(self, x):
+    self.x = x
+    self._parents = {}
+    self._cache = {}
+    self._dirty_vars = set()
+    self.label = None
+
+  def __getstate__(self):
+    return {k: v for k, v in self.__dict__.items() if k not in ("_parents", "_cache")}
+
+
+class _FakeTranspose(_FakeCh):
+  """A derived chumpy node (SMPL's ``J``): it stores its operand, not an array."""
+
+  def __init__(self, a):
+    self.a = a
+    self._parents = {}
+
+
+_FakeCh.__module__, _FakeCh.__qualname__, _FakeCh.__name__ = "chumpy.ch", "Ch", "Ch"
+_FakeTranspose.__module__ = "chumpy.reordering"
+_FakeTranspose.__qualname__ = _FakeTranspose.__name__ = "transpose"
+
+
+@contextlib.contextmanager
+def _fake_chumpy():
+  """Make the stand-ins picklable under chumpy's module names, for the dump only."""
+  pkg, ch, reordering = (types.ModuleType(n) for n in ("chumpy", "chumpy.ch", "chumpy.reordering"))
+  ch.Ch, reordering.transpose = _FakeCh, _FakeTranspose
+  with pytest.MonkeyPatch.context() as mp:
+    for mod in (pkg, ch, reordering):
+      mp.setitem(sys.modules, mod.__name__, mod)
+    yield
+  assert "chumpy" not in sys.modules
+
+
+class _Py2Pickler(pickle._Pickler):
+  """Writes ``bytes`` as Python 2 wrote ``str`` (STRING / SHORT_BINSTRING / BINSTRING opcodes).
+
+  Loaded with ``encoding="latin1"`` these become Python 3 ``str``, as in real SMPL files; with
+  protocol < 3 the pure-Python pickler also writes ``__builtin__`` and ``copy_reg`` names.
+  """
+
+  dispatch = dict(pickle._Pickler.dispatch)
+
+  def _save_py2_str(self, obj):
+    if self.proto == 0:
+      self.write(pickle.STRING + b"'" + codecs.escape_encode(obj)[0] + b"'\n")
+    elif len(obj) < 256:
+      self.write(pickle.SHORT_BINSTRING + bytes([len(obj)]) + obj)
+    else:
+      self.write(pickle.BINSTRING + struct.pack("<i", len(obj)) + obj)
+    self.memoize(obj)
+
+  dispatch[bytes] = _save_py2_str
+
+
+# Python 2 era module names of numpy's reconstructors and SciPy's csc class.
+_PY2_RENAMES = (
+  (b"cnumpy._core.multiarray\n", b"cnumpy.core.multiarray\n"),
+  (b"cscipy.sparse._csc\n", b"cscipy.sparse.csc\n"),
+)
+
+
+def _dump_py2(obj, protocol):
+  buf = io.BytesIO()
+  _Py2Pickler(buf, protocol).dump(obj)
+  data = buf.getvalue()
+  for old, new in _PY2_RENAMES:
+    data = data.replace(old, new)
+  return data
+
+
+def _smpl_arrays(seed=0):
+  """The seven consumed SMPL keys, random, in SMPL's file dtypes (f64, int64 kintree, uint32 f)."""
+  rng = np.random.default_rng(seed)
+  jreg = rng.random((24, V)) * (rng.random((24, V)) < 0.2)
+  jreg[np.arange(24), np.arange(24)] += 1.0
+  return {
+    "v_template": rng.normal(size=(V, 3)),
+    "shapedirs": rng.normal(size=(V, 3, L)) * 0.01,
+    "posedirs": rng.normal(size=(V, 3, 207)) * 1e-3,
+    "J_regressor": jreg / jreg.sum(1, keepdims=True),
+    "weights": rng.dirichlet(np.ones(24), size=V),
+    "kintree_table": np.array([(SENTINEL,) + SMPL_PARENTS[1:], range(24)], dtype=np.int64),
+    "f": rng.integers(0, V, size=(96, 3)).astype(np.uint32),
+  }
+
+
+def _smpl_pkl_dict(arrays):
+  """A dict laid out like SMPL_NEUTRAL.pkl: chumpy values, sparse regressors, unused extras."""
+  shapedirs = _FakeCh(arrays["shapedirs"])
+  return {
+    "v_template": _FakeCh(arrays["v_template"]),
+    "shapedirs": shapedirs,
+    "posedirs": arrays["posedirs"],
+    "J_regressor": sp.csc_matrix(arrays["J_regressor"]),
+    "J_regressor_prior": sp.csc_matrix(arrays["J_regressor"][:, ::-1]),
+    "weights": _FakeCh(arrays["weights"]),
+    "weights_prior": arrays["weights"],
+    "kintree_table": arrays["kintree_table"],
+    "f": arrays["f"],
+    "J": _FakeTranspose(shapedirs),
+    "bs_style": "lbs",
+    "bs_type": "lrotmin",
+    "vert_sym_idxs": np.arange(V)[::-1].copy(),
+    "pose_training_info": {"nSubjects": 3, "nPoses": np.int64(1786)},
+  }
+
+
+def _write(path, data):
+  path.write_bytes(data)
+  return path
+
+
+def _assert_matches(model, arrays, num_betas=10):
+  f32 = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
+  np.testing.assert_array_equal(model.v_template, f32["v_template"])
+  np.testing.assert_array_equal(model.shapedirs, f32["shapedirs"][:, :, :num_betas])
+  np.testing.assert_array_equal(model.posedirs, f32["posedirs"])
+  np.testing.assert_array_equal(model.J_regressor, f32["J_regressor"])
+  np.testing.assert_array_equal(model.weights, f32["weights"])
+  assert model.faces.dtype == np.int32
+  np.testing.assert_array_equal(model.faces, arrays["f"].astype(np.int64))
+  assert model.parents == SMPL_PARENTS
+
+
+@contextlib.contextmanager
+def _no_chumpy_no_scipy_formats():
+  """Importing chumpy or scipy.sparse's format modules fails inside (a None entry blocks import)."""
+  with pytest.MonkeyPatch.context() as mp:
+    for name in ("chumpy", "scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse._csr"):
+      mp.setitem(sys.modules, name, None)
+    yield
+  assert "chumpy" not in sys.modules
+
+
+# --------------------------------------------------------------------------- SMPL .pkl
+
+
+@pytest.mark.parametrize(
+  "variant", ["py3-protocol2", "py2-protocol0", "py2-protocol1", "py2-protocol2"]
+)
+def test_chumpy_pickle_loads_without_chumpy(variant, tmp_path):
+  arrays = _smpl_arrays()
+  style, protocol = variant.split("-protocol")
+  with _fake_chumpy():
+    obj = _smpl_pkl_dict(arrays)
+    data = pickle.dumps(obj, protocol=2) if style == "py3" else _dump_py2(obj, int(protocol))
+  assert b"chumpy.ch" in data
+  if style == "py2":
+    # The Python 2 names that a find_class override sees verbatim.
+    assert b"c__builtin__\n" in data and b"cnumpy.core.multiarray\n_reconstruct\n" in data
+    assert b"cscipy.sparse.csc\ncsc_matrix\n" in data
+    assert (b"ccopy_reg\n_reconstructor\n" in data) == (protocol != "2")
+  path = _write(tmp_path / "SMPL_TEST.pkl", data)
+  with _no_chumpy_no_scipy_formats():
+    model = load_body_model(path)
+    raw = safe_load_pickle(data, source="x.pkl")
+  _assert_matches(model, arrays)
+  assert model.name == "SMPL_TEST.pkl"
+  assert model.landmark_ids is None and model.foot_ids is None  # not a 6890-vertex mesh
+  # The raw pickle: stubs expose the arrays, extras come back as plain values.
+  assert isinstance(raw["shapedirs"], ChumpyStub)
+  assert raw["shapedirs"].chumpy_class == "chumpy.ch.Ch"
+  np.testing.assert_array_equal(raw["shapedirs"].x, arrays["shapedirs"])
+  assert raw["J_regressor"].format == "csc"
+  prior = np.asarray(raw["J_regressor_prior"])
+  np.testing.assert_array_equal(prior, arrays["J_regressor"][:, ::-1])
+  assert raw["bs_style"] == "lbs" and raw["pose_training_info"]["nPoses"] == 1786
+  np.testing.assert_array_equal(raw["vert_sym_idxs"], np.arange(V)[::-1])
+
+
+def test_derived_chumpy_node_has_no_array():
+  with _fake_chumpy():
+    data = pickle.dumps({"J": _FakeTranspose(_FakeCh(np.ones(3)))}, protocol=2)
+  j = safe_load_pickle(data, source="m.pkl")["J"]
+  assert j.chumpy_class == "chumpy.reordering.transpose"
+  np.testing.assert_array_equal(j.state["a"].x, np.ones(3))  # the operand is still reachable
+  with pytest.raises(ValueError, match="chumpy.reordering.transpose object holds no array"):
+    np.asarray(j)
+
+
+def test_derived_chumpy_node_under_a_consumed_key_names_file_and_key(tmp_path):
+  arrays = _smpl_arrays()
+  with _fake_chumpy():
+    obj = _smpl_pkl_dict(arrays)
+    obj["weights"] = _FakeTranspose(obj["weights"])
+    path = _write(tmp_path / "SMPL_TEST.pkl", pickle.dumps(obj, protocol=2))
+  with pytest.raises(ValueError, match=r"SMPL_TEST\.pkl: key 'weights' cannot be read as an array"):
+    load_body_model(path)
+
+
+@pytest.mark.parametrize(
+  "make", [sp.csc_matrix, sp.csr_matrix, sp.coo_matrix, sp.csc_array, sp.csr_array]
+)
+def test_sparse_stubs_densify_like_scipy(make):
+  rng = np.random.default_rng(1)
+  dense = rng.normal(size=(5, 7)) * (rng.random((5, 7)) < 0.4)
+  m = make(dense.astype(np.float32))
+  stub = safe_load_pickle(pickle.dumps(m, protocol=2), source="m.pkl")
+  assert isinstance(stub, SparseMatrixStub) and stub.shape == (5, 7)
+  out = np.asarray(stub)
+  assert out.dtype == np.float32
+  np.testing.assert_array_equal(out, m.toarray())
+
+
+def test_coo_duplicates_sum_and_bad_indices_are_errors():
+  m = sp.coo_matrix(([1.0, 2.0, 4.0], ([0, 0, 2], [1, 1, 0])), shape=(3, 2))
+  stub = safe_load_pickle(pickle.dumps(m), source="m.pkl")
+  np.testing.assert_array_equal(stub.toarray(), [[0, 3], [0, 0], [4, 0]])
+  bad = sp.csc_matrix(np.eye(3))
+  bad.indices = bad.indices + 5
+  stub = safe_load_pickle(pickle.dumps(bad), source="m.pkl")
+  with pytest.raises(ValueError, match="indexes outside its shape"):
+    np.asarray(stub)
+  bad = sp.csr_matrix(np.eye(3))
+  bad.indptr = bad.indptr[::-1].copy()
+  stub = safe_load_pickle(pickle.dumps(bad), source="m.pkl")
+  with pytest.raises(ValueError, match="csr matrix has inconsistent indptr"):
+    np.asarray(stub)
+
+
+# --------------------------------------------------------------------------- safe_load_pickle
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 5])
+def test_numpy_and_builtin_values_round_trip(protocol):
+  obj = {
+    "f32_fortran": np.asfortranarray(np.arange(12, dtype=np.float32).reshape(3, 4)),
+    "i64": np.arange(-3, 3),
+    "bool": np.array([True, False]),
+    "u32": np.array([SENTINEL], dtype=np.uint32),
+    "zero_d": np.array(2.5),
+    "object_array": np.array([{"a": 1}, None], dtype=object),
+    "scalars": (np.float64(1.5), np.int32(-7), np.bool_(True)),
+    "plain": [1, 2.0, "s", b"\x00\xff", None, True, complex(1, 2)],
+    "sets": (set([1, 2]), frozenset(["a"])),
+    "bytearray": bytearray(b"ab"),
+    "ordered": OrderedDict([("k", 1)]),
+  }
+  out = safe_load_pickle(pickle.dumps(obj, protocol=protocol), source="v.pkl")
+  for key in ("f32_fortran", "i64", "bool", "u32", "zero_d"):
+    assert out[key].dtype == obj[key].dtype
+    np.testing.assert_array_equal(out[key], obj[key])
+  assert out["f32_fortran"].flags.f_contiguous
+  assert out["object_array"].tolist() == [{"a": 1}, None]
+  assert out["scalars"] == obj["scalars"]
+  assert [type(s) for s in out["scalars"]] == [np.float64, np.int32, np.bool_]
+  assert out["plain"] == obj["plain"] and out["sets"] == obj["sets"]
+  assert out["bytearray"] == bytearray(b"ab") and out["ordered"] == OrderedDict([("k", 1)])
+
+
+def test_python2_names_resolve():
+  # Python 3 itself writes __builtin__ / copy_reg names at protocols < 3.
+  data = pickle.dumps({1, 2}, protocol=2)
+  assert b"c__builtin__\nset\n" in data
+  assert safe_load_pickle(data, source="s.pkl") == {1, 2}
+  py2 = b"c__builtin__\nunicode\n(S'abc'\ntR."  # unicode('abc'), protocol 0
+  assert safe_load_pickle(py2, source="s.pkl") == "abc"
+
+
+class _RunsCommand:
+  def __init__(self, marker):
+    self.marker = marker
+
+  def __reduce__(self):
+    return (os.system, (f"touch {self.marker}",))
+
+
+def test_command_pickle_is_refused_and_nothing_runs(tmp_path):
+  marker = tmp_path / "xyz_marker_io"
+  path = _write(tmp_path / "evil.pkl", pickle.dumps({"v_template": _RunsCommand(marker)}))
+  refused = r"evil\.pkl: refusing to unpickle global '(posix|os)\.system'"
+  with pytest.raises(UnsafePickleError, match=refused):
+    load_body_model(path)
+  with pytest.raises(UnsafePickleError, match="evil.pkl"):
+    safe_load_pickle(path.read_bytes(), source=str(path))
+  assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+  "module, name",
+  [
+    ("builtins", "eval"),
+    ("__builtin__", "eval"),
+    ("builtins", "getattr"),
+    ("builtins", "__import__"),
+    ("subprocess", "Popen"),
+    ("functools", "partial"),
+    ("numpy", "load"),
+    ("numpy.testing", "measure"),
+    ("scipy.sparse", "lil_matrix"),
+    ("copyreg", "__newobj__"),
+    ("pickle", "loads"),
+  ],
+)
+def test_unknown_globals_are_refused(module, name):
+  # Protocol 0: push the global, call it with ('x',).
+  data = f"c{module}\n{name}\n(S'x'\ntR.".encode()
+  refused = rf"m\.pkl: refusing to unpickle global '{module}\.{name}'"
+  with pytest.raises(UnsafePickleError, match=refused):
+    safe_load_pickle(data, source="m.pkl")
+
+
+def test_reconstructor_and_codecs_are_restricted():
+  # copy_reg._reconstructor(set, object, None): an allowed class, but not a stub.
+  data = b"ccopy_reg\n_reconstructor\n(c__builtin__\nset\nc__builtin__\nobject\nNtR."
+  with pytest.raises(UnsafePickleError, match=r"copyreg\._reconstructor"):
+    safe_load_pickle(data, source="m.pkl")
+  data = b"c_codecs\nencode\n(Vx\nVzlib_codec\ntR."
+  with pytest.raises(UnsafePickleError, match="zlib_codec"):
+    safe_load_pickle(data, source="m.pkl")
+
+
+def test_unreadable_pickles_are_value_errors(tmp_path):
+  good = pickle.dumps({"a": np.arange(100)}, protocol=2)
+  for bad in (good[: len(good) // 2], b"hello world\n", b""):
+    with pytest.raises(ValueError, match=r"^m\.pkl: not a readable pickle") as e:
+      safe_load_pickle(bad, source="m.pkl")
+    assert not isinstance(e.value, UnsafePickleError)
+  with pytest.raises(TypeError, match="bytes or a binary file"):
+    safe_load_pickle("m.pkl", source="m.pkl")
+
+
+def test_extension_points_for_other_formats():
+  class Tagged:
+    def __init__(self, tag):
+      self.tag = tag
+
+  class Pickler(pickle.Pickler):
+    def persistent_id(self, obj):
+      return ("storage", obj.tag) if isinstance(obj, Tagged) else None
+
+  buf = io.BytesIO()
+  Pickler(buf, protocol=2).dump({"t": Tagged(7), "f": os.path.join})
+  data = buf.getvalue()
+  with pytest.raises(UnsafePickleError, match="join"):
+    safe_load_pickle(data, source="m.pth", persistent_load=lambda pid: pid)
+  join = os.path.join.__module__, os.path.join.__name__
+  with pytest.raises(ValueError, match="persistent"):
+    safe_load_pickle(data, source="m.pth", extra_globals={join: len})
+  out = safe_load_pickle(data, source="m.pth", extra_globals={join: len}, persistent_load=list)
+  assert out == {"t": ["storage", 7], "f": len}
+
+
+# --------------------------------------------------------------------------- load_pickled_npy
+
+
+def test_pickled_npy_dict_and_numeric_npy(tmp_path):
+  rng = np.random.default_rng(2)
+  smpl = {
+    "betas": rng.normal(size=16).astype(np.float32),
+    "body_pose": rng.normal(size=(5, 69)),
+    "global_orient": rng.normal(size=(5, 3)),
+    "transl": rng.normal(size=(5, 3)),
+  }
+  np.save(tmp_path / "smpl.npy", smpl, allow_pickle=True)
+  out = load_pickled_npy(tmp_path / "smpl.npy")
+  assert sorted(out) == sorted(smpl)
+  for key, value in smpl.items():
+    assert out[key].dtype == value.dtype
+    np.testing.assert_array_equal(out[key], value)
+  numeric = rng.normal(size=(4, 22, 3))
+  np.save(tmp_path / "keypoints.npy", numeric)
+  np.testing.assert_array_equal(load_pickled_npy(tmp_path / "keypoints.npy"), numeric)
+  objects = np.array([{"a": 1}, [2]], dtype=object)
+  np.save(tmp_path / "objects.npy", objects, allow_pickle=True)
+  assert load_pickled_npy(tmp_path / "objects.npy").tolist() == [{"a": 1}, [2]]
+
+
+def test_pickled_npy_refuses_code_and_bad_files(tmp_path):
+  marker = tmp_path / "xyz_marker_npy"
+  np.save(tmp_path / "evil.npy", {"transl": _RunsCommand(marker)}, allow_pickle=True)
+  with pytest.raises(UnsafePickleError, match=r"evil\.npy: refusing .*system"):
+    load_pickled_npy(tmp_path / "evil.npy")
+  assert not marker.exists()
+  np.save(tmp_path / "full.npy", {"betas": np.zeros(10)}, allow_pickle=True)
+  data = (tmp_path / "full.npy").read_bytes()
+  truncated = _write(tmp_path / "cut.npy", data[:-20])
+  with pytest.raises(ValueError, match=r"cut\.npy: not a readable pickle"):
+    load_pickled_npy(truncated)
+  np.save(tmp_path / "num.npy", np.zeros(100))
+  cut_numeric = _write(tmp_path / "cutnum.npy", (tmp_path / "num.npy").read_bytes()[:-8])
+  with pytest.raises(ValueError, match=r"cutnum\.npy: not a readable \.npy file"):
+    load_pickled_npy(cut_numeric)
+  text = _write(tmp_path / "text.npy", b"just some text\n")
+  with pytest.raises(ValueError, match=r"text\.npy: not a readable \.npy file"):
+    load_pickled_npy(text)
+
+
+# --------------------------------------------------------------------------- .npz files
+
+
+def _model(arrays, **kw):
+  return make_body_model(
+    arrays["v_template"],
+    arrays["shapedirs"],
+    arrays["posedirs"],
+    arrays["J_regressor"],
+    arrays["weights"],
+    arrays["f"],
+    arrays["kintree_table"][0],
+    **kw,
+  )
+
+
+@pytest.mark.parametrize("ids", [True, False])
+def test_save_load_round_trip_is_exact(ids, tmp_path):
+  arrays = _smpl_arrays()
+  kw = dict(name="my-model", landmark_ids=tuple(range(21)), foot_ids=(3, 9, 27, 49)) if ids else {}
+  model = _model(arrays, **kw)
+  path = tmp_path / "model.npz"
+  path.write_bytes(b"stale")  # overwritten atomically
+  save_body_model(model, path)
+  assert sorted(os.listdir(tmp_path)) == ["model.npz"]  # no temporary file left behind
+  back = load_body_model(path, num_betas=None)
+  for field in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "faces",
+                "J_template", "J_shapedirs"):  # fmt: skip
+    a, b = np.asarray(getattr(model, field)), np.asarray(getattr(back, field))
+    assert a.dtype == b.dtype
+    np.testing.assert_array_equal(a, b, err_msg=field)
+  for field in ("parents", "name", "landmark_ids", "foot_ids", "has_posedirs"):
+    assert getattr(back, field) == getattr(model, field), field
+  assert back.name == ("my-model" if ids else "body")
+  with pytest.raises(ValueError, match=r"must end in \.npz"):
+    save_body_model(model, tmp_path / "SMPL_NEUTRAL.pkl")
+  with pytest.raises(TypeError, match="BodyModel"):
+    save_body_model(arrays, tmp_path / "x.npz")
+
+
+def test_smpl_sized_model_round_trips_with_default_landmarks(tmp_path):
+  n = SMPL_NUM_VERTICES
+  rng = np.random.default_rng(3)
+  model = make_body_model(
+    rng.normal(size=(n, 3)),
+    rng.normal(size=(n, 3, 10)),
+    np.zeros((n, 3, 207)),
+    np.full((24, n), 1.0 / n),
+    np.full((n, 24), 1.0 / 24),
+    rng.integers(0, n, size=(10, 3)),
+  )
+  save_body_model(model, tmp_path / "smpl.npz")
+  back = load_body_model(tmp_path / "smpl.npz")
+  assert back.num_vertices == n and not back.has_posedirs
+  assert back.landmark_ids == SMPL_LANDMARK_IDS and back.foot_ids == SMPL_FOOT_IDS
+  np.testing.assert_array_equal(back.v_template, model.v_template)
+
+
+def test_smplx_style_npz_and_num_betas(tmp_path):
+  arrays = _smpl_arrays()
+  extras = {
+    "bs_style": np.array("lbs"),  # strings stored as 0-d arrays
+    "J": np.zeros((24, 3)),
+    "pose_training_info": np.array({"a": 1}, dtype=object),  # pickled: must never be read
+  }
+  path = tmp_path / "SMPL_NEUTRAL.npz"
+  np.savez(path, **arrays, **extras)
+  model = load_body_model(path)
+  _assert_matches(model, arrays)
+  assert model.name == "SMPL_NEUTRAL.npz" and model.num_betas == 10
+  assert load_body_model(path, num_betas=4).num_betas == 4
+  np.testing.assert_array_equal(
+    load_body_model(path, num_betas=4).shapedirs, arrays["shapedirs"][:, :, :4].astype(np.float32)
+  )
+  assert load_body_model(path, num_betas=None).num_betas == L
+  too_many = rf"SMPL_NEUTRAL\.npz: key 'shapedirs' holds {L} shape directions, .*num_betas=17"
+  with pytest.raises(ValueError, match=too_many):
+    load_body_model(path, num_betas=17)
+  for bad in (0, 2.5, True):
+    with pytest.raises(ValueError, match="num_betas"):
+      load_body_model(path, num_betas=bad)
+  # The root sentinel also as uint32, and faces as uint32, come out as -1 / int32.
+  np.savez(path, **{**arrays, "kintree_table": arrays["kintree_table"].astype(np.uint32)})
+  assert load_body_model(path).parents == SMPL_PARENTS
+
+
+def _npz(tmp_path, name="m.npz", **changes):
+  arrays = {**_smpl_arrays(), **changes}
+  path = tmp_path / name
+  np.savez(path, **{k: v for k, v in arrays.items() if v is not None})
+  return path
+
+
+@pytest.mark.parametrize(
+  "changes, message",
+  [
+    ({"weights": None}, r"m\.npz: missing key 'weights'"),
+    ({"weights": None, "f": None}, r"m\.npz: missing keys 'weights', 'f'"),
+    ({"weights": np.zeros((V, 23))}, r"m\.npz: key 'weights' has shape \(50, 23\), expected"),
+    ({"v_template": np.zeros((V, 2))}, r"m\.npz: key 'v_template' has shape"),
+    ({"shapedirs": np.zeros((V, 3))}, r"m\.npz: key 'shapedirs' has shape"),
+    ({"J_regressor": np.zeros((52, V))}, r"m\.npz: key 'J_regressor' has 52 joints"),
+    ({"v_template": np.full((V, 3), "a")}, r"m\.npz: key 'v_template' must be numeric"),
+    ({"kintree_table": np.arange(24)}, r"m\.npz: key 'kintree_table' has shape \(24,\)"),
+    ({"kintree_table": np.zeros((2, 24), "U1")}, r"m\.npz: key 'kintree_table' must be numeric"),
+    ({"f": np.full((4, 3), V)}, r"m\.npz: key 'faces' indexes vertices outside"),
+    ({"posedirs": np.array([{"a": 1}], dtype=object)}, r"m\.npz: cannot read key 'posedirs'"),
+    ({"v_template": np.full((V, 3), np.nan)}, r"m\.npz: key 'v_template' contains NaN"),
+  ],
+)
+def test_npz_content_errors_name_file_and_key(changes, message, tmp_path):
+  with pytest.raises(ValueError, match=message):
+    load_body_model(_npz(tmp_path, **changes))
+
+
+def test_files_that_are_not_body_models(tmp_path):
+  path = _npz(tmp_path)
+  data = path.read_bytes()
+  cases = {
+    "cut.npz": (data[: len(data) // 2], r"cut\.npz: not a readable \.npz archive"),
+    "cut_tail.npz": (data[:-30], r"cut_tail\.npz: not a readable \.npz archive"),
+    "notes.txt": (b"v_template 1 2 3\nthis is text\n", r"notes\.txt: not a body model file"),
+    "list.pkl": (pickle.dumps([1, 2, 3]), r"list\.pkl: expected a pickled dict .* got list"),
+    "empty.pkl": (b"", r"empty\.pkl: not a body model file"),
+    "other.pkl": (pickle.dumps({"pressure": 1}), r"other\.pkl: not an SMPL-layout .*pressure"),
+  }
+  for name, (content, message) in cases.items():
+    with pytest.raises(ValueError, match=message):
+      load_body_model(_write(tmp_path / name, content))
+  np.savez(tmp_path / "pressure.npz", pressure=np.zeros((2, 3, 3), np.uint8))
+  with pytest.raises(ValueError, match=r"pressure\.npz: not an SMPL-layout .*found pressure"):
+    load_body_model(tmp_path / "pressure.npz")
+  with pytest.raises(FileNotFoundError):
+    load_body_model(tmp_path / "absent.pkl")
+
+
+def test_newer_format_version_is_refused(tmp_path):
+  path = tmp_path / "m.npz"
+  save_body_model(_model(_smpl_arrays()), path)
+  with np.load(path) as z:
+    arrays = dict(z)
+  np.savez(path, **{**arrays, "frappe_body_model_version": np.array(99)})
+  with pytest.raises(ValueError, match=r"m\.npz: body-model format version 99"):
+    load_body_model(path)
