@@ -14,17 +14,17 @@ def cache_dir() -> str:
   return os.path.join(root, "frappe_jax", "jax")
 
 
-def apply_speed_settings() -> None:
+def apply_speed_settings() -> bool:
   """Set the RNG and compilation-cache variables unless the user already chose them.
 
   ``JAX_THREEFRY_PARTITIONABLE=0`` cuts the compile time of RNG-heavy programs (model ``init``)
   about sixfold on CPU; the persistent cache makes a second run of any entry point compile almost
-  nothing. Calling this after JAX was imported would silently do nothing for the running process,
-  so it refuses.
+  nothing. The variables always reach subprocesses; the running process is affected only when JAX
+  has not been imported yet, which the return value says.
   """
-  if "jax" in sys.modules:
-    raise RuntimeError("apply_speed_settings() must run before jax is imported")
+  effective = "jax" not in sys.modules
   os.environ.setdefault("JAX_THREEFRY_PARTITIONABLE", "0")
   os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+  return effective
