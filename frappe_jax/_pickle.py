@@ -12,13 +12,16 @@ MotionPRO's ``smpl.npy`` are downloaded from the internet, so they go through an
   with numpy alone (the old ``scipy.sparse.csc`` module names in SMPL files are gone from SciPy).
 
 Any other name raises ``UnsafePickleError`` before anything is called. Readers of other pickled
-formats (torch ``.pth``) extend the allowlist per call with ``extra_globals`` and resolve storages
-with ``persistent_load``. This module imports neither JAX nor any other frappe_jax unit.
+formats extend the allowlist per call with ``extra_globals`` and resolve storages with
+``persistent_load``: ``load_pth`` reads torch's zip ``.pth`` files that way, without torch, allowing
+only torch's tensor-rebuild functions and storage types (mapped to NumPy stand-ins). This module
+imports neither JAX nor any other frappe_jax unit.
 """
 
 import io
 import os
 import pickle
+import zipfile
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 
@@ -30,6 +33,7 @@ __all__ = [
   "SparseMatrixStub",
   "UnsafePickleError",
   "load_pickled_npy",
+  "load_pth",
   "safe_load_pickle",
 ]
 
@@ -232,8 +236,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
   def _refuse(self, what: str):
     raise UnsafePickleError(
       f"{self._source}: refusing to unpickle {what}: only numpy arrays, builtin containers, chumpy "
-      "objects and scipy.sparse matrices are allowed, so the file is corrupt or malicious "
-      "(nothing it names was called)"
+      "objects, scipy.sparse matrices (and tensors, in a .pth) are allowed, so the file is corrupt "
+      "or malicious (nothing it names was called)"
     )
 
   def find_class(self, module, name):
@@ -358,3 +362,154 @@ def load_pickled_npy(path) -> object:
     got = obj.shape if isinstance(obj, np.ndarray) else type(obj).__name__
     raise ValueError(f"{source}: the pickled payload ({got}) does not match the header's {shape}")
   return obj[()] if obj.ndim == 0 else obj
+
+
+# --------------------------------------------------------------------------- torch .pth
+
+
+class _TorchStorageType:
+  """Stand-in for a torch storage class (``torch.FloatStorage``, ...): names its NumPy dtype."""
+
+  def __init__(self, name: str, dtype: str):
+    self.name = name
+    self.dtype = np.dtype(dtype)
+
+  def __repr__(self):
+    return f"<torch.{self.name} stand-in>"
+
+
+_TORCH_STORAGES = {
+  name: _TorchStorageType(name, dtype)
+  for name, dtype in (
+    ("DoubleStorage", "<f8"), ("FloatStorage", "<f4"), ("HalfStorage", "<f2"),
+    ("LongStorage", "<i8"), ("IntStorage", "<i4"), ("ShortStorage", "<i2"),
+    ("CharStorage", "i1"), ("ByteStorage", "u1"), ("BoolStorage", "?"),
+  )
+}  # fmt: skip
+
+
+def _int_tuple(source: str, what: str, value) -> tuple[int, ...]:
+  if not isinstance(value, (tuple, list)) or not all(
+    isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value
+  ):
+    raise ValueError(f"{source}: a tensor's {what} is {value!r}, expected non-negative ints")
+  return tuple(value)
+
+
+def _tensor_rebuilder(source: str):
+  """torch's ``_rebuild_tensor_v2(storage, offset, size, stride, ...)`` as a NumPy array copy."""
+
+  def rebuild(storage, storage_offset, size, stride, *_ignored):
+    # requires_grad, backward hooks and metadata (the trailing arguments) mean nothing to NumPy.
+    if not (isinstance(storage, np.ndarray) and storage.ndim == 1):
+      got = type(storage).__name__
+      raise ValueError(f"{source}: a tensor is rebuilt from a {got}, not a storage")
+    (offset,) = _int_tuple(source, "storage offset", (storage_offset,))
+    size = _int_tuple(source, "size", size)
+    stride = _int_tuple(source, "stride", stride)
+    if len(size) != len(stride):
+      raise ValueError(f"{source}: a tensor has size {size} but stride {stride}")
+    if 0 in size:
+      return np.zeros(size, dtype=storage.dtype)
+    # The last element a view touches must lie inside the storage, or as_strided would read
+    # memory beyond the buffer.
+    last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+    if last >= storage.size:
+      raise ValueError(
+        f"{source}: a tensor of size {size}, stride {stride} at offset {offset} reaches element "
+        f"{last} of a storage holding {storage.size}"
+      )
+    view = np.lib.stride_tricks.as_strided(
+      storage[offset:], shape=size, strides=tuple(s * storage.itemsize for s in stride),
+      writeable=False,
+    )  # fmt: skip
+    return np.array(view, order="C")
+
+  return rebuild
+
+
+def load_pth(path) -> object:
+  """Read a torch ``.pth`` file (``torch.save``'s zip format, torch >= 1.6) without torch.
+
+  The archive holds ``<name>/data.pkl``, a pickle whose tensors are
+  ``torch._utils._rebuild_tensor_v2(storage, offset, size, stride, ...)`` with each storage a
+  persistent id ``('storage', torch.<Type>Storage, key, location, numel)``, and the storages'
+  raw bytes in ``<name>/data/<key>`` (byte order in ``<name>/byteorder``, little when absent).
+  The pickle goes through ``safe_load_pickle`` with only those rebuild functions and the numeric
+  storage types added to the allowlist; sizes, strides and offsets are checked against the
+  storage before any view is taken.
+
+  Args:
+    path: the ``.pth`` file.
+
+  Returns:
+    The saved object with every tensor as a NumPy array (a copy, C-contiguous) of the storage's
+    dtype: an array for ``torch.save(tensor)``, dicts/lists of arrays for containers.
+
+  Raises:
+    UnsafePickleError: the pickle names anything else (nothing it names was called).
+    ValueError: naming the file, when it is not a zip ``.pth`` (legacy pre-1.6 files included),
+      lacks a storage, or holds inconsistent tensor metadata.
+  """
+  source = os.fspath(path)
+  try:
+    archive = zipfile.ZipFile(source)
+  except (zipfile.BadZipFile, EOFError, OSError) as e:
+    if isinstance(e, FileNotFoundError):
+      raise
+    raise ValueError(
+      f"{source}: not a torch zip .pth file ({type(e).__name__}: {e}); legacy (torch < 1.6) files "
+      "must be re-saved with a current torch"
+    ) from e
+  with archive:
+    pickles = [n for n in archive.namelist() if n.count("/") == 1 and n.endswith("/data.pkl")]
+    if len(pickles) != 1:
+      raise ValueError(
+        f"{source}: not a torch .pth archive: expected one '<name>/data.pkl', found {len(pickles)}"
+      )
+    prefix = pickles[0][: -len("data.pkl")]
+
+    def read(name: str) -> bytes:
+      try:
+        return archive.read(name)
+      except KeyError:
+        raise ValueError(f"{source}: the archive lacks {name!r}") from None
+      except Exception as e:  # zlib.error, BadZipFile (CRC), EOFError on a truncated archive
+        raise ValueError(f"{source}: cannot read {name!r} ({type(e).__name__}: {e})") from e
+
+    order = "little"
+    if f"{prefix}byteorder" in archive.namelist():
+      order = read(f"{prefix}byteorder").decode("ascii", "replace").strip()
+      if order not in ("little", "big"):
+        raise ValueError(f"{source}: byteorder is {order!r}, expected 'little' or 'big'")
+    storages: dict[str, np.ndarray] = {}
+
+    def persistent_load(pid):
+      if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
+        raise ValueError(f"{source}: unexpected persistent id {pid!r} (expected a torch storage)")
+      _, kind, key, _location, numel = pid
+      if not isinstance(kind, _TorchStorageType):
+        raise ValueError(f"{source}: storage {key!r} has type {kind!r}, not a torch storage type")
+      if not isinstance(key, str) or "/" in key or not isinstance(numel, int) or numel < 0:
+        raise ValueError(f"{source}: malformed storage id {pid!r}")
+      if key not in storages:
+        raw = read(f"{prefix}data/{key}")
+        if len(raw) != numel * kind.dtype.itemsize:
+          raise ValueError(
+            f"{source}: storage {key!r} holds {len(raw)} bytes, expected {numel} x "
+            f"{kind.dtype.itemsize} ({kind.name})"
+          )
+        dtype = kind.dtype.newbyteorder("<" if order == "little" else ">")
+        storages[key] = np.frombuffer(raw, dtype=dtype).astype(kind.dtype.newbyteorder("="))
+      return storages[key]
+
+    rebuild = _tensor_rebuilder(source)
+    extra = {
+      ("torch._utils", "_rebuild_tensor_v2"): rebuild,
+      ("torch._utils", "_rebuild_tensor"): rebuild,
+      **{("torch", name): kind for name, kind in _TORCH_STORAGES.items()},
+    }
+    data = read(pickles[0])
+    return safe_load_pickle(
+      data, source=source, encoding="utf-8", extra_globals=extra, persistent_load=persistent_load
+    )

@@ -4,6 +4,7 @@ Subcommands:
   quickstart     the main job on the built-in defaults (for now: the body-model report below)
   body           report on a body model: size, volume, masses, centre of mass, speed
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
+  prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 """
@@ -20,7 +21,7 @@ import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frappe_jax import body  # noqa: E402
+from frappe_jax import body, data  # noqa: E402
 
 BODY_DENSITY = 1010.0  # kg/m^3, DESIGN.md §13
 WINDOW_BATCH = 64 * 20  # 64 windows x 20 frames, the training batch
@@ -131,6 +132,25 @@ def cmd_convert_smpl(args):
   print(f"wrote {args.output}: {model.num_vertices} vertices, {model.num_betas} betas (from {args.input})")
 
 
+def cmd_prepare(args):
+  model = _load(args.model)
+  summary = data.prepare(
+    args.data, args.out, body_model=model, geometry=args.geometry, repair=args.repair,
+    allow_model_mismatch=args.allow_model_mismatch,
+  )  # fmt: skip
+  label = " (SYNTHETIC)" if summary["synthetic"] else ""
+  print(f"prepared {summary['frames']} frames in {summary['sequences']} sequences{label} -> {args.out}")
+  print(f"  split: {summary['train_sequences']} train ({summary['train_frames']} frames), "
+        f"{summary['val_sequences']} val ({summary['val_frames']} frames)")  # fmt: skip
+  dev = summary["max_keypoint_deviation_m"]
+  if dev is not None:
+    print(f"  ground-truth joints recomputed with {model.name!r}: largest deviation from "
+          f"keypoints.npy {dev * 1000:.2f} mm ({summary['worst_sequence']})")  # fmt: skip
+  if summary["model_mismatch"]:
+    print(f"  WARNING: the data were not made with {model.name!r}; every table will say so")
+  print(f"  {summary['seconds']:.1f} s")
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -147,6 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("output", help="target .npz (written atomically)")
   p.add_argument("--num-betas", type=int, default=10)
   p.set_defaults(fn=cmd_convert_smpl)
+  p = sub.add_parser("prepare", help="convert a MotionPRO-layout dataset into the training form")
+  p.add_argument("--data", required=True, help="the raw dataset root (sequence folders below it)")
+  p.add_argument("--out", required=True, help="the prepared dataset directory")
+  p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
+  p.add_argument("--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)")
+  p.add_argument("--repair", choices=[r for r in data.REPAIRS if r], default=None,
+                 help="duplicate-first: reproduce the published fix for a one-frame-short smpl.npy")  # fmt: skip
+  p.add_argument("--allow-model-mismatch", action="store_true",
+                 help="prepare even when the data were made with another body model (labelled)")  # fmt: skip
+  p.set_defaults(fn=cmd_prepare)
   return parser
 
 

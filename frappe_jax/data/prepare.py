@@ -1,0 +1,373 @@
+"""``frappe-jax prepare``: convert a raw dataset once into memory-mappable arrays with an index.
+
+The prepared form (interfaces.md) holds per-frame arrays (``pressure.npy``, ``theta.npy``,
+``transl.npy``, ``joints.npy``, ``contact.npy``, optional ``image_features.npy`` and
+``frames.npy``) in which each sequence is a contiguous block of rows, per-sequence arrays
+(``betas.npy``, ``mass.npy``, ``cam_R.npy``, ``cam_T.npy``), ``mean_pose.npz`` and
+``index.json``. Training memory-maps the arrays and never loads whole sequences per epoch.
+
+Conversion streams sequence by sequence: per-frame rows are appended to ``.npy`` files whose
+header (a fixed 128 bytes) is completed once the row count is known, so no more than one raw
+sequence is ever in memory. Ground-truth joints are recomputed with ``joints_only`` of the body
+model in use (DESIGN.md §2.1), jitted once and run in fixed-size chunks so sequence lengths never
+recompile; the largest deviation from ``keypoints.npy`` is reported.
+
+Model-mismatch rule (§2.1): the data's body model is the one ``frappe_synthetic.json`` records
+(name and ``body_model_sha256``). A recorded model other than the one in use, or the built-in
+model on data that records none (the real release: its joints come from SMPL), is refused unless
+``allow_model_mismatch=True``, and then ``index.json`` says ``"model_mismatch": true``.
+
+Every file is written to a temporary directory inside the output, flushed to disk, then renamed
+into place. A failure before that leaves an earlier prepared dataset in the directory untouched;
+its ``index.json`` is removed just before the first rename and the new one is written last, so
+an index never describes other arrays than its own.
+"""
+
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import struct
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import mat
+from ..body import BodyModel, axis_angle_to_matrix, joints_only, mesh_volume
+from ..body.builtin import NAME as BUILTIN_NAME
+from .motionpro import NUM_BETAS, find_sequences, read_sequence, split_subjects
+
+__all__ = ["BODY_DENSITY", "FORMAT", "VERSION", "body_model_sha256", "prepare"]
+
+FORMAT = "frappe_prepared"
+VERSION = 1
+# kg/m^3: the mass of a subject without subject.json is its mesh volume times this (DESIGN.md §13).
+BODY_DENSITY = 1010.0
+_MODEL_FIELDS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "faces")
+_HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) + padded dict
+_OPTIONAL = ("image_features", "frames")
+
+
+def body_model_sha256(model: BodyModel) -> str:
+  """Hex sha256 identifying a body model by its arrays (not its name).
+
+  Covers each of ``v_template``, ``shapedirs``, ``posedirs``, ``J_regressor``, ``weights``,
+  ``faces`` (name, little-endian dtype, shape, then the C-order bytes) and the parents, so two
+  models agree exactly when they pose every body identically. The generator records this in
+  ``frappe_synthetic.json``.
+  """
+  if not isinstance(model, BodyModel):
+    raise TypeError(f"model must be a BodyModel, got {type(model).__name__}")
+  h = hashlib.sha256()
+  for field in _MODEL_FIELDS:
+    a = np.asarray(getattr(model, field))
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    h.update(f"{field}:{a.dtype.str}:{a.shape};".encode())
+    h.update(a.tobytes())
+  h.update(f"parents:{tuple(int(p) for p in model.parents)}".encode())
+  return h.hexdigest()
+
+
+# --------------------------------------------------------------------------- atomic files
+
+
+def _fsync_dir(directory: pathlib.Path) -> None:
+  if os.name == "posix":  # make the renames themselves durable
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+      os.fsync(fd)
+    finally:
+      os.close(fd)
+
+
+class _RowWriter:
+  """Appends rows of a fixed ``row_shape`` and dtype to a ``.npy`` file of unknown length."""
+
+  def __init__(self, path: pathlib.Path, dtype, row_shape):
+    self.path = path
+    self.dtype = np.dtype(dtype)
+    self.row_shape = tuple(int(n) for n in row_shape)
+    self.rows = 0
+    self.file = open(path, "xb")
+    self.file.write(b"\0" * _HEADER_BYTES)
+
+  def append(self, block: np.ndarray) -> None:
+    self.file.write(np.ascontiguousarray(block, dtype=self.dtype).tobytes())
+    self.rows += block.shape[0]
+
+  def finish(self) -> None:
+    header = {
+      "descr": np.lib.format.dtype_to_descr(self.dtype),
+      "fortran_order": False,
+      "shape": (self.rows, *self.row_shape),
+    }
+    text = repr(header).encode("latin1").ljust(_HEADER_BYTES - 11) + b"\n"
+    self.file.seek(0)
+    self.file.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(text)) + text)
+    self.file.flush()
+    os.fsync(self.file.fileno())
+    self.file.close()
+
+
+def _save_npy(path: pathlib.Path, array: np.ndarray) -> None:
+  with open(path, "xb") as f:
+    np.save(f, array)
+    f.flush()
+    os.fsync(f.fileno())
+
+
+# --------------------------------------------------------------------------- body model
+
+
+@jax.jit
+def _chunk_stats(model, betas, theta, transl, weight):
+  """Joints ``(C, 24, 3)`` of a chunk of frames and the ``weight``-ed sum of its rotations.
+
+  ``weight`` ``(C,)`` is 1 on training frames and 0 on validation and padding frames; the sum is
+  ``(24, 3, 3)``.
+  """
+  joints = joints_only(model, betas, theta, transl)
+  rot_sum = jnp.einsum("c,cjab->jab", weight, axis_angle_to_matrix(theta))
+  return joints, rot_sum
+
+
+_volume = jax.jit(mesh_volume)
+
+
+def _chordal_mean(rot_sum: np.ndarray, count: float) -> np.ndarray:
+  """``(J, 3, 3)`` summed rotations -> the per-joint chordal mean, projected to SO(3) by SVD."""
+  u, _, vt = np.linalg.svd(rot_sum / count)
+  d = np.sign(np.linalg.det(u @ vt))
+  return u @ (vt * np.stack([np.ones_like(d), np.ones_like(d), d], -1)[..., :, None])
+
+
+def _check_model(root: pathlib.Path, meta: dict | None, used: dict, allow: bool) -> bool:
+  """True when the data's body model differs from ``used``; raises unless ``allow``."""
+  meta_path = root / "frappe_synthetic.json"
+  recorded = None if meta is None else meta.get("body_model")
+  if recorded is not None:
+    if not (isinstance(recorded, dict) and all(isinstance(recorded.get(k), str)
+                                               for k in ("name", "sha256"))):
+      raise ValueError(f"{meta_path}: field 'body_model' must be {{'name': str, 'sha256': str}}")
+    recorded = {"name": recorded["name"], "sha256": recorded["sha256"]}
+    if recorded == used:
+      return False
+    reason = (
+      f"{meta_path} records body model {recorded['name']!r} (sha256 {recorded['sha256'][:12]}...) "
+      f"but prepare uses {used['name']!r} (sha256 {used['sha256'][:12]}...)"
+    )
+  elif used["name"] == BUILTIN_NAME:
+    reason = (
+      f"the built-in body model {BUILTIN_NAME!r} was not used to make the data under {root} "
+      "(no frappe_synthetic.json names it), so its ground-truth joints would not be the "
+      "subjects' bodies; give the SMPL model file the data were fitted with"
+    )
+  else:
+    return False
+  if not allow:
+    raise ValueError(
+      f"body-model mismatch: {reason}. Pass allow_model_mismatch=True (--allow-model-mismatch) "
+      "to prepare anyway; every table is then labelled with the mismatch"
+    )
+  return True
+
+
+def _read_meta(root: pathlib.Path) -> dict | None:
+  path = root / "frappe_synthetic.json"
+  if not path.is_file():
+    return None
+  try:
+    meta = json.loads(path.read_text())
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise ValueError(f"{path}: not valid JSON ({e})") from e
+  if not isinstance(meta, dict):
+    raise ValueError(f"{path}: expected a JSON object, got {type(meta).__name__}")
+  return meta
+
+
+# --------------------------------------------------------------------------- prepare
+
+
+def prepare(
+  root,
+  out_dir,
+  *,
+  body_model: BodyModel,
+  geometry=None,
+  repair: str | None = None,
+  allow_model_mismatch: bool = False,
+  val_every: int = 6,
+  chunk_frames: int = 256,
+) -> dict:
+  """Convert the raw dataset under ``root`` into the prepared form in ``out_dir``.
+
+  Args:
+    root: the raw dataset root (sequence folders below it, ``frappe_synthetic.json`` for
+      generated data).
+    out_dir: the output directory (created; earlier prepared files in it are replaced).
+    body_model: the body model in use; ground-truth joints are recomputed with it.
+    geometry: the mat geometry (preset name, ``MatGeometry`` or dict); None takes the geometry
+      ``frappe_synthetic.json`` records, else ``mat.DEFAULT_GEOMETRY``.
+    repair: None or ``"duplicate-first"`` (see ``read_sequence``).
+    allow_model_mismatch: prepare even when the data's body model is not ``body_model``.
+    val_every: every ``val_every``-th participant is a validation subject (``split_subjects``).
+    chunk_frames: frames per jitted body-model call (one compile for any sequence length).
+
+  Returns:
+    A summary: ``frames``, ``sequences``, ``train_sequences``, ``val_sequences``,
+    ``train_frames``, ``val_frames``, ``max_keypoint_deviation_m`` and ``worst_sequence`` (where
+    it occurs), ``model_mismatch``, ``synthetic``, ``out_dir``, ``seconds``.
+
+  Raises:
+    ValueError: no sequence under ``root``, a body-model mismatch without
+      ``allow_model_mismatch``, a sequence that fails ``read_sequence``'s checks, or sequences
+      that disagree on which optional streams (features, frames) they hold or their shapes.
+  """
+  start = time.perf_counter()
+  if not isinstance(body_model, BodyModel):
+    raise TypeError(f"body_model must be a BodyModel, got {type(body_model).__name__}")
+  if body_model.num_betas != NUM_BETAS:
+    raise ValueError(f"body_model has {body_model.num_betas} betas; the data carry {NUM_BETAS}")
+  if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
+    raise ValueError(f"chunk_frames must be a positive int, got {chunk_frames!r}")
+  root, out = pathlib.Path(root), pathlib.Path(out_dir)
+  sequences = find_sequences(root)
+  if not sequences:
+    raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
+  meta = _read_meta(root)
+  if geometry is None and meta is not None and "geometry" in meta:
+    try:
+      geometry = mat.get_geometry(meta["geometry"])
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{root / 'frappe_synthetic.json'}: field 'geometry': {e}") from None
+  geometry = mat.get_geometry(mat.DEFAULT_GEOMETRY if geometry is None else geometry)
+  used = {"name": body_model.name, "sha256": body_model_sha256(body_model)}
+  mismatch = _check_model(root, meta, used, allow_model_mismatch)
+  split = split_subjects([s.subject for s in sequences], val_every)
+
+  out.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=".prepare-", dir=out))
+  writers = {}
+  try:
+    for key, dtype, row_shape in (
+      ("pressure", np.uint8, geometry.shape), ("theta", np.float32, (24, 3)),
+      ("transl", np.float32, (3,)), ("joints", np.float32, (24, 3)), ("contact", np.uint8, (10,)),
+    ):  # fmt: skip
+      writers[key] = _RowWriter(tmp / f"{key}.npy", dtype, row_shape)
+    per_seq = {"betas": [], "mass": [], "cam_R": [], "cam_T": []}
+    records = []
+    rot_sum = np.zeros((24, 3, 3))
+    transl_sum = np.zeros(3)
+    train_count = 0
+    worst = (-1.0, None)
+    offset = 0
+    for i, path in enumerate(sequences):
+      seq = read_sequence(path, geometry=geometry, repair=repair)
+      optional = {"image_features": seq.image_features, "frames": seq.frames}
+      for key, value in optional.items():
+        if i == 0 and value is not None:
+          dtype = np.float32 if key == "image_features" else np.uint8
+          writers[key] = _RowWriter(tmp / f"{key}.npy", dtype, value.shape[1:])
+        if (value is None) != (key not in writers) or (
+          value is not None and value.shape[1:] != writers[key].row_shape
+        ):
+          have = "none" if value is None else f"rows of {value.shape[1:]}"
+          want = f"rows of {writers[key].row_shape}" if key in writers else "none"
+          raise ValueError(
+            f"{seq.path.path}: {key} are {have} but {sequences[0].path} has {want}; every "
+            "sequence must carry the same optional streams"
+          )
+      is_train = split[path.subject] == "train"
+      n = seq.num_frames
+      joints = np.empty((n, 24, 3), np.float32)
+      for s in range(0, n, chunk_frames):
+        e = min(s + chunk_frames, n)
+        pad = ((0, chunk_frames - (e - s)),)
+        weight = np.pad(np.full(e - s, float(is_train), np.float32), pad)
+        theta = np.pad(seq.theta[s:e], pad + ((0, 0), (0, 0)))
+        transl = np.pad(seq.transl[s:e], pad + ((0, 0),))
+        j, r = _chunk_stats(body_model, seq.betas, theta, transl, weight)
+        joints[s:e] = np.asarray(j)[: e - s]
+        rot_sum += np.asarray(r, np.float64)
+      if is_train:
+        transl_sum += seq.transl.sum(0, dtype=np.float64)
+        train_count += n
+      nk = 24 if seq.keypoints.shape[1] >= 24 else 22
+      deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
+      if deviation > worst[0]:
+        worst = (deviation, path.name)
+      for key, block in (("pressure", seq.pressure), ("theta", seq.theta),
+                         ("transl", seq.transl), ("joints", joints), ("contact", seq.contact),
+                         *((k, v) for k, v in optional.items() if v is not None)):  # fmt: skip
+        writers[key].append(block)
+      info = seq.subject_info or {}
+      if "mass" in info:
+        mass = float(info["mass"])
+      else:
+        mass = BODY_DENSITY * float(_volume(body_model, seq.betas))
+      per_seq["betas"].append(seq.betas)
+      per_seq["mass"].append(mass)
+      per_seq["cam_R"].append(np.asarray(seq.camera.R, np.float32))
+      per_seq["cam_T"].append(np.asarray(seq.camera.T, np.float32))
+      records.append({
+        "name": path.name, "subject": path.subject, "motion": path.motion,
+        "split": split[path.subject], "offset": offset, "length": n,
+      })  # fmt: skip
+      offset += n
+    for w in writers.values():
+      w.finish()
+    for key, values in per_seq.items():
+      _save_npy(tmp / f"{key}.npy", np.asarray(np.stack(values), np.float32))
+    with open(tmp / "mean_pose.npz", "xb") as f:
+      pose6d = _chordal_mean(rot_sum, train_count)[..., :, :2].reshape(24, 6)
+      np.savez(f, pose6d=pose6d.astype(np.float32),
+               transl=(transl_sum / train_count).astype(np.float32))  # fmt: skip
+      f.flush()
+      os.fsync(f.fileno())
+    _fsync_dir(tmp)
+    # From here on the directory mixes old and new arrays until the new index lands: without an
+    # index it is not a dataset, so no reader can pair the old index with new arrays.
+    (out / "index.json").unlink(missing_ok=True)
+    for produced in sorted(tmp.iterdir()):
+      os.replace(produced, out / produced.name)
+    for key in _OPTIONAL:  # a stale optional stream of an earlier run would mislead readers
+      if key not in writers:
+        (out / f"{key}.npy").unlink(missing_ok=True)
+    index = {
+      "format": FORMAT, "version": VERSION, "num_frames": offset, "sequences": records,
+      "geometry": geometry.to_dict(), "body_model": used, "synthetic": meta is not None,
+      "model_mismatch": mismatch,
+      "feature_dim": writers["image_features"].row_shape[0] if "image_features" in writers
+      else None,
+      "frame_shape": list(writers["frames"].row_shape) if "frames" in writers else None,
+      "max_keypoint_deviation_m": worst[0], "source": os.path.abspath(root),
+    }  # fmt: skip
+    with open(tmp / "index.json", "x") as f:
+      json.dump(index, f, indent=1)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp / "index.json", out / "index.json")
+    _fsync_dir(out)
+  finally:
+    for w in writers.values():
+      w.file.close()
+    shutil.rmtree(tmp, ignore_errors=True)
+  splits = [r["split"] for r in records]
+  return {
+    "frames": offset,
+    "sequences": len(records),
+    "train_sequences": splits.count("train"),
+    "val_sequences": splits.count("val"),
+    "train_frames": train_count,
+    "val_frames": offset - train_count,
+    "max_keypoint_deviation_m": worst[0],
+    "worst_sequence": worst[1],
+    "model_mismatch": mismatch,
+    "synthetic": meta is not None,
+    "out_dir": str(out),
+    "seconds": time.perf_counter() - start,
+  }
