@@ -1,0 +1,471 @@
+"""The input pipeline: windows of a prepared dataset as the batches of DESIGN.md §2.3 (Grain).
+
+A prepared dataset (written by ``frappe_jax.data.prepare``) is a directory of ``.npy`` arrays with
+one row per frame (``pressure``, ``theta``, ``transl``, ``joints``, ``contact``, optional
+``image_features`` and ``frames``) or per sequence (``betas``, ``mass``, ``cam_R``, ``cam_T``), and
+an ``index.json`` saying which rows belong to which sequence. Everything is read through
+``np.load(mmap_mode="r")``: only the rows of the windows asked for are ever read.
+
+Windows: a sequence of ``L`` frames is cut into windows of ``window`` frames starting at
+``0, stride, 2 stride, ...`` up to the first start whose window reaches the end of the sequence,
+so the windows cover every frame and the last one (or the only one, when ``L < window``) may run
+past the end: its missing frames are zero with ``mask`` False. With ``window = stride = 20`` these
+are the published non-overlapping windows; evaluation uses ``stride = 10`` (DESIGN.md §6).
+
+A window is a dict of NumPy arrays with the shapes of §2.3 less the batch axis, ``T = window``:
+``pressure`` uint8 ``(T, H, W)`` in raw sensor units (it stays uint8 until the device),
+``image_features`` float32 ``(T, F)`` and ``frames`` uint8 ``(T, h, w)`` when the dataset has
+them, ``theta`` float32 ``(T, 24, 3)`` axis-angle, ``transl`` float32 ``(T, 3)`` metres,
+``joints`` float32 ``(T, 24, 3)`` metres, ``contact`` float32 ``(T, 10)`` 0/1,
+``betas`` float32 ``(10,)``, ``mass`` float32 ``()`` kg, ``cam_R`` float32 ``(3, 3)``,
+``cam_T`` float32 ``(3,)``, ``mask`` bool ``(T,)``, ``seq_id`` int32 ``()`` (the sequence's
+position in ``PreparedDataset.sequences``) and ``start`` int32 ``()`` (its first frame within the
+sequence). A batch (``WindowSource.read``, the pipelines) stacks windows along a leading ``B``.
+"""
+
+import copy
+import dataclasses
+import json
+import os
+
+import grain
+import jax
+import numpy as np
+
+from frappe_jax.mat import MatGeometry, get_geometry
+
+FORMAT = "frappe_prepared"
+VERSION = 1
+SPLITS = ("train", "val")
+NUM_JOINTS = 24
+NUM_CONTACT = 10
+NUM_BETAS = 10
+# The filler windows that complete the last evaluation batch belong to no sequence.
+FILLER_SEQ_ID = -1
+
+# Per-frame arrays always present: name -> (dtype on disk, shape after the frame axis).
+_FRAME_ARRAYS = {
+  "theta": (np.float32, (NUM_JOINTS, 3)),
+  "transl": (np.float32, (3,)),
+  "joints": (np.float32, (NUM_JOINTS, 3)),
+  "contact": (np.uint8, (NUM_CONTACT,)),
+}
+# Per-sequence arrays: name -> (dtype on disk, shape after the sequence axis).
+_SEQUENCE_ARRAYS = {
+  "betas": (np.float32, (NUM_BETAS,)),
+  "mass": (np.float32, ()),
+  "cam_R": (np.float32, (3, 3)),
+  "cam_T": (np.float32, (3,)),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceInfo:
+  """One sequence of a prepared dataset: frames ``offset .. offset + length - 1`` of its arrays."""
+
+  name: str
+  subject: str
+  motion: str
+  split: str
+  offset: int
+  length: int
+
+
+def _is_int(value) -> bool:
+  return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _check_int(value, name, minimum, where) -> int:
+  if not _is_int(value) or value < minimum:
+    raise ValueError(f"{where}: {name} must be an int >= {minimum}, got {value!r}")
+  return int(value)
+
+
+class PreparedDataset:
+  """A prepared dataset directory, validated on opening, its arrays memory-mapped.
+
+  Opening reads ``index.json`` and the ``.npy`` headers only. Pickling (Grain worker processes)
+  carries the path and the parsed index but no array: each process maps the files again, where
+  pickling a ``np.memmap`` would copy the whole array.
+
+  Args:
+    path: the directory holding ``index.json`` and the arrays.
+
+  Raises:
+    FileNotFoundError: the directory, ``index.json`` or a required array is missing.
+    ValueError: a field of the index, or an array's shape or dtype, is not what the format says;
+      the message names the file and the field.
+  """
+
+  def __init__(self, path):
+    self._path = os.fspath(path)
+    index_path = os.path.join(self._path, "index.json")
+    if not os.path.isfile(index_path):
+      raise FileNotFoundError(f"prepared dataset {self._path!r}: no index.json")
+    try:
+      with open(index_path, encoding="utf-8") as f:
+        index = json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f"{index_path}: not valid JSON ({e})") from None
+    self._index = index
+    self._parse_index(index, index_path)
+    self._arrays = {}
+    for name in self.frame_array_names + tuple(_SEQUENCE_ARRAYS):
+      self.array(name)  # validates every header now, not at the first batch
+
+  def _parse_index(self, index, where) -> None:
+    if not isinstance(index, dict):
+      raise ValueError(f"{where}: expected a JSON object, got {type(index).__name__}")
+    if index.get("format") != FORMAT:
+      raise ValueError(f"{where}: format must be {FORMAT!r}, got {index.get('format')!r}")
+    if index.get("version") != VERSION:
+      raise ValueError(f"{where}: version must be {VERSION}, got {index.get('version')!r}")
+    self._num_frames = _check_int(index.get("num_frames"), "num_frames", 1, where)
+    sequences = index.get("sequences")
+    if not isinstance(sequences, list) or not sequences:
+      raise ValueError(f"{where}: sequences must be a non-empty list, got {sequences!r}")
+    parsed = []
+    for i, seq in enumerate(sequences):
+      field = f"sequences[{i}]"
+      if not isinstance(seq, dict):
+        raise ValueError(f"{where}: {field} must be an object, got {seq!r}")
+      for key in ("name", "subject", "motion"):
+        if not isinstance(seq.get(key), str):
+          raise ValueError(f"{where}: {field}.{key} must be a string, got {seq.get(key)!r}")
+      if seq.get("split") not in SPLITS:
+        raise ValueError(f"{where}: {field}.split must be one of {SPLITS}, got "
+                         f"{seq.get('split')!r}")
+      offset = _check_int(seq.get("offset"), f"{field}.offset", 0, where)
+      length = _check_int(seq.get("length"), f"{field}.length", 1, where)
+      if offset + length > self._num_frames:
+        raise ValueError(f"{where}: {field} (offset {offset}, length {length}) runs past "
+                         f"num_frames = {self._num_frames}")
+      parsed.append(SequenceInfo(seq["name"], seq["subject"], seq["motion"], seq["split"],
+                                 offset, length))
+    self._sequences = tuple(parsed)
+    try:
+      self._geometry = get_geometry(index.get("geometry"))
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{where}: geometry: {e}") from None
+    feature_dim = index.get("feature_dim")
+    self._feature_dim = None if feature_dim is None else _check_int(
+      feature_dim, "feature_dim", 1, where)
+    frame_shape = index.get("frame_shape")
+    if frame_shape is not None:
+      if (not isinstance(frame_shape, list) or len(frame_shape) != 2
+          or not all(_is_int(v) and v > 0 for v in frame_shape)):
+        raise ValueError(f"{where}: frame_shape must be null or [h, w] of positive ints, got "
+                         f"{frame_shape!r}")
+      frame_shape = tuple(int(v) for v in frame_shape)
+    self._frame_shape = frame_shape
+    body_model = index.get("body_model")
+    if not isinstance(body_model, dict) or not isinstance(body_model.get("name"), str):
+      raise ValueError(f"{where}: body_model must be an object with a string name, got "
+                       f"{body_model!r}")
+    for key in ("synthetic", "model_mismatch"):
+      if not isinstance(index.get(key), bool):
+        raise ValueError(f"{where}: {key} must be true or false, got {index.get(key)!r}")
+
+  def __getstate__(self):
+    state = dict(self.__dict__)
+    state["_arrays"] = {}
+    return state
+
+  @property
+  def path(self) -> str:
+    return self._path
+
+  @property
+  def index(self) -> dict:
+    """The parsed ``index.json`` (a copy)."""
+    return copy.deepcopy(self._index)
+
+  @property
+  def num_frames(self) -> int:
+    return self._num_frames
+
+  @property
+  def sequences(self) -> tuple[SequenceInfo, ...]:
+    return self._sequences
+
+  @property
+  def geometry(self) -> MatGeometry:
+    return self._geometry
+
+  @property
+  def feature_dim(self) -> int | None:
+    """``F`` of ``image_features``, or None when the dataset has no features."""
+    return self._feature_dim
+
+  @property
+  def frame_shape(self) -> tuple[int, int] | None:
+    """``(h, w)`` of ``frames``, or None when the dataset has no frames."""
+    return self._frame_shape
+
+  @property
+  def synthetic(self) -> bool:
+    """Generated data (DESIGN.md §8: results on it are labelled as such)."""
+    return self._index["synthetic"]
+
+  @property
+  def body_model(self) -> dict:
+    """``{"name", "sha256"}`` of the body model the ``joints`` were computed with."""
+    return dict(self._index["body_model"])
+
+  @property
+  def frame_array_names(self) -> tuple[str, ...]:
+    """The per-frame arrays this dataset has, in batch order."""
+    names = ["pressure"]
+    if self._feature_dim is not None:
+      names.append("image_features")
+    if self._frame_shape is not None:
+      names.append("frames")
+    return tuple(names) + tuple(_FRAME_ARRAYS)
+
+  def split(self, name) -> tuple[int, ...]:
+    """Positions in ``sequences`` of the sequences of split ``name`` ("train" or "val")."""
+    if name not in SPLITS:
+      raise ValueError(f"split must be one of {SPLITS}, got {name!r}")
+    return tuple(i for i, s in enumerate(self._sequences) if s.split == name)
+
+  def _spec(self, name):
+    """``(dtype, full shape)`` the format prescribes for array ``name``."""
+    num_seq = len(self._sequences)
+    if name == "pressure":
+      return np.uint8, (self._num_frames, *self._geometry.shape)
+    if name == "image_features" and self._feature_dim is not None:
+      return np.float32, (self._num_frames, self._feature_dim)
+    if name == "frames" and self._frame_shape is not None:
+      return np.uint8, (self._num_frames, *self._frame_shape)
+    if name in _FRAME_ARRAYS:
+      dtype, tail = _FRAME_ARRAYS[name]
+      return dtype, (self._num_frames, *tail)
+    if name in _SEQUENCE_ARRAYS:
+      dtype, tail = _SEQUENCE_ARRAYS[name]
+      return dtype, (num_seq, *tail)
+    raise ValueError(f"prepared dataset {self._path!r} has no array {name!r}; it has "
+                     f"{list(self.frame_array_names + tuple(_SEQUENCE_ARRAYS))}")
+
+  def array(self, name) -> np.ndarray:
+    """The read-only memory map of ``<path>/<name>.npy``, opened (and checked) on first use."""
+    mm = self._arrays.get(name)
+    if mm is None:
+      dtype, shape = self._spec(name)
+      file = os.path.join(self._path, f"{name}.npy")
+      if not os.path.isfile(file):
+        raise FileNotFoundError(f"prepared dataset {self._path!r}: missing {name}.npy")
+      try:
+        mm = np.load(file, mmap_mode="r", allow_pickle=False)
+      except ValueError as e:
+        raise ValueError(f"{file}: not a plain .npy array ({e})") from None
+      if mm.dtype != dtype or mm.shape != shape:
+        raise ValueError(f"{file}: expected {np.dtype(dtype).name} {shape}, got "
+                         f"{mm.dtype.name} {mm.shape}")
+      self._arrays[name] = mm
+    return mm
+
+  def mean_pose(self) -> dict:
+    """``mean_pose.npz``: ``pose6d`` float32 ``(24, 6)`` and ``transl`` float32 ``(3,)`` metres,
+    the training split's mean pose (6D, interleaved) and mean translation."""
+    file = os.path.join(self._path, "mean_pose.npz")
+    if not os.path.isfile(file):
+      raise FileNotFoundError(f"prepared dataset {self._path!r}: missing mean_pose.npz")
+    with np.load(file, allow_pickle=False) as npz:
+      out = {}
+      for key, shape in (("pose6d", (NUM_JOINTS, 6)), ("transl", (3,))):
+        if key not in npz or npz[key].shape != shape or npz[key].dtype != np.float32:
+          got = f"{npz[key].dtype.name} {npz[key].shape}" if key in npz else "nothing"
+          raise ValueError(f"{file}: {key} must be float32 {shape}, got {got}")
+        out[key] = npz[key]
+    return out
+
+
+def window_starts(length, window, stride) -> np.ndarray:
+  """Starts (frames) of the windows covering a sequence of ``length`` frames; int64 ``(n,)``.
+
+  ``0, stride, ...`` up to the first start whose window reaches the last frame, e.g. lengths
+  45, 20, 7 with ``window = stride = 20`` give ``[0, 20, 40]``, ``[0]``, ``[0]``.
+  """
+  extra = max(0, -(-(length - window) // stride))  # ceil((length - window) / stride), >= 0
+  return np.arange(extra + 1, dtype=np.int64) * stride
+
+
+class WindowSource(grain.sources.RandomAccessDataSource):
+  """The windows of one split as a random-access Grain source: index -> window dict.
+
+  Windows are ordered by sequence (in ``dataset.sequences`` order), then by start. ``read``
+  gathers a whole batch of windows at once (one NumPy gather per array, no per-window copies);
+  ``source[i]`` is ``read([i])`` without the batch axis.
+
+  Args:
+    dataset: a ``PreparedDataset`` or the path of one.
+    split: "train", "val", or None for every sequence.
+    window: ``T``, frames per window.
+    stride: frames between window starts, ``1 <= stride <= window`` (larger would skip frames).
+
+  Attributes:
+    windows: int64 ``(num_windows, 2)``: ``(seq_id, start)`` of each window.
+  """
+
+  def __init__(self, dataset, split="train", window=20, stride=20):
+    if not isinstance(dataset, PreparedDataset):
+      dataset = PreparedDataset(dataset)
+    self.dataset = dataset
+    self.window = _check_int(window, "window", 1, "WindowSource")
+    self.stride = _check_int(stride, "stride", 1, "WindowSource")
+    if self.stride > self.window:
+      raise ValueError(f"WindowSource: stride ({stride}) must not exceed window ({window}), or "
+                       f"frames between windows would never be seen")
+    seq_ids = tuple(range(len(dataset.sequences))) if split is None else dataset.split(split)
+    if not seq_ids:
+      raise ValueError(f"prepared dataset {dataset.path!r} has no {split!r} sequences")
+    self.split = split
+    rows = [np.stack([np.full_like(s, i), s], axis=1)
+            for i in seq_ids
+            for s in [window_starts(dataset.sequences[i].length, self.window, self.stride)]]
+    self.windows = np.concatenate(rows)
+    self._offsets = np.array([s.offset for s in dataset.sequences], np.int64)
+    self._lengths = np.array([s.length for s in dataset.sequences], np.int64)
+
+  def __len__(self) -> int:
+    return len(self.windows)
+
+  def __repr__(self) -> str:
+    return (f"WindowSource({self.dataset.path!r}, split={self.split!r}, window={self.window}, "
+            f"stride={self.stride}, {len(self)} windows)")
+
+  def __getitem__(self, index) -> dict:
+    if not 0 <= index < len(self):
+      raise IndexError(f"window index {index} out of range for {len(self)} windows")
+    return {k: v[0] for k, v in self.read(np.array([index])).items()}
+
+  def read(self, indices) -> dict:
+    """The batch of windows ``indices`` (``(B,)`` ints; a negative one gives a filler window).
+
+    A filler window (evaluation's last batch) has zero arrays, ``mask`` all False and ``seq_id``
+    ``FILLER_SEQ_ID``.
+
+    Returns:
+      The §2.3 batch: a dict of NumPy arrays with leading axis ``B``.
+    """
+    indices = np.asarray(indices, np.int64)
+    filler = indices < 0
+    seq_id, start = self.windows[np.where(filler, 0, indices)].T
+    frame = start[:, None] + np.arange(self.window)  # (B, T) within the sequence
+    length = self._lengths[seq_id][:, None]
+    mask = (frame < length) & ~filler[:, None]
+    # Frames past the end read the sequence's last frame and are then zeroed: one gather per
+    # array, never a row outside the sequence.
+    rows = self._offsets[seq_id][:, None] + np.minimum(frame, length - 1)
+    out = {}
+    for name in self.dataset.frame_array_names:
+      value = self.dataset.array(name)[rows]
+      value[~mask] = 0
+      # contact is stored as uint8 0/1; pressure and frames stay uint8 until the device.
+      out[name] = value.astype(np.float32) if name == "contact" else value
+    for name in _SEQUENCE_ARRAYS:
+      value = self.dataset.array(name)[seq_id]
+      value[filler] = 0
+      out[name] = value
+    out["mask"] = mask
+    out["seq_id"] = np.where(filler, FILLER_SEQ_ID, seq_id).astype(np.int32)
+    out["start"] = np.where(filler, 0, start).astype(np.int32)
+    return out
+
+
+def _shard(shard_index, shard_count) -> tuple[int, int]:
+  if shard_index is None and shard_count is None:
+    return jax.process_index(), jax.process_count()
+  if shard_index is None or shard_count is None:
+    raise ValueError("give both shard_index and shard_count, or neither (then the JAX process "
+                     f"index and count are used); got {shard_index!r} and {shard_count!r}")
+  count = _check_int(shard_count, "shard_count", 1, "make_train_dataset")
+  index = _check_int(shard_index, "shard_index", 0, "make_train_dataset")
+  if index >= count:
+    raise ValueError(f"make_train_dataset: shard_index must be < shard_count = {count}, "
+                     f"got {index}")
+  return index, count
+
+
+def make_train_dataset(dataset, *, batch_size=64, window=20, stride=20, seed=0, shuffle=True,
+                       num_epochs=None, worker_count=0, shard_index=None, shard_count=None,
+                       drop_remainder=True, read_threads=4, read_buffer=8, split="train",
+                       worker_buffer=2) -> grain.IterDataset:
+  """The training windows as a Grain ``IterDataset`` of batches (DESIGN.md §2.3).
+
+  This process reads the windows ``shard_index, shard_index + shard_count, ...`` of the split's
+  window list (so the shards of a multi-host run partition the windows; their sizes differ by at
+  most one window), shuffles them with ``seed`` (a new permutation each epoch, the same on every
+  run) and batches ``batch_size`` consecutive windows of that stream, across epoch boundaries.
+  The shuffle and the batching act on window indices; each batch is then read in one gather.
+
+  Args:
+    dataset: a ``PreparedDataset`` or its path.
+    batch_size: windows per batch, ``B``.
+    window, stride: as in ``WindowSource``.
+    seed: the shuffle seed, ``0 <= seed < 2**32``. Grain seeds epoch ``e`` with ``seed + e``.
+    shuffle: False keeps the window order (sequence, then start).
+    num_epochs: passes over the windows, or None for an endless stream.
+    worker_count: Grain worker processes (``mp_prefetch``); 0 reads in this process, which on a
+      2-core machine is the fastest (STACK.md §4).
+    shard_index, shard_count: this process's shard; both None means ``jax.process_index()`` of
+      ``jax.process_count()``.
+    drop_remainder: drop a last, incomplete batch (only reached with ``num_epochs``).
+    read_threads, read_buffer: threads reading batches in each process and the batches they
+      read ahead (``grain.ReadOptions``).
+    split: the split to read.
+    worker_buffer: batches each worker process prepares ahead.
+
+  Returns:
+    An ``IterDataset``; ``iter()`` of it gives a checkpointable iterator (``get_state`` /
+    ``set_state``, ``grain.checkpoint.CheckpointSave`` / ``CheckpointRestore``). A state resumes
+    only a pipeline built with the same arguments, ``worker_count`` included (its layout holds
+    one entry per worker).
+  """
+  source = WindowSource(dataset, split=split, window=window, stride=stride)
+  index, count = _shard(shard_index, shard_count)
+  batch_size = _check_int(batch_size, "batch_size", 1, "make_train_dataset")
+  worker_count = _check_int(worker_count, "worker_count", 0, "make_train_dataset")
+  if num_epochs is not None:
+    num_epochs = _check_int(num_epochs, "num_epochs", 1, "make_train_dataset")
+  ds = grain.MapDataset.range(len(source))[index::count]
+  if len(ds) == 0:
+    raise ValueError(f"shard {index} of {count} has no windows ({len(source)} in all)")
+  if shuffle:
+    ds = ds.shuffle(seed=seed)
+  ds = ds.repeat(num_epochs).batch(batch_size, drop_remainder=drop_remainder).map(source.read)
+  it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
+                                               prefetch_buffer_size=read_buffer))
+  if worker_count > 0:
+    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(
+      num_workers=worker_count, per_worker_buffer_size=worker_buffer))
+  return it_ds
+
+
+def make_train_iterator(dataset, **kwargs) -> grain.DatasetIterator:
+  """``iter(make_train_dataset(dataset, **kwargs))``: the checkpointable batch iterator.
+
+  Resuming: build a new iterator with the same arguments and ``set_state(old.get_state())``
+  (or restore it through ``grain.checkpoint.CheckpointRestore``); it yields exactly the batches
+  the old one would have yielded next.
+  """
+  return iter(make_train_dataset(dataset, **kwargs))
+
+
+def make_eval_windows(dataset, split="val", window=20, stride=10,
+                      batch_size=64) -> grain.MapDataset:
+  """Every window of ``split`` in order (sequence, then start), batched, none dropped.
+
+  The last batch is completed with filler windows (``mask`` all False, arrays zero, ``seq_id``
+  ``FILLER_SEQ_ID``), so every batch has ``batch_size`` windows and one compiled shape.
+
+  Returns:
+    A ``grain.MapDataset`` of batches: ``len()`` of it is the number of batches, ``ds[i]`` is
+    batch ``i``, and iterating it (or ``ds.to_iter_dataset(grain.ReadOptions(...))``) reads
+    ahead in threads.
+  """
+  source = WindowSource(dataset, split=split, window=window, stride=stride)
+  batch_size = _check_int(batch_size, "batch_size", 1, "make_eval_windows")
+  padded = -(-len(source) // batch_size) * batch_size
+  indices = np.where(np.arange(padded) < len(source), np.arange(padded), -1)
+  return grain.MapDataset.source(indices).batch(batch_size).map(source.read)
