@@ -1,0 +1,399 @@
+"""PressureNet and FRAPPE assembled from a config (DESIGN.md §4), parameter counts.
+
+Both models map a window to per-frame SMPL pose and translation::
+
+  PressureNet: pressure -> PressureEncoder -> LSAM -> Regressor
+  FRAPPE:      pressure -> PressureEncoder -> LSAM ----------------------\\
+               features | frames -> frozen encoder -> [Dense] -> LSAM -> FCAM -> Regressor
+
+and return ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}`` (local
+joint rotations, joint 0 the global orientation; translation in metres, world pelvis =
+``J_0(betas) + transl``). Ablations (paper Tab. 5): ``use_lsam=False`` feeds per-frame features to
+the regressor; ``fusion="concat"`` replaces FCAM by ``Dense(D)([pressure, image])``;
+``temporal="shared"`` runs one LSAM on both streams.
+"""
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from frappe_jax import body
+
+from .attention import FCAM, LSAM
+from .encoders import PressureEncoder
+from .regressor import NUM_JOINTS, Regressor
+
+KINDS = ("pressure", "frappe")
+FUSIONS = ("fcam", "concat")
+TEMPORALS = ("separate", "shared")
+# DESIGN.md §4. The published width of FCAM's feed-forward block is not stated; we assume D.
+SIZES = {
+  "published": {
+    "encoder_width": 64,
+    "feature_dim": 2048,
+    "gru_hidden": 1024,
+    "num_heads": 4,
+    "regressor_hidden": 1024,
+    "fcam_ff_dim": 2048,
+  },
+  "small": {
+    "encoder_width": 8,
+    "feature_dim": 64,
+    "gru_hidden": 32,
+    "num_heads": 2,
+    "regressor_hidden": 128,
+    "fcam_ff_dim": 64,
+  },
+}
+FALLBACK_PELVIS_HEIGHT = 0.9  # metres
+
+
+def fallback_init(rest_pelvis=(0.0, 0.0, 0.0)):
+  """The fallback initial pose: identity body joints, root Rx(+90 deg), pelvis 0.9 m over (0, 0).
+
+  The world origin is the centre of the default mat (``frappe_jax.mat.DEFAULT_GEOMETRY``).
+
+  Args:
+    rest_pelvis: ``J_0(betas)`` of the body in use, canonical frame, metres (the built-in body's is
+      the origin); the translation is ``(0, 0, 0.9) - J_0`` so that the pelvis lands at 0.9 m.
+
+  Returns:
+    ``(pose6d, transl)`` as nested tuples ``(24, 6)`` and ``(3,)``.
+  """
+  rest_pelvis = np.asarray(rest_pelvis, np.float64)
+  if rest_pelvis.shape != (3,):
+    raise ValueError(f"rest_pelvis must have shape (3,), got {rest_pelvis.shape}")
+  rot = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3)).copy()
+  rot[0] = np.asarray(body.rotation_about_axis("x", np.pi / 2))
+  pose6d = np.asarray(body.matrix_to_rot6d(rot))
+  transl = np.array([0.0, 0.0, FALLBACK_PELVIS_HEIGHT]) - rest_pelvis
+  return _as_tuple(pose6d), _as_tuple(transl)
+
+
+def load_mean_pose(path):
+  """The training-set mean ``(pose6d, transl)`` from ``mean_pose.npz`` (written by data.prepare).
+
+  Returns:
+    nested tuples ``(24, 6)`` (6D, interleaved) and ``(3,)`` (metres).
+  """
+  with np.load(path) as f:
+    missing = {"pose6d", "transl"} - set(f.files)
+    if missing:
+      raise ValueError(f"{path}: mean_pose.npz lacks {sorted(missing)} (has {sorted(f.files)})")
+    pose6d, transl = np.asarray(f["pose6d"], np.float64), np.asarray(f["transl"], np.float64)
+  if pose6d.shape != (NUM_JOINTS, 6) or transl.shape != (3,):
+    raise ValueError(
+      f"{path}: pose6d must be (24, 6) and transl (3,), got {pose6d.shape} and {transl.shape}"
+    )
+  if not (np.isfinite(pose6d).all() and np.isfinite(transl).all()):
+    raise ValueError(f"{path}: pose6d and transl must be finite")
+  return _as_tuple(pose6d), _as_tuple(transl)
+
+
+def _as_tuple(x):
+  return tuple(_as_tuple(v) for v in x) if np.ndim(x) else float(x)
+
+
+def model_config(
+  size: str = "small", kind: str = "pressure", **overrides
+) -> ml_collections.ConfigDict:
+  """The model config for a size and kind; ``overrides`` replace any field (ablations included).
+
+  Fields: ``kind`` ("pressure" | "frappe"), ``size``, ``encoder_width``, ``feature_dim`` (D),
+  ``gru_hidden`` (D / 2), ``num_heads``, ``regressor_hidden``, ``regressor_iterations`` (3),
+  ``dropout`` (0.5), ``fcam_ff_dim``, ``pressure_scale`` (1/255: uint8 counts -> [0, 1]),
+  ``use_lsam`` (True), ``fusion`` ("fcam" | "concat"), ``temporal`` ("separate" | "shared"),
+  ``image_encoder_seed`` / ``image_encoder_features`` (the frozen encoder of
+  ``frappe_jax.render.encoder`` for frames; match the generator's), ``init_pose6d`` /
+  ``init_transl`` (None: the fallback; fill them with ``load_mean_pose``).
+  """
+  if size not in SIZES:
+    raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+  if kind not in KINDS:
+    raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+  config = ml_collections.ConfigDict(
+    dict(
+      kind=kind,
+      size=size,
+      **SIZES[size],
+      regressor_iterations=3,
+      dropout=0.5,
+      pressure_scale=1.0 / 255.0,
+      use_lsam=True,
+      fusion="fcam",
+      temporal="separate",
+      image_encoder_seed=0,
+      image_encoder_features=256,
+      init_pose6d=None,
+      init_transl=None,
+    )
+  )
+  unknown = set(overrides) - set(config.keys())
+  if unknown:
+    raise ValueError(
+      f"unknown model config fields {sorted(unknown)}; known: {sorted(config.keys())}"
+    )
+  # None-valued fields are typed on first assignment; unlock that for the init pose.
+  with config.ignore_type():
+    config.update(overrides)
+  return config
+
+
+def _modules_kwargs(config):
+  """Validated module attributes from a config."""
+  kind, fusion, temporal = config.kind, config.fusion, config.temporal
+  if kind not in KINDS:
+    raise ValueError(f"config.kind must be one of {KINDS}, got {kind!r}")
+  if fusion not in FUSIONS:
+    raise ValueError(f"config.fusion must be one of {FUSIONS}, got {fusion!r}")
+  if temporal not in TEMPORALS:
+    raise ValueError(f"config.temporal must be one of {TEMPORALS}, got {temporal!r}")
+  d = int(config.feature_dim)
+  if config.use_lsam and d != 2 * config.gru_hidden:
+    raise ValueError(
+      f"config.feature_dim ({d}) must be 2 * gru_hidden ({config.gru_hidden}) for LSAM's residual"
+    )
+  if d % config.num_heads:
+    raise ValueError(f"config.feature_dim ({d}) must divide by num_heads ({config.num_heads})")
+  default_pose, default_transl = fallback_init()
+  pose = (
+    default_pose
+    if config.init_pose6d is None
+    else _as_tuple(np.asarray(config.init_pose6d, np.float64))
+  )
+  transl = (
+    default_transl
+    if config.init_transl is None
+    else _as_tuple(np.asarray(config.init_transl, np.float64))
+  )
+  if np.shape(pose) != (NUM_JOINTS, 6) or np.shape(transl) != (3,):
+    raise ValueError(
+      f"config.init_pose6d must be (24, 6) and init_transl (3,), "
+      f"got {np.shape(pose)} and {np.shape(transl)}"
+    )
+  kwargs = {
+    "encoder_width": int(config.encoder_width),
+    "feature_dim": d,
+    "gru_hidden": int(config.gru_hidden),
+    "num_heads": int(config.num_heads),
+    "regressor_hidden": int(config.regressor_hidden),
+    "regressor_iterations": int(config.regressor_iterations),
+    "dropout": float(config.dropout),
+    "pressure_scale": float(config.pressure_scale),
+    "use_lsam": bool(config.use_lsam),
+    "init_pose6d": pose,
+    "init_transl": transl,
+  }
+  if kind == "frappe":
+    kwargs.update(
+      fusion=fusion,
+      temporal=temporal,
+      fcam_ff_dim=int(config.fcam_ff_dim),
+      image_encoder_seed=int(config.image_encoder_seed),
+      image_encoder_features=int(config.image_encoder_features),
+    )
+  return kwargs
+
+
+def build_model(config) -> nn.Module:
+  """``PressureNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config`` config."""
+  kwargs = _modules_kwargs(config)
+  return FRAPPE(**kwargs) if config.kind == "frappe" else PressureNet(**kwargs)
+
+
+def _outputs(pose6d, transl):
+  return {"pose6d": pose6d, "rotmat": body.rot6d_to_matrix(pose6d), "transl": transl}
+
+
+class PressureNet(nn.Module):
+  """Pressure-only estimator: encoder -> LSAM -> regressor (paper §4.1).
+
+  Attributes are those of ``model_config`` (build it with ``build_model``).
+  """
+
+  init_pose6d: tuple
+  init_transl: tuple
+  encoder_width: int = 8
+  feature_dim: int = 64
+  gru_hidden: int = 32
+  num_heads: int = 2
+  regressor_hidden: int = 128
+  regressor_iterations: int = 3
+  dropout: float = 0.5
+  pressure_scale: float = 1.0 / 255.0
+  use_lsam: bool = True
+
+  def setup(self):
+    self.pressure_encoder = PressureEncoder(
+      self.encoder_width, self.feature_dim, self.pressure_scale
+    )
+    if self.use_lsam:
+      self.pressure_lsam = LSAM(self.gru_hidden, self.num_heads)
+    self.regressor = Regressor(
+      self.init_pose6d,
+      self.init_transl,
+      self.regressor_hidden,
+      self.regressor_iterations,
+      self.dropout,
+    )
+
+  def _pressure(self, pressure, mask, train):
+    x = self.pressure_encoder(pressure, mask, train)
+    return self.pressure_lsam(x, mask) if self.use_lsam else x
+
+  def __call__(self, pressure, mask, *, train: bool = False):
+    """Per-frame pose and translation.
+
+    Args:
+      pressure: ``(B, T, H, W)`` pressure frames (uint8 counts).
+      mask: ``(B, T)`` bool prefix mask, True on valid frames.
+      train: BatchNorm batch statistics (call with ``mutable=["batch_stats"]``) and dropout (a
+        ``'dropout'`` rng) when True.
+
+    Returns:
+      ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}``.
+    """
+    mask = jnp.asarray(mask).astype(bool)
+    return _outputs(*self.regressor(self._pressure(pressure, mask, train), train))
+
+
+class FRAPPE(PressureNet):
+  """Pressure and RGB fused by FCAM (paper §4.2); attributes of ``model_config(kind="frappe")``.
+
+  The image branch takes precomputed per-frame features ``(B, T, F)`` of any width ``F`` (projected
+  to ``D`` by a ``Dense`` only when ``F != D``), or grayscale frames ``(B, T, h, w)`` through the
+  frozen encoder of ``frappe_jax.render.encoder`` (its weights come from ``image_encoder_seed`` and
+  ``image_encoder_features``, are no parameters of this model and get no gradient).
+  """
+
+  fusion: str = "fcam"
+  temporal: str = "separate"
+  fcam_ff_dim: int = 64
+  image_encoder_seed: int = 0
+  image_encoder_features: int = 256
+
+  def setup(self):
+    super().setup()
+    self.image_proj = nn.Dense(self.feature_dim)
+    if self.use_lsam and self.temporal == "separate":
+      self.image_lsam = LSAM(self.gru_hidden, self.num_heads)
+    self.fusion_block = (
+      FCAM(self.num_heads, self.fcam_ff_dim)
+      if self.fusion == "fcam"
+      else nn.Dense(self.feature_dim)
+    )
+
+  def _image(self, image_features, frames, mask):
+    if (image_features is None) == (frames is None):
+      raise ValueError(
+        "FRAPPE needs exactly one of image_features (B, T, F) and frames (B, T, h, w)"
+      )
+    if frames is not None:
+      if frames.ndim != 4 or frames.shape[:2] != mask.shape:
+        raise ValueError(
+          f"frames must have shape (B, T, h, w) with B, T = {mask.shape}, got {frames.shape}"
+        )
+      from frappe_jax.render import encoder  # only this path needs the renderer leaf
+
+      params = encoder.encoder_params(self.image_encoder_seed, self.image_encoder_features)
+      image_features = jax.lax.stop_gradient(encoder.encode(params, frames))
+    if image_features.ndim != 3 or image_features.shape[:2] != mask.shape:
+      raise ValueError(
+        f"image_features must have shape (B, T, F) with B, T = {mask.shape}, "
+        f"got {image_features.shape}"
+      )
+    x = image_features.astype(jnp.float32)
+    if x.shape[-1] != self.feature_dim:
+      x = self.image_proj(x)
+    if not self.use_lsam:
+      return x
+    return (self.image_lsam if self.temporal == "separate" else self.pressure_lsam)(x, mask)
+
+  def __call__(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
+    """Per-frame pose and translation from pressure and one image input.
+
+    Args:
+      pressure: ``(B, T, H, W)`` pressure frames.
+      mask: ``(B, T)`` bool prefix mask.
+      image_features: ``(B, T, F)`` precomputed image features, or None when ``frames`` is given.
+      frames: ``(B, T, h, w)`` uint8 grayscale frames for the frozen encoder, or None.
+      train: as ``PressureNet``.
+
+    Returns:
+      as ``PressureNet``.
+    """
+    mask = jnp.asarray(mask).astype(bool)
+    p = self._pressure(pressure, mask, train)
+    i = self._image(image_features, frames, mask)
+    if self.fusion == "fcam":
+      fused = self.fusion_block(p, i, mask)
+    else:
+      fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
+    return _outputs(*self.regressor(fused, train))
+
+
+def batch_inputs(model: nn.Module, batch) -> dict:
+  """The keyword arguments of ``model`` taken from a DESIGN.md §2.3 batch.
+
+  FRAPPE takes ``image_features`` when the batch has them, else ``frames``.
+  """
+  inputs = {"pressure": batch["pressure"], "mask": batch["mask"]}
+  if isinstance(model, FRAPPE):
+    key = "image_features" if "image_features" in batch else "frames"
+    if key not in batch:
+      raise ValueError("a FRAPPE batch needs 'image_features' or 'frames'")
+    inputs[key] = batch[key]
+  return inputs
+
+
+def param_counts(params, depth: int = 1) -> dict:
+  """Parameter counts per block: ``{"a/b": n, ..., "total": n}`` for paths ``depth`` levels deep.
+
+  Works on arrays and on ``jax.ShapeDtypeStruct`` leaves (from ``jax.eval_shape``).
+  """
+  counts = {}
+  for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+    keys = [getattr(k, "key", str(k)) for k in path]
+    name = "/".join(str(k) for k in keys[:depth])
+    counts[name] = counts.get(name, 0) + math.prod(leaf.shape)
+  counts["total"] = sum(counts.values())
+  return counts
+
+
+def abstract_variables(config, frame_shape=(160, 120), feature_dim=2048, window=(1, 2)):
+  """Shapes of the model's variables (``jax.eval_shape``: nothing is materialised or compiled).
+
+  Counts do not depend on ``frame_shape`` (the encoder pools) nor on ``window``; FRAPPE's depend on
+  the image feature width ``feature_dim`` (a projection exists only when it differs from D).
+  """
+  model = build_model(config)
+  b, t = window
+  inputs = {
+    "pressure": jax.ShapeDtypeStruct((b, t) + tuple(frame_shape), jnp.uint8),
+    "mask": jax.ShapeDtypeStruct((b, t), jnp.bool_),
+  }
+  if config.kind == "frappe":
+    inputs["image_features"] = jax.ShapeDtypeStruct((b, t, feature_dim), jnp.float32)
+  return jax.eval_shape(lambda k, x: model.init(k, **x), jax.random.key(0), inputs)
+
+
+def param_table(config, frame_shape=(160, 120), feature_dim=2048, depth: int = 2) -> str:
+  """A printable table of per-block parameter counts of ``config``'s model, with its assumptions."""
+  counts = param_counts(abstract_variables(config, frame_shape, feature_dim)["params"], depth)
+  width = max(len(k) for k in counts)
+  lines = [
+    f"{config.kind} / {config.size}: D={config.feature_dim}, "
+    f"ResNet-18 width {config.encoder_width}, GRU {config.gru_hidden} per direction, "
+    f"{config.num_heads} heads, regressor {config.regressor_hidden}"
+    + (
+      f", image features F={feature_dim}, fusion {config.fusion}, temporal {config.temporal}"
+      if config.kind == "frappe"
+      else ""
+    )
+  ]
+  lines += [f"  {k.ljust(width)}  {v:>12,d}" for k, v in counts.items()]
+  return "\n".join(lines)
