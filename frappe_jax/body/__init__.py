@@ -11,6 +11,7 @@ from .io import load_body_model, save_body_model
 from .mass import (
   SEGMENT_NAMES,
   center_of_mass,
+  center_of_mass_from_vertices,
   de_leva_fractions,
   mesh_volume,
   segment_centroids,

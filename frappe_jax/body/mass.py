@@ -103,26 +103,46 @@ def segment_masses(model: body_model.BodyModel, betas, mass, *, table: str = "ne
   return jnp.asarray(mass)[..., None] * w / jnp.sum(w, -1, keepdims=True)
 
 
+def _cross_rows(u, v):
+  # Cross product along axis 1 of (F, 3, C) arrays.
+  return jnp.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                    u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], 1)  # fmt: skip
+
+
 def segment_centroids(model: body_model.BodyModel, vertices):
   """``(..., V, 3) -> (..., 16, 3)``: centroid of each segment's solid from posed vertices.
 
   Two passes: the area-weighted centroid of the segment's faces is the apex of cones to those
   faces, and the volume-weighted cone centroids give the solid's centroid (exact for a closed
-  segment, a close approximation for an open patch of a tube).
+  segment, a close approximation for an open patch of a tube). Internally laid out
+  ``(faces, xyz, frames)`` with one-hot segment sums, so gathers take whole rows and every
+  product vectorises over frames (several times faster on CPU than frames-first).
   """
+  lead = vertices.shape[:-2]
   _, face_segment = _segments(model)
-  tri = vertices[..., model.faces, :]
-  edge1, edge2 = tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :]
-  area = 0.5 * jnp.linalg.norm(jnp.cross(edge1, edge2), axis=-1)
-  centre = jnp.mean(tri, axis=-2)
-  num = _segment_sum(area[..., None] * centre, face_segment)
-  den = _segment_sum(area[..., None], face_segment)
-  apex = num / jnp.maximum(den, 1e-12)
-  seg_vol, vol = _cone_volumes(vertices, model.faces, apex, face_segment)
-  cone_centre = (jnp.sum(tri, axis=-2) + apex[..., face_segment, :]) / 4.0
-  vol_num = _segment_sum(vol[..., None] * cone_centre, face_segment)
-  ok = jnp.abs(seg_vol[..., None]) > 1e-12  # a flat or empty segment keeps its surface centroid
-  return jnp.where(ok, vol_num / jnp.where(ok, seg_vol[..., None], 1.0), apex)
+  onehot = jax.nn.one_hot(face_segment, len(SEGMENT_NAMES), dtype=vertices.dtype)  # (F, S)
+
+  def seg_sum(x):  # (F, ...) -> (S, ...)
+    return jnp.tensordot(onehot, x, axes=(0, 0), precision=jax.lax.Precision.HIGHEST)
+
+  vt = jnp.moveaxis(vertices.reshape((-1,) + vertices.shape[-2:]), 0, -1)  # (V, 3, C)
+  a, b, c = (vt[model.faces[:, k]] for k in range(3))  # (F, 3, C)
+  area = 0.5 * jnp.sqrt(jnp.sum(_cross_rows(b - a, c - a) ** 2, 1))  # (F, C)
+  apex = seg_sum(area[:, None] * (a + b + c) / 3.0) / jnp.maximum(seg_sum(area), 1e-12)[:, None]
+  apex_f = apex[face_segment]  # (F, 3, C)
+  vol = jnp.sum((a - apex_f) * _cross_rows(b - apex_f, c - apex_f), 1) / 6.0  # (F, C)
+  seg_vol = seg_sum(vol)  # (S, C)
+  vol_num = seg_sum(vol[:, None] * (a + b + c + apex_f) / 4.0)  # (S, 3, C)
+  ok = jnp.abs(seg_vol) > 1e-12  # a flat or empty segment keeps its surface centroid
+  centroid = jnp.where(ok[:, None], vol_num / jnp.where(ok, seg_vol, 1.0)[:, None], apex)
+  return jnp.moveaxis(centroid, -1, 0).reshape(lead + centroid.shape[:2])
+
+
+def center_of_mass_from_vertices(model: body_model.BodyModel, vertices, masses):
+  """``(..., V, 3)`` posed vertices and ``(..., 16)`` segment masses -> ``(..., 3)`` centre of mass."""
+  masses = jnp.asarray(masses, vertices.dtype)
+  c = segment_centroids(model, vertices)
+  return jnp.sum(masses[..., None] * c, -2) / jnp.sum(masses, -1)[..., None]
 
 
 def center_of_mass(model: body_model.BodyModel, betas, pose, transl=None, *, table: str = "neutral"):
@@ -132,6 +152,4 @@ def center_of_mass(model: body_model.BodyModel, betas, pose, transl=None, *, tab
   ``segment_masses`` (the total mass cancels). Arguments as for ``forward``.
   """
   verts = body_model.forward(model, betas, pose, transl).vertices
-  masses = segment_masses(model, betas, 1.0, table=table)
-  c = segment_centroids(model, verts)
-  return jnp.sum(masses[..., None] * c, -2) / jnp.sum(masses, -1)[..., None]
+  return center_of_mass_from_vertices(model, verts, segment_masses(model, betas, 1.0, table=table))

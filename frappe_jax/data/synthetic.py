@@ -1,0 +1,562 @@
+"""The synthetic MotionPRO generator (DESIGN.md §2.1, §2.2, §13; ``frappe-jax synth``).
+
+``generate_dataset`` writes one folder per (subject, motion), ``<root>/<subject>/synth/<motion>/``,
+with the files of the release (``pressure.npz``, ``smpl.npy``, ``keypoints.npy``, ``contact.npy``,
+``feature_hrnet.npy``) and the generator's own (``frames.npy``, ``camera.json``, ``subject.json``),
+then ``<root>/frappe_synthetic.json``. Everything is deterministic by seed and written atomically.
+
+Per sequence (``generate_sequence``):
+
+1. the motion (``motions.MOTIONS``) gives local joint rotations per frame for the subject's rest
+   joints;
+2. pass A (jitted, fixed chunks of ``CHUNK`` frames) poses the body at the origin: lowest vertex,
+   centre of mass (``frappe_jax.body`` segment centroids and de Leva masses), joints, xy extent;
+3. placement: the root height puts the lowest vertex on the floor, with take-off and ballistic
+   flight where the floor would have to pull (``physics.vertical_dynamics``); the horizontal root
+   motion keeps the planted foot's point (mean of its ankle and foot joints) fixed, follows the
+   ballistic centre of mass in flight and ``root_xy`` when no foot is planted; the whole trajectory
+   is then centred on the mat;
+4. ground reaction and zero moment point from the placed centre of mass (``physics``);
+5. pass B (jitted, same chunks) poses the placed body and makes the sensor readings, the joints,
+   the axis-angle pose and, when asked, the rendered frames,
+   and the contact labels by the paper's rule on those readings (``mat.contact_labels``);
+6. features from the frozen image encoder of ``frappe_jax.render`` when asked
+   (``generate_dataset``).
+"""
+
+import dataclasses
+import functools
+import hashlib
+import io
+import json
+import os
+import pathlib
+import tempfile
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from frappe_jax import body, mat
+from frappe_jax.data import physics
+from frappe_jax.data.motionpro import CONTACT_JOINTS
+from frappe_jax.data.motions import FREE, MOTIONS
+
+GENERATOR_VERSION = "1.0"
+FPS = 30
+DENSITY = 1010.0  # kg/m^3, body density that turns mesh volume into mass
+STATURE_RANGE = (1.57, 1.85)  # m (the paper's participants)
+BMI_RANGE = (18.5, 31.5)  # kg/m^2
+MASS_RANGE = (44.0, 108.0)  # kg
+CHUNK = 64  # frames per compiled step; sequences are padded to a multiple
+DATE = "synth"  # the <date> level of the release layout
+_PIN_JOINTS = ((7, 10), (8, 11))  # ankle and foot joint of the left / right leg
+
+
+@dataclasses.dataclass(frozen=True)
+class Subject:
+  """A synthetic participant: stature (m), mass (kg), BMI (kg/m^2), betas ``(10,)`` float32."""
+
+  stature: float
+  mass: float
+  bmi: float
+  betas: np.ndarray
+
+
+# --------------------------------------------------------------------------- subjects
+
+
+@jax.jit
+def _shape_measures(model, betas):
+  """``(N, 10)`` betas -> ``(stature (N,), volume (N,))`` of the shaped rest mesh (m, m^3)."""
+  v = body.shaped_vertices(model, betas)
+  return jnp.max(v[..., 1], -1) - jnp.min(v[..., 1], -1), body.mesh_volume(model, betas)
+
+
+def subject_betas(model, stature, mass, *, density=DENSITY):
+  """Betas whose rest mesh has ``stature`` (m) and ``volume x density = mass`` (kg).
+
+  beta0 sets the stature (on the built-in model it is linear: +-1 = +-7 cm, solved by a secant
+  step that is exact for a linear map; two more for other models), beta1 the volume: the mesh
+  volume is a cubic polynomial of each beta (vertices are linear in them), so four samples fit
+  it exactly and Newton steps on that cubic solve it.
+
+  Returns:
+    ``(10,)`` float32 betas.
+
+  Raises:
+    ValueError: when no beta1 in ``[-5, 5]`` gives the mass.
+  """
+  nb = model.num_betas
+  betas = np.zeros(nb, np.float64)
+  b0, step = 0.0, 1.0
+  for _ in range(3):  # secant steps on a local slope; the first is exact for a linear map
+    probe = np.zeros((2, nb), np.float32)
+    probe[:, 0] = [b0, b0 + step]
+    h = np.asarray(_shape_measures(model, probe)[0], np.float64)
+    if abs(stature - h[0]) < 1e-5:
+      break
+    b0 += (stature - h[0]) * step / (h[1] - h[0])
+    step = 0.1
+  betas[0] = b0
+  nodes = np.array([-3.0, -1.0, 1.0, 3.0])
+  probe = np.tile(betas.astype(np.float32), (4, 1))
+  probe[:, 1] = nodes
+  _, vol = _shape_measures(model, probe)
+  coef = np.polyfit(nodes, np.asarray(vol, np.float64) * density - mass, 3)
+  x = 0.0
+  for _ in range(30):
+    x -= np.polyval(coef, x) / np.polyval(np.polyder(coef), x)
+  if not (np.isfinite(x) and -5.0 <= x <= 5.0):
+    raise ValueError(f"no girth coefficient gives mass {mass:.1f} kg at stature {stature:.3f} m")
+  betas[1] = x
+  return betas.astype(np.float32)
+
+
+def sample_subject(rng: np.random.Generator, body_model=None) -> Subject:
+  """Stature uniform in ``STATURE_RANGE``, BMI uniform in ``BMI_RANGE`` (mass clipped to
+  ``MASS_RANGE``), and the betas of ``subject_betas``."""
+  model = body.builtin_body_model() if body_model is None else body_model
+  stature = float(rng.uniform(*STATURE_RANGE))
+  mass = float(np.clip(rng.uniform(*BMI_RANGE) * stature**2, *MASS_RANGE))
+  betas = subject_betas(model, stature, mass)
+  return Subject(stature=stature, mass=mass, bmi=mass / stature**2, betas=betas)
+
+
+# --------------------------------------------------------------------------- jitted passes
+
+
+@jax.jit
+def _pass_a(model, betas, masses, rot):
+  """Body at the origin: ``(lowest z (C,), CoM (C, 3), joints (C, 24, 3), xy min (C, 2), max)``;
+  ``masses (16,)`` are the segment mass fractions."""
+  out = body.forward(model, betas, rot)
+  v = out.vertices
+  return (
+    jnp.min(v[..., 2], -1),
+    body.center_of_mass_from_vertices(model, v, masses),
+    out.joints,
+    jnp.min(v[..., :2], -2),
+    jnp.max(v[..., :2], -2),
+  )
+
+
+@functools.partial(jax.jit, static_argnames=("geometry", "render_fn"))
+def _pass_b(model, betas, rot, transl, force, zmp, key, dead, areas, geometry, render_fn):
+  """Placed body: ``(readings (C, H, W) uint8, joints (C, 24, 3), pose (C, 24, 3), lowest z (C,),
+  contact (C, 10) bool, frames or None)``; contact by the paper's rule on these readings."""
+  out = body.forward(model, betas, rot, transl)
+  readings = physics.pressure_frames(out.vertices, areas, force, zmp, key, dead, geometry)
+  contact = mat.contact_labels(readings, out.joints[:, list(CONTACT_JOINTS)], geometry)
+  frames = None if render_fn is None else render_fn(out.vertices)
+  return (
+    readings,
+    out.joints,
+    body.matrix_to_axis_angle(rot),
+    jnp.min(out.vertices[..., 2], -1),
+    contact,
+    frames,
+  )
+
+
+def _chunks(n):
+  return range(0, n, CHUNK)
+
+
+def _pad(x, n_pad):
+  """Pad axis 0 to ``n_pad`` by repeating the last entry."""
+  x = np.asarray(x)
+  return np.concatenate([x, np.repeat(x[-1:], n_pad - len(x), 0)]) if n_pad > len(x) else x
+
+
+# --------------------------------------------------------------------------- placement
+
+
+def _place_xy(stance, air, root_xy, pin_rel, com_rel):
+  """Horizontal root translation ``(T, 2)`` (see the module docstring, step 3)."""
+  t = len(stance)
+  transl = np.zeros((t, 2))
+  com = np.zeros((t, 2))
+  anchor = None
+  # Sequential: each frame's anchor depends on the previous frame's placement.
+  for k in range(t):
+    s = int(stance[k])
+    # The take-off frame still touches the floor, so its foot stays put; flight starts after it.
+    if air[k] and k >= 2 and air[k - 1]:
+      com[k] = 2 * com[k - 1] - com[k - 2]
+      transl[k] = com[k] - com_rel[k]
+      anchor = None
+      continue
+    if s == FREE:
+      transl[k] = root_xy[k]
+      anchor = None
+    else:
+      if anchor is None or s != int(stance[k - 1]):
+        # The newly planted foot stays where the previous frame put it.
+        anchor = pin_rel[k - 1, s] + transl[k - 1] if k else pin_rel[0, s]
+      transl[k] = anchor - pin_rel[k, s]
+    com[k] = com_rel[k] + transl[k]
+  return transl
+
+
+def generate_sequence(
+  subject: Subject,
+  motion,
+  params: dict,
+  *,
+  seed: int,
+  body_model=None,
+  geometry=mat.DEFAULT_GEOMETRY,
+  seconds: float = 10.0,
+  frames: bool = False,
+  camera=None,
+  dead_cells=None,
+) -> dict:
+  """One synthetic sequence, in memory.
+
+  Args:
+    subject: the participant (``sample_subject``).
+    motion: a ``motions.Motion`` or its name in ``MOTIONS``.
+    params: the motion's parameters (``Motion.sample``); every key of ``motion.params`` required.
+    seed: sensor-noise seed.
+    body_model: the body model (default: the built-in one).
+    geometry: mat geometry (preset name, ``MatGeometry`` or mapping).
+    seconds: duration (s); ``round(seconds * FPS)`` frames.
+    frames: also render ``(T, 128, 128)`` uint8 frames with the default frontal camera (needs
+      ``frappe_jax.render``).
+    camera: the camera for ``frames`` (default ``render.camera.default_camera()``).
+    dead_cells: optional ``(H, W)`` bool mask of cells that always read 0.
+
+  Returns:
+    A dict of NumPy arrays: ``pressure (T, H, W) uint8``, ``betas (10,)``, ``body_pose (T, 69)``,
+    ``global_orient (T, 3)``, ``transl (T, 3)``, ``keypoints (T, 24, 3)`` (float32),
+    ``contact (T, 10) uint8``, and the ground truth of the physics: ``com (T, 3)``,
+    ``force (T,)`` N, ``zmp (T, 2)``, ``airborne (T,)`` bool, ``lowest (T,)`` m, ``stance (T,)``;
+    plus ``frames`` when asked.
+  """
+  model = body.builtin_body_model() if body_model is None else body_model
+  geometry = mat.get_geometry(geometry)
+  if isinstance(motion, str):
+    if motion not in MOTIONS:
+      raise ValueError(f"unknown motion {motion!r}; known: {sorted(MOTIONS)}")
+    motion = MOTIONS[motion]
+  missing = sorted(set(motion.params) - set(params))
+  if missing:
+    raise ValueError(f"params for motion {motion.name!r} lack {missing}")
+  n = round(seconds * FPS)
+  if n < 3:
+    raise ValueError(f"seconds must give at least 3 frames at {FPS} fps, got {seconds!r}")
+  dt = 1.0 / FPS
+  betas = jnp.asarray(subject.betas, jnp.float32)
+  rest = np.asarray(body.rest_joints(model, betas), np.float64)
+  traj = motion.build(np.arange(n) / FPS, params, rest)
+  n_pad = -(-n // CHUNK) * CHUNK
+  rot = _pad(traj["rot"].astype(np.float32), n_pad)
+
+  # Pass A: at the origin.
+  masses = body.segment_masses(model, betas, 1.0)
+  parts = [_pass_a(model, betas, masses, rot[i : i + CHUNK]) for i in _chunks(n_pad)]
+  low, com_rel, joints_rel, lo_xy, hi_xy = (
+    np.concatenate([np.asarray(p[k]) for p in parts])[:n].astype(np.float64) for k in range(5)
+  )
+
+  # Placement.
+  com_z, air = physics.vertical_dynamics(com_rel[:, 2] - low, dt)
+  root_z = com_z - com_rel[:, 2]
+  pin_rel = np.stack([joints_rel[:, list(j), :2].mean(1) for j in _PIN_JOINTS], 1)
+  xy = _place_xy(traj["stance"], air, traj["root_xy"], pin_rel, com_rel[:, :2])
+  lo, hi = (lo_xy + xy).min(0), (hi_xy + xy).max(0)
+  x0, y0, x1, y1 = geometry.bounds
+  xy = xy + (np.array([(x0 + x1) / 2, (y0 + y1) / 2]) - (lo + hi) / 2)
+  transl = np.concatenate([xy, root_z[:, None]], -1)
+  com = com_rel + transl
+  force, zmp = physics.ground_reaction(com, subject.mass, dt, air)
+
+  # Pass B: placed.
+  faces = model.faces
+  areas = physics.vertex_areas(body.shaped_vertices(model, betas), faces)
+  dead = jnp.zeros(geometry.shape, bool) if dead_cells is None else jnp.asarray(dead_cells, bool)
+  render_fn = None
+  if frames:
+    from frappe_jax.render import rasterize
+
+    cam = _default_camera() if camera is None else camera
+    render_fn = _Renderer(cam, faces, rasterize.render)
+  key = jax.random.key(seed)
+  pads = [_pad(x.astype(np.float32), n_pad) for x in (transl, force, zmp)]
+  outs = [
+    _pass_b(
+      model,
+      betas,
+      rot[i : i + CHUNK],
+      pads[0][i : i + CHUNK],
+      pads[1][i : i + CHUNK],
+      pads[2][i : i + CHUNK],
+      jax.random.fold_in(key, i // CHUNK),
+      dead,
+      areas,
+      geometry,
+      render_fn,
+    )
+    for i in _chunks(n_pad)
+  ]
+  pressure, joints, pose, lowest, contact = (
+    np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(5)
+  )
+  pose = pose.astype(np.float32)
+  result = {
+    "pressure": pressure,
+    "betas": np.asarray(subject.betas, np.float32),
+    "global_orient": pose[:, 0],
+    "body_pose": pose[:, 1:].reshape(n, 69),
+    "transl": transl.astype(np.float32),
+    "keypoints": joints.astype(np.float32),
+    "contact": np.asarray(contact).astype(np.uint8),
+    "com": com,
+    "force": force,
+    "zmp": zmp,
+    "airborne": air,
+    "lowest": lowest.astype(np.float64),
+    "stance": traj["stance"],
+  }
+  if frames:
+    result["frames"] = np.concatenate([np.asarray(o[5]) for o in outs])[:n]
+  return result
+
+
+@functools.cache
+def _default_camera():
+  """One default camera object, so the compiled pass B (keyed on it) is reused across calls."""
+  from frappe_jax.render import camera as camera_lib
+
+  return camera_lib.default_camera()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Renderer:
+  """Hashable vertices -> frames closure (a static argument of ``_pass_b``)."""
+
+  camera: object
+  faces: object
+  render: object
+
+  def __hash__(self):
+    return hash((id(self.camera), id(self.faces), self.render))
+
+  def __eq__(self, other):
+    return (
+      isinstance(other, _Renderer)
+      and self.camera is other.camera
+      and self.faces is other.faces
+      and self.render is other.render
+    )
+
+  def __call__(self, vertices):
+    return self.render(vertices, self.faces, self.camera)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _atomic_write(path: pathlib.Path, data: bytes) -> None:
+  """Write ``data`` to ``path`` through a temporary file in the same folder, fsync, rename."""
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+  try:
+    with os.fdopen(fd, "wb") as f:
+      f.write(data)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.unlink(tmp)
+    raise
+
+
+def _npy_bytes(array, allow_pickle=False) -> bytes:
+  buf = io.BytesIO()
+  np.save(buf, array, allow_pickle=allow_pickle)
+  return buf.getvalue()
+
+
+def _npz_bytes(**arrays) -> bytes:
+  """A compressed ``.npz`` with fixed member timestamps, so equal arrays give equal bytes."""
+  buf = io.BytesIO()
+  with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+    for name, a in arrays.items():
+      info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+      info.compress_type = zipfile.ZIP_DEFLATED
+      z.writestr(info, _npy_bytes(np.asarray(a)), compresslevel=1)
+  return buf.getvalue()
+
+
+def _json_bytes(obj) -> bytes:
+  return (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode()
+
+
+def _model_sha256(model) -> str:
+  try:
+    from frappe_jax.data.prepare import body_model_sha256
+  except ImportError:  # the reader's helper is the reference; this is the same idea, local
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(model):
+      a = np.ascontiguousarray(np.asarray(leaf))
+      h.update(str((a.dtype, a.shape)).encode())
+      h.update(a.tobytes())
+    return h.hexdigest()
+  return body_model_sha256(model)
+
+
+def _encoder():
+  """``(encoder_params, encode)`` of the frozen image encoder of ``frappe_jax.render``, or None
+  when that unit is not installed."""
+  try:
+    from frappe_jax.render import encode, encoder_params
+  except ImportError:
+    return None
+  return encoder_params, encode
+
+
+def generate_dataset(
+  out_dir,
+  *,
+  num_subjects: int = 6,
+  seconds: float = 60.0,
+  motions=None,
+  seed: int = 0,
+  geometry=mat.DEFAULT_GEOMETRY,
+  body_model=None,
+  frames: bool = True,
+  features: bool = True,
+  dead_cell_fraction: float = 0.0,
+) -> dict:
+  """Write a synthetic dataset in the release layout (module docstring).
+
+  Args:
+    out_dir: dataset root (created).
+    num_subjects: participants ``S01``, ``S02``, ...
+    seconds: length of every sequence (s).
+    motions: motion names (default: all of ``MOTIONS``).
+    seed: everything random (subjects, parameters, noise, dead cells) derives from it.
+    geometry: mat geometry.
+    body_model: the body model (default: the built-in one).
+    frames: write ``frames.npy`` (rendered frontal frames).
+    features: write ``feature_hrnet.npy`` from the frozen image encoder (renders frames for it).
+    dead_cell_fraction: fraction of mat cells that always read 0 (the same cells everywhere).
+
+  Returns:
+    The summary dict also written to ``frappe_synthetic.json``.
+
+  Raises:
+    ValueError: bad arguments (unknown motion, non-positive counts).
+  """
+  model = body.builtin_body_model() if body_model is None else body_model
+  geometry = mat.get_geometry(geometry)
+  names = list(MOTIONS) if motions is None else list(motions)
+  unknown = [m for m in names if m not in MOTIONS]
+  if unknown:
+    raise ValueError(f"motions {unknown} are unknown; known: {sorted(MOTIONS)}")
+  if isinstance(num_subjects, bool) or not isinstance(num_subjects, int) or num_subjects < 1:
+    raise ValueError(f"num_subjects must be a positive int, got {num_subjects!r}")
+  if not 0.0 <= dead_cell_fraction < 1.0:
+    raise ValueError(f"dead_cell_fraction must be in [0, 1), got {dead_cell_fraction!r}")
+  root = pathlib.Path(out_dir)
+  root.mkdir(parents=True, exist_ok=True)
+  seeds = np.random.SeedSequence(seed)
+  dead_rng, *subject_seeds = (np.random.default_rng(s) for s in seeds.spawn(1 + num_subjects))
+  dead = dead_rng.random(geometry.shape) < dead_cell_fraction
+  encoder = _encoder() if features else None
+  enc_params = None if encoder is None else encoder[0](seed)
+  from frappe_jax.render import camera as camera_lib
+
+  camera = _default_camera()
+  camera_json = camera_lib.camera_to_json(camera)
+  render_frames = frames or encoder is not None
+  sequences = []
+  for si, rng in enumerate(subject_seeds):
+    subject = sample_subject(rng, model)
+    sname = f"S{si + 1:02d}"
+    for mname in names:
+      motion = MOTIONS[mname]
+      params = motion.sample(rng)
+      seq_seed = int(rng.integers(2**31 - 1))
+      seq = generate_sequence(
+        subject,
+        motion,
+        params,
+        seed=seq_seed,
+        body_model=model,
+        geometry=geometry,
+        seconds=seconds,
+        frames=render_frames,
+        camera=camera,
+        dead_cells=dead,
+      )
+      folder = root / sname / DATE / mname
+      info = {
+        "stature": subject.stature,
+        "mass": subject.mass,
+        "bmi": subject.bmi,
+        "betas": [float(b) for b in subject.betas],
+        "sex": None,
+        "motion": mname,
+        "category": motion.category,
+        "params": params,
+      }
+      smpl = {k: seq[k] for k in ("betas", "body_pose", "global_orient", "transl")}
+      files = {
+        "pressure.npz": _npz_bytes(pressure=seq["pressure"]),
+        "smpl.npy": _npy_bytes(smpl, allow_pickle=True),
+        "keypoints.npy": _npy_bytes(seq["keypoints"]),
+        "contact.npy": _npy_bytes(seq["contact"]),
+        "camera.json": _json_bytes(camera_json),
+        "subject.json": _json_bytes(info),
+      }
+      if frames:
+        files["frames.npy"] = _npy_bytes(seq["frames"])
+      if encoder is not None:
+        feats = np.concatenate(
+          [
+            np.asarray(encoder[1](enc_params, seq["frames"][i : i + CHUNK]))
+            for i in range(0, len(seq["frames"]), CHUNK)
+          ]
+        )
+        files["feature_hrnet.npy"] = _npy_bytes(feats.astype(np.float32))
+      for name, data in files.items():
+        _atomic_write(folder / name, data)
+      sequences.append(
+        {
+          "name": f"{sname}/{DATE}/{mname}",
+          "subject": sname,
+          "motion": mname,
+          "frames": len(seq["pressure"]),
+          "airborne_frames": int(seq["airborne"].sum()),
+        }
+      )
+  summary = {
+    "format": "frappe_synthetic",
+    "generator_version": GENERATOR_VERSION,
+    "seed": int(seed),
+    "fps": FPS,
+    "body_model": {"name": model.name, "sha256": _model_sha256(model)},
+    "geometry": geometry.to_dict(),
+    "calibration": physics.CALIBRATION,
+    "sensor": {
+      "noise_std": physics.NOISE_STD,
+      "dead_band": physics.DEAD_BAND,
+      "saturation": physics.SATURATION,
+      "contact_band_m": physics.CONTACT_BAND,
+      "dead_cell_fraction": dead_cell_fraction,
+    },
+    "camera": camera_json,
+    "density": DENSITY,
+    "seconds": float(seconds),
+    "frames": bool(frames),
+    "features": encoder is not None,
+    "motions": {m: MOTIONS[m].category for m in names},
+    "sequences": sequences,
+  }
+  _atomic_write(root / "frappe_synthetic.json", _json_bytes(summary))
+  return summary
