@@ -4,6 +4,7 @@ Subcommands:
   quickstart     the main job on the built-in defaults (for now: the body-model report below)
   body           report on a body model: size, volume, masses, centre of mass, speed
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
+  synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
@@ -21,7 +22,8 @@ import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frappe_jax import body, data  # noqa: E402
+from frappe_jax import body, data, mat  # noqa: E402
+from frappe_jax.data import synthetic  # noqa: E402
 
 BODY_DENSITY = 1010.0  # kg/m^3, DESIGN.md §13
 WINDOW_BATCH = 64 * 20  # 64 windows x 20 frames, the training batch
@@ -132,10 +134,37 @@ def cmd_convert_smpl(args):
   print(f"wrote {args.output}: {model.num_vertices} vertices, {model.num_betas} betas (from {args.input})")
 
 
+def parse_geometry(text):
+  """A preset name, or ``ROWSxCOLS@CELL`` (cell in metres) for a mat centred on the origin."""
+  if text is None or text in mat.PRESETS:
+    return text
+  try:
+    shape, cell = text.split("@")
+    rows, cols = (int(n) for n in shape.lower().split("x"))
+    return mat.centered_geometry(rows, cols, float(cell))
+  except ValueError:
+    raise ValueError(
+      f"--geometry must be one of {sorted(mat.PRESETS)} or ROWSxCOLS@CELL (e.g. 40x30@0.05), got {text!r}"
+    ) from None
+
+
+def cmd_synth(args):
+  t0 = time.perf_counter()
+  motions = None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
+  summary = synthetic.generate_dataset(
+    args.out, num_subjects=args.subjects, seconds=args.seconds, motions=motions, seed=args.seed,
+    geometry=parse_geometry(args.geometry) or mat.DEFAULT_GEOMETRY, body_model=_load(args.model),
+    frames=not args.no_frames, features=not args.no_features,
+  )  # fmt: skip
+  n_seq = len(summary.get("sequences", []))
+  print(f"wrote a SYNTHETIC dataset to {args.out}: {args.subjects} subjects, {n_seq} sequences of "
+        f"{args.seconds:g} s ({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+
+
 def cmd_prepare(args):
   model = _load(args.model)
   summary = data.prepare(
-    args.data, args.out, body_model=model, geometry=args.geometry, repair=args.repair,
+    args.data, args.out, body_model=model, geometry=parse_geometry(args.geometry), repair=args.repair,
     allow_model_mismatch=args.allow_model_mismatch,
   )  # fmt: skip
   label = " (SYNTHETIC)" if summary["synthetic"] else ""
@@ -167,6 +196,17 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("output", help="target .npz (written atomically)")
   p.add_argument("--num-betas", type=int, default=10)
   p.set_defaults(fn=cmd_convert_smpl)
+  p = sub.add_parser("synth", help="write a synthetic dataset in the MotionPRO layout")
+  p.add_argument("--out", required=True, help="the dataset root to write")
+  p.add_argument("--subjects", type=int, default=6)
+  p.add_argument("--seconds", type=float, default=60.0, help="length of each sequence")
+  p.add_argument("--motions", default=None, help=f"comma-separated subset of: {', '.join(synthetic.MOTIONS)}")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--geometry", default=None, help="mat preset or ROWSxCOLS@CELL (default motionpro_paper)")
+  p.add_argument("--model", default=None, help="body model file (default: the built-in model)")
+  p.add_argument("--no-frames", action="store_true", help="skip frames.npy")
+  p.add_argument("--no-features", action="store_true", help="skip feature_hrnet.npy")
+  p.set_defaults(fn=cmd_synth)
   p = sub.add_parser("prepare", help="convert a MotionPRO-layout dataset into the training form")
   p.add_argument("--data", required=True, help="the raw dataset root (sequence folders below it)")
   p.add_argument("--out", required=True, help="the prepared dataset directory")

@@ -56,3 +56,21 @@ def test_configs_package_resolves_from_any_directory(tmp_path):
   r = subprocess.run([sys.executable, "-c", "import frappe_jax.configs as c; print(c.__name__)"],
                      capture_output=True, text=True, cwd=tmp_path, timeout=60)  # fmt: skip
   assert r.returncode == 0 and r.stdout.strip() == "frappe_jax.configs", r.stderr
+
+
+def test_synth_then_prepare_end_to_end(tmp_path):
+  raw, prepared = tmp_path / "raw", tmp_path / "prepared"
+  r = _run("synth", "--out", str(raw), "--subjects", "2", "--seconds", "0.5", "--motions", "stand,jump",
+           "--geometry", "40x30@0.05", "--no-frames", "--no-features", cwd=tmp_path)  # fmt: skip
+  assert r.returncode == 0, r.stderr
+  assert "SYNTHETIC" in r.stdout
+  meta = json.loads((raw / "frappe_synthetic.json").read_text())
+  assert meta["body_model"]["name"] == "builtin-v1"
+  r = _run("prepare", "--data", str(raw), "--out", str(prepared), cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "prepared 60 frames in 4 sequences (SYNTHETIC)" in r.stdout
+  index = json.loads((prepared / "index.json").read_text())
+  assert index["synthetic"] and index["num_frames"] == 60 and len(index["sequences"]) == 4
+  assert np.load(prepared / "pressure.npy", mmap_mode="r").shape == (60, 40, 30)
+  r = _run("synth", "--out", str(raw), "--geometry", "40by30", cwd=tmp_path)
+  assert r.returncode == 2 and "ROWSxCOLS@CELL" in r.stderr
