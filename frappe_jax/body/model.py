@@ -20,6 +20,7 @@ from . import rotations
 
 NUM_JOINTS = 24
 NUM_POSE_FEATURES = 9 * (NUM_JOINTS - 1)
+_SKIN_CHUNK = 64  # frames per skinning step of forward()
 
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 SMPL_JOINT_NAMES = (
@@ -260,12 +261,18 @@ def _levels(parents: tuple) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _matmul3(a, b):
-  # Element-wise products and a sum: XLA fuses these for tiny matrices, where a batched dot is slow.
-  return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+  """``(..., 3, 3) @ (..., 3, 3)``, equal leading dims.
+
+  A batched dot over one flattened batch dim: 4x faster on CPU than broadcast products and a sum,
+  and dots with several batch dims trip an XLA layout bug (jax 0.10.2, CPU).
+  """
+  shape = a.shape
+  return jnp.einsum("nij,njk->nik", a.reshape(-1, 3, 3), b.reshape(-1, 3, 3)).reshape(shape)
 
 
 def _matvec3(a, v):
-  return jnp.sum(a * v[..., None, :], axis=-1)
+  """``(..., 3, 3) @ (..., 3)``, equal leading dims (see ``_matmul3``)."""
+  return jnp.einsum("nij,nj->ni", a.reshape(-1, 3, 3), v.reshape(-1, 3)).reshape(v.shape)
 
 
 def forward_kinematics(rot, rest_joints, parents=SMPL_PARENTS):
@@ -363,27 +370,37 @@ def forward(model: BodyModel, betas, pose, transl=None, *, num_joints: int = 24)
     raise ValueError(f"model {model.name!r} has no landmark_ids, so num_joints=45 is unavailable")
   rot, betas, transl, lead = _inputs(model, betas, pose, transl)
   n, n_betas = model.num_vertices, model.num_betas
-  # Vertex arrays run "vertex-minor", (..., 3, V), inside: every per-vertex product then
-  # vectorises along V, where a trailing axis of 3 would not; one transpose at the end.
-  shapedirs = jnp.transpose(model.shapedirs, (2, 1, 0)).reshape(n_betas, 3 * n)
-  v_posed = model.v_template.T.reshape(3 * n) + betas @ shapedirs
-  if model.has_posedirs:
-    eye = jnp.eye(3, dtype=rot.dtype)
-    feature = (rot[..., 1:, :, :] - eye).reshape(rot.shape[:-3] + (NUM_POSE_FEATURES,))
-    posedirs = jnp.transpose(model.posedirs, (2, 1, 0)).reshape(NUM_POSE_FEATURES, 3 * n)
-    v_posed = v_posed + feature @ posedirs
-  v_posed = v_posed.reshape(v_posed.shape[:-1] + (3, n))
+  frames = int(np.prod(lead, dtype=np.int64))
   j_rest = rest_joints(model, betas)
   g_r, g_t = forward_kinematics(rot, j_rest, model.parents)
   # A_j = [G_R | G_t - G_R J_rest]: the transform that takes rest-pose points to posed points.
   a_t = g_t - _matvec3(g_r, jnp.broadcast_to(j_rest, g_t.shape))
   a = jnp.concatenate([g_r, a_t[..., None]], axis=-1)
   a = jnp.swapaxes(a.reshape(a.shape[:-3] + (NUM_JOINTS, 12)), -1, -2)
-  # One blended 3x4 transform per vertex, (..., 3, 4, V), applied row by row.
-  blended = (a @ model.weights.T).reshape(a.shape[:-2] + (3, 4, n))
-  verts = blended[..., 3, :] + sum(blended[..., k, :] * v_posed[..., None, k, :] for k in range(3))
-  verts = jnp.swapaxes(verts, -1, -2)
-  verts = jnp.broadcast_to(verts, lead + verts.shape[-2:])
+  a = jnp.broadcast_to(a, lead + a.shape[-2:]).reshape(frames, 12, NUM_JOINTS)
+  # Shape and pose blend shapes in one product; vertex arrays run "vertex-minor", (N, 3, V), so
+  # every per-vertex product vectorises along V, where a trailing axis of 3 would not.
+  coef = [jnp.broadcast_to(betas, lead + betas.shape[-1:]).reshape(frames, n_betas)]
+  dirs = [jnp.transpose(model.shapedirs, (2, 1, 0)).reshape(n_betas, 3 * n)]
+  if model.has_posedirs:
+    feature = (rot[..., 1:, :, :] - jnp.eye(3, dtype=rot.dtype)).reshape(rot.shape[:-3] + (NUM_POSE_FEATURES,))
+    coef.append(jnp.broadcast_to(feature, lead + feature.shape[-1:]).reshape(frames, NUM_POSE_FEATURES))
+    dirs.append(jnp.transpose(model.posedirs, (2, 1, 0)).reshape(NUM_POSE_FEATURES, 3 * n))
+  v_posed = model.v_template.T.reshape(3 * n) + jnp.concatenate(coef, -1) @ jnp.concatenate(dirs, 0)
+  v_posed = v_posed.reshape(frames, 3, n)
+  weights_t = model.weights.T
+
+  # Skinning in chunks of frames, recomputed in the backward pass: the (N, 12, V) blended
+  # transforms (423 MB at 1280 frames) never exist at once, which saves more in page faults and
+  # memory traffic than the recomputation costs.
+  @jax.checkpoint
+  def skin(v, a):
+    blended = (a @ weights_t).reshape(a.shape[:-2] + (3, 4, n))
+    out = blended[..., 3, :] + sum(blended[..., k, :] * v[..., None, k, :] for k in range(3))
+    return jnp.swapaxes(out, -1, -2)
+
+  verts = jax.lax.map(lambda va: skin(*va), (v_posed, a), batch_size=max(1, min(frames, _SKIN_CHUNK)))
+  verts = verts.reshape(lead + (n, 3))
   joints = jnp.broadcast_to(g_t, lead + g_t.shape[-2:])
   if num_joints == 45:
     joints = jnp.concatenate([joints, verts[..., np.asarray(model.landmark_ids), :]], axis=-2)
