@@ -18,7 +18,7 @@ from frappe_jax import body
 RHOS = ("squared", "huber")
 POSE_REPRESENTATIONS = ("chordal", "axis_angle")
 LOSS_JOINTS = 22  # SMPL's hands (22, 23) are dropped, as published
-CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)  # DESIGN.md §1, the order of batch["contact"]
+CONTACT_JOINTS = body.CONTACT_JOINTS  # the order of batch["contact"]
 TERMS = ("pose", "joints3d", "proj2d", "trans", "contact")
 FRAPPE_WEIGHTS = {"pose": 1.0, "joints3d": 10.0, "proj2d": 5.0, "trans": 1.0, "contact": 5.0}
 PRESSURE_WEIGHTS = {**FRAPPE_WEIGHTS, "proj2d": 0.0}  # paper eq. 2 has no 2D term

@@ -18,6 +18,8 @@ from .mass import (
   segment_masses,
 )
 from .model import (
+  CONTACT_JOINTS,
+  LOWER_BODY_JOINTS,
   EXTRA_JOINT_NAMES,
   SMPL_JOINT_NAMES,
   SMPL_PARENTS,

@@ -29,6 +29,10 @@ SMPL_JOINT_NAMES = (
   "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
   "left_hand", "right_hand",
 )  # fmt: skip
+# Joint subsets of DESIGN.md §1: the 10 contact joints (left/right hip, knee, ankle, foot, wrist;
+# the column order of contact labels) and the lower body (pelvis, hips, knees, ankles, feet).
+CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
+LOWER_BODY_JOINTS = (0, 1, 2, 4, 5, 7, 8, 10, 11)
 # smplx's 21 vertex joints appended after the 24 (joints 24..44 of its 45-joint output).
 EXTRA_JOINT_NAMES = (
   "nose", "right_eye", "left_eye", "right_ear", "left_ear", "left_big_toe", "left_small_toe",

@@ -31,7 +31,7 @@ import warnings
 
 import numpy as np
 
-from .. import mat
+from .. import body, mat
 from .._pickle import load_pickled_npy, load_pth
 from ..render.camera import Camera, camera_from_json, default_camera
 
@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 # DESIGN.md §1: left/right hip, knee, ankle, foot, wrist; the columns of a 10-column contact.npy.
-CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
+CONTACT_JOINTS = body.CONTACT_JOINTS
 NUM_BETAS = 10
 REPAIRS = (None, "duplicate-first")
 _SMPL_KEYS = ("betas", "body_pose", "global_orient", "transl")
