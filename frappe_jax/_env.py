@@ -1,4 +1,4 @@
-"""Speed settings every entry point applies before JAX is imported (DESIGN.md §10).
+"""Settings every entry point applies before JAX is imported (DESIGN.md §10).
 
 They are environment variables rather than ``jax.config`` calls so that subprocesses (Grain
 workers, notebook kernels, test workers) inherit them. This module must not import JAX.
@@ -6,6 +6,12 @@ workers, notebook kernels, test workers) inherit them. This module must not impo
 
 import os
 import sys
+
+# jaxlib 0.10.2's CPU backend silently miscomputes a sum-of-products followed by a sum over the
+# last axis once an operand passes 32768 elements (e.g. ``sum((sum(r * x, -1) - y)**2, -1)`` over
+# 20,000 frames: wrong from output 10922 on). Keeping reductions out of YNN fusions avoids it and
+# costs nothing measurable; tests/test_env.py holds the reproducer.
+XLA_WORKAROUND = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
 
 
 def cache_dir() -> str:
@@ -19,10 +25,14 @@ def apply_speed_settings() -> bool:
 
   ``JAX_THREEFRY_PARTITIONABLE=0`` cuts the compile time of RNG-heavy programs (model ``init``)
   about sixfold on CPU; the persistent cache makes a second run of any entry point compile almost
-  nothing. The variables always reach subprocesses; the running process is affected only when JAX
-  has not been imported yet, which the return value says.
+  nothing. ``XLA_FLAGS`` also gets ``XLA_WORKAROUND`` (a correctness fix, see above) appended to
+  whatever the user set. The variables always reach subprocesses; the running process is affected
+  only when JAX has not been imported yet, which the return value says.
   """
   effective = "jax" not in sys.modules
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "xla_cpu_experimental_ynn_fusion_type" not in flags:
+    os.environ["XLA_FLAGS"] = f"{flags} {XLA_WORKAROUND}".strip()
   os.environ.setdefault("JAX_THREEFRY_PARTITIONABLE", "0")
   os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")

@@ -1,0 +1,67 @@
+"""Evaluation metrics of MotionPRO and the WHAM family: exact, jitted, vmappable (a middle layer).
+
+Every metric is a pure function on arrays with arbitrary leading dims (METRICS.md "Project
+defaults"): ``metric(pred, target, mask=None, **options)`` on ``(..., T, J, 3)`` metres returns
+per-frame (or per-entry) values in the reported unit; ``return_valid=True`` adds the mask of the
+entries that enter the mean. Entries outside the metric's support (padding, neighbours of
+padding, joints out of contact) are 0 and invalid; undefined entries are NaN and invalid, and
+``MetricAccumulator`` counts them. ``evaluate`` turns SMPL parameters into the paper's tables.
+
+Modules: ``joints`` (MPJPE, PA-MPJPE, lower-body variants, PVE, Accel), ``trajectory`` (GTraj,
+GMPJPE, W-/WA-MPJPE, RTE, Jitter), ``contact`` (WBCE, FS, contact P/R/F1), ``humanoid`` (Fréchet,
+E_com, E_cop, completeness), ``accumulate`` (pooling), ``evaluation`` (``evaluate``: the tables).
+"""
+
+from ._common import CONTACT_JOINTS, FOOT_JOINTS, FPS, HIP_MIDPOINT, LOWER_BODY
+from .accumulate import MetricAccumulator, MetricResult
+from .contact import ContactPRF, contact_prf, foot_sliding, prf_from_counts, wbce
+from .evaluation import (
+  TABLES,
+  UNITS,
+  EvalReport,
+  bucket_length,
+  evaluate,
+  joint_metrics,
+  pad_frames,
+)
+from .humanoid import com_support_error, completeness, cop_support_error, frechet
+from .joints import accel_error, lower_body_mpjpe, lower_body_pa_mpjpe, mpjpe, pa_mpjpe, pve
+from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
+
+__all__ = [
+  "CONTACT_JOINTS",
+  "FOOT_JOINTS",
+  "FPS",
+  "HIP_MIDPOINT",
+  "LOWER_BODY",
+  "TABLES",
+  "UNITS",
+  "ContactPRF",
+  "EvalReport",
+  "MetricAccumulator",
+  "MetricResult",
+  "accel_error",
+  "bucket_length",
+  "com_support_error",
+  "completeness",
+  "contact_prf",
+  "cop_support_error",
+  "evaluate",
+  "foot_sliding",
+  "frechet",
+  "gmpjpe",
+  "gtraj",
+  "jitter",
+  "joint_metrics",
+  "lower_body_mpjpe",
+  "lower_body_pa_mpjpe",
+  "mpjpe",
+  "pa_mpjpe",
+  "pad_frames",
+  "prf_from_counts",
+  "pve",
+  "rte",
+  "wampjpe",
+  "wbce",
+  "wmpjpe",
+]

@@ -1,0 +1,171 @@
+"""Pose metrics: MPJPE, PA-MPJPE, their lower-body variants, PVE and acceleration error.
+
+All take ``(..., T, J, 3)`` joints (or ``(..., T, V, 3)`` vertices) in metres, an optional frame
+mask ``(..., T)`` (1 = a real frame, 0 = padding), and return per-frame entries in the reported
+unit (METRICS.md §3, "Project defaults"). The MotionPRO tables evaluate these in the world (mat)
+frame after subtracting each body's own root, without rotation, so heading errors count; fed with
+camera-frame joints of both bodies they give the camera-frame numbers of WHAM (the computation
+does not depend on the frame, only on which coordinates are passed).
+"""
+
+import jax.numpy as jnp
+
+from . import _common as c
+
+
+@c.jitted("root", "joints", "return_valid")
+def mpjpe(pred, target, mask=None, *, root=0, joints=None, return_valid=False):
+  """Mean per-joint position error after root alignment, per frame, in mm.
+
+  ``e_t = 1000 / J' sum_j |(p_tj - root(p_t)) - (g_tj - root(g_t))|`` (METRICS.md §2.4, §3).
+
+  Args:
+    pred: ``(..., T, J, 3)`` predicted joints, metres.
+    target: ``(..., T, J, 3)`` ground-truth joints, metres.
+    mask: optional ``(..., T)`` frame mask; frames with 0 are excluded.
+    root: joint index of the root (0: pelvis, the MotionPRO default), a sequence of indices whose
+      mean is the root (``(1, 2)``: WHAM's hip midpoint), or None for no alignment (GMPJPE).
+    joints: joints that enter the mean after alignment: None (all), an int ``n`` (the first ``n``,
+      e.g. 22) or a sequence of indices. The root always comes from the full set.
+    return_valid: also return the ``(..., T)`` validity mask.
+
+  Returns:
+    ``(..., T)`` errors in mm (0 at masked frames), and the mask if ``return_valid``.
+  """
+  p, g = (c.components(x) for x in c.pair(pred, target))
+  ids = c.joint_ids(joints, p.shape[-1])
+  if root is not None:
+    p = p - c.root_point(p, root)[..., None]
+    g = g - c.root_point(g, root)[..., None]
+  e = c.joint_mean(c.dist(p, g), ids) * c.M2MM
+  return c.finish(e, c.frame_mask(mask, e.shape), return_valid)
+
+
+@c.jitted("root", "joints", "return_valid")
+def lower_body_mpjpe(pred, target, mask=None, *, root=0, joints=c.LOWER_BODY, return_valid=False):
+  """LMPJPE: ``mpjpe`` over the lower body (pelvis, hips, knees, ankles, feet), mm per frame."""
+  return mpjpe(pred, target, mask, root=root, joints=joints, return_valid=return_valid)
+
+
+def _procrustes_error(p, g, fit_ids, eval_ids):
+  """Per-item similarity (with scale) fitted on ``fit_ids``, mean error over ``eval_ids``, metres.
+
+  ``p, g`` are component-major ``(3, ..., J)``; the result is ``(...)``.
+  """
+  pf, gf = c.select(p, fit_ids), c.select(g, fit_ids)
+  mu_x, mu_y = jnp.mean(pf, axis=-1, keepdims=True), jnp.mean(gf, axis=-1, keepdims=True)
+  s, r = c.fit(*c.cross_moments(pf - mu_x, gf - mu_y), scale=True)
+  res = c.residual(s, r, c.select(p, eval_ids) - mu_x, c.select(g, eval_ids) - mu_y)
+  return jnp.mean(res, axis=-1)
+
+
+@c.jitted("joints", "fit_on", "return_valid")
+def pa_mpjpe(pred, target, mask=None, *, joints=None, fit_on="subset", return_valid=False):
+  """Procrustes-aligned MPJPE, per frame, in mm (METRICS.md §2.3).
+
+  Each frame's prediction is mapped onto the ground truth by its own least-squares similarity
+  (scale, proper rotation, translation; reflections excluded) before the MPJPE.
+
+  Args:
+    pred: ``(..., T, J, 3)`` predicted joints, metres.
+    target: ``(..., T, J, 3)`` ground-truth joints, metres.
+    mask: optional ``(..., T)`` frame mask.
+    joints: joints of the error (None: all; int ``n``: the first ``n``; or indices).
+    fit_on: ``"subset"`` fits the similarity on ``joints`` (default) or ``"all"`` on every joint.
+    return_valid: also return the validity mask.
+
+  Returns:
+    ``(..., T)`` errors in mm. A frame whose fitted joints all coincide has no defined scale: NaN
+    and invalid (as in the references, METRICS.md §2.2).
+  """
+  p, g = (c.components(x) for x in c.pair(pred, target))
+  ids = c.joint_ids(joints, p.shape[-1])
+  if fit_on not in ("subset", "all"):
+    raise ValueError(f"fit_on must be 'subset' or 'all', got {fit_on!r}")
+  e = _procrustes_error(p, g, ids if fit_on == "subset" else None, ids) * c.M2MM
+  return c.finish(e, c.frame_mask(mask, e.shape), return_valid)
+
+
+@c.jitted("joints", "fit_on", "return_valid")
+def lower_body_pa_mpjpe(
+  pred, target, mask=None, *, joints=c.LOWER_BODY, fit_on="subset", return_valid=False
+):
+  """LPMPJPE: ``pa_mpjpe`` over the lower body, fitted on it (``fit_on="all"``: on every joint)."""
+  return pa_mpjpe(pred, target, mask, joints=joints, fit_on=fit_on, return_valid=return_valid)
+
+
+@c.jitted("root", "return_valid")
+def pve(pred, target, mask=None, *, pred_joints=None, target_joints=None, root=0,
+        return_valid=False):  # fmt: skip
+  """Per-vertex error (MPVPE), per frame, in mm (METRICS.md §3).
+
+  Each mesh is shifted by the root of its own *joints* (not by its vertex centroid).
+
+  Args:
+    pred: ``(..., T, V, 3)`` predicted vertices, metres.
+    target: ``(..., T, V, 3)`` ground-truth vertices, metres.
+    mask: optional ``(..., T)`` frame mask.
+    pred_joints: ``(..., T, J, 3)`` joints of the predicted body (required unless ``root=None``).
+    target_joints: ``(..., T, J, 3)`` joints of the ground-truth body.
+    root: root joint index or indices (see ``mpjpe``), or None for no alignment (VIBE).
+    return_valid: also return the validity mask.
+
+  Returns:
+    ``(..., T)`` mean vertex distances in mm.
+  """
+  p, g = c.pair(pred, target, what="(..., T, V, 3)")
+  shape = p.shape
+  p, g = c.components(p), c.components(g)
+  if root is not None:
+    if pred_joints is None or target_joints is None:
+      raise ValueError("pve needs pred_joints and target_joints for root alignment (or root=None)")
+    pj, gj = c.pair(pred_joints, target_joints, names=("pred_joints", "target_joints"))
+    if pj.shape[:-2] != shape[:-2]:
+      raise ValueError(f"pred_joints {pj.shape} and pred {shape} must share (..., T)")
+    p = p - c.root_point(c.components(pj), root)[..., None].astype(p.dtype)
+    g = g - c.root_point(c.components(gj), root)[..., None].astype(g.dtype)
+  e = jnp.mean(c.dist(p, g), axis=-1) * c.M2MM
+  return c.finish(e, c.frame_mask(mask, e.shape), return_valid)
+
+
+@c.jitted("root", "trim_ends", "fps", "unit", "joints", "return_valid")
+def accel_error(pred, target, mask=None, *, root=0, trim_ends=True, fps=c.FPS, unit="m/s^2",
+                joints=None, return_valid=False):  # fmt: skip
+  """Acceleration error of the root-aligned joints (METRICS.md §3 "Accel error").
+
+  ``a_i = x_i - 2 x_{i+1} + x_{i+2}`` for both bodies; ``e_i = 1/J sum_j |a_pred - a_gt|``, scaled
+  by ``fps^2`` (m/s^2, WHAM / GVHMR) or by 1000 (``unit="mm/frame^2"``, VIBE).
+
+  Args:
+    pred: ``(..., T, J, 3)`` predicted joints, metres.
+    target: ``(..., T, J, 3)`` ground-truth joints, metres.
+    mask: optional ``(..., T)`` frame mask. An entry counts only if all its frames are real (the
+      references' visibility rule); with ``trim_ends`` the frames one step further out must be
+      real too, so each run of real frames is trimmed like a whole sequence.
+    root: root joint(s) subtracted first (see ``mpjpe``); None for none.
+    trim_ends: drop the first and last entry (WHAM / TRAM, default): ``T - 4`` entries, the
+      ``k``-th centred on frame ``k + 2``. False (GVHMR): ``T - 2`` entries centred on ``k + 1``.
+    fps: frame rate for ``unit="m/s^2"``.
+    unit: ``"m/s^2"`` or ``"mm/frame^2"``.
+    joints: joints that enter the mean (see ``mpjpe``).
+    return_valid: also return the validity mask.
+
+  Returns:
+    ``(..., T - 4)`` (or ``T - 2``) errors in ``unit``.
+  """
+  p, g = (c.components(x) for x in c.pair(pred, target))
+  ids = c.joint_ids(joints, p.shape[-1])
+  if unit not in ("m/s^2", "mm/frame^2"):
+    raise ValueError(f"unit must be 'm/s^2' or 'mm/frame^2', got {unit!r}")
+  if root is not None:
+    p = p - c.root_point(p, root)[..., None]
+    g = g - c.root_point(g, root)[..., None]
+  d = p - g  # linear: the accel of the difference
+  acc = d[..., :-2, :] - 2.0 * d[..., 1:-1, :] + d[..., 2:, :]
+  e = c.joint_mean(c.norm(acc), ids) * (fps * fps if unit == "m/s^2" else c.M2MM)
+  frames = c.frame_mask(mask, p.shape[1:-1])
+  if trim_ends:
+    e, entries = e[..., 1:-1], c.windows(frames, 5)
+  else:
+    entries = c.windows(frames, 3)
+  return c.finish(e, entries, return_valid)

@@ -1,0 +1,27 @@
+"""The entry-point settings: speed variables, and the XLA CPU correctness workaround in force."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from frappe_jax import _env
+
+
+def test_settings_reach_this_process_and_subprocesses():
+  assert os.environ["JAX_THREEFRY_PARTITIONABLE"] == "0"
+  assert os.environ["JAX_COMPILATION_CACHE_DIR"]  # ours (_env.cache_dir()) unless the user chose one
+  assert _env.XLA_WORKAROUND in os.environ["XLA_FLAGS"]
+  assert not jax.config.jax_threefry_partitionable
+  assert _env.apply_speed_settings() is False  # jax is imported: only subprocesses are affected
+
+
+def test_long_sum_of_products_reduction_is_correct():
+  # The jaxlib 0.10.2 CPU miscompilation that XLA_WORKAROUND avoids: without it, entries from
+  # 10922 on are wrong by up to ~30.
+  rng = np.random.default_rng(0)
+  x, y = (rng.normal(size=(20000, 3)).astype(np.float32) for _ in range(2))
+  r = np.eye(3, dtype=np.float32)
+  got = jax.jit(lambda r, x, y: jnp.sum(jnp.square(jnp.sum(r[None] * x[:, None, :], -1) - y), -1))(r, x, y)
+  np.testing.assert_allclose(np.asarray(got), np.sum((x - y) ** 2, -1), rtol=1e-5, atol=1e-5)
