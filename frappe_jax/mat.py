@@ -555,6 +555,44 @@ def support_polygon(pressure, geometry, threshold=1.0, max_vertices=None):
   return points.reshape(lead + (k_out, 2)), valid.reshape(lead + (k_out,))
 
 
+def _edge_feet(xy, points, valid):
+  """Closest points of each polygon edge to ``xy``: ``foot (..., K, 2)``, squared gaps
+  ``(..., K)`` (inf for invalid slots), ``inside (...)`` and the vertex count ``(...)``."""
+  k = points.shape[-2]
+  idx = jnp.arange(k)
+  # Each valid vertex's successor: the next valid slot, cyclically.
+  marked = jnp.where(valid, idx, k)
+  shifted = jnp.concatenate([marked[..., 1:], jnp.full_like(marked[..., :1], k)], axis=-1)
+  later = jax.lax.cummin(shifted, axis=valid.ndim - 1, reverse=True)
+  nxt = jnp.where(later < k, later, jnp.min(marked, axis=-1, keepdims=True))
+  nxt = jnp.where(valid, nxt, idx)  # invalid slots: zero-length edges, masked below anyway
+  a = points
+  edge = jnp.take_along_axis(points, nxt[..., None], axis=-2) - a
+  rel = xy[..., None, :] - a
+  length2 = jnp.sum(edge * edge, axis=-1)
+  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+  gap = rel - t[..., None] * edge
+  gap2 = jnp.where(valid, jnp.sum(gap * gap, axis=-1), jnp.inf)
+  cross = edge[..., 0] * rel[..., 1] - edge[..., 1] * rel[..., 0]
+  n_valid = jnp.sum(valid, axis=-1)
+  inside = (n_valid >= 3) & (
+    jnp.all(~valid | (cross >= 0), axis=-1) | jnp.all(~valid | (cross <= 0), axis=-1)
+  )
+  return a + t[..., None] * edge, gap2, inside, n_valid
+
+
+@jax.jit
+def nearest_point_on_polygon(xy, points, valid):
+  """The point of a convex polygon nearest to ``xy``: ``xy`` itself inside, else on the boundary.
+
+  Arguments as for ``point_polygon_distance`` (same shapes, no broadcasting of ``xy`` beyond the
+  polygon's leading dims); ``(..., 2)``, undefined (a vertex) for an empty polygon.
+  """
+  foot, gap2, inside, _ = _edge_feet(xy, points, valid)
+  best = jnp.take_along_axis(foot, jnp.argmin(gap2, axis=-1)[..., None, None], axis=-2)[..., 0, :]
+  return jnp.where(inside[..., None], xy, best)
+
+
 @functools.partial(jax.jit, static_argnames=("return_valid",))
 def point_polygon_distance(xy, points, valid, *, return_valid=False):
   """Distance from a point to a convex polygon: 0 inside or on it, else to the nearest edge.
@@ -586,28 +624,8 @@ def point_polygon_distance(xy, points, valid, *, return_valid=False):
   xy = jnp.broadcast_to(xy, lead + (2,))
   points = jnp.broadcast_to(points, lead + points.shape[-2:])
   valid = jnp.broadcast_to(valid, lead + valid.shape[-1:])
-  k = points.shape[-2]
-  idx = jnp.arange(k)
-  # Each valid vertex's successor: the next valid slot, cyclically.
-  marked = jnp.where(valid, idx, k)
-  shifted = jnp.concatenate([marked[..., 1:], jnp.full_like(marked[..., :1], k)], axis=-1)
-  later = jax.lax.cummin(shifted, axis=valid.ndim - 1, reverse=True)
-  nxt = jnp.where(later < k, later, jnp.min(marked, axis=-1, keepdims=True))
-  nxt = jnp.where(valid, nxt, idx)  # invalid slots: zero-length edges, masked below anyway
-  a = points
-  bpt = jnp.take_along_axis(points, nxt[..., None], axis=-2)
-  p = xy[..., None, :]
-  edge = bpt - a
-  rel = p - a
-  length2 = jnp.sum(edge * edge, axis=-1)
-  t = jnp.clip(jnp.sum(rel * edge, axis=-1) / jnp.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-  gap = rel - t[..., None] * edge
-  d2 = jnp.min(jnp.where(valid, jnp.sum(gap * gap, axis=-1), jnp.inf), axis=-1)
-  cross = edge[..., 0] * rel[..., 1] - edge[..., 1] * rel[..., 0]
-  n_valid = jnp.sum(valid, axis=-1)
-  inside = (n_valid >= 3) & (
-    jnp.all(~valid | (cross >= 0), axis=-1) | jnp.all(~valid | (cross <= 0), axis=-1)
-  )
+  _, gap2, inside, n_valid = _edge_feet(xy, points, valid)
+  d2 = jnp.min(gap2, axis=-1)
   nonempty = n_valid > 0
   positive = nonempty & ~inside & (d2 > 0)
   dist = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)

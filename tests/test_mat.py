@@ -574,3 +574,14 @@ def test_point_polygon_distance_gradient_and_support_polygon_round_trip():
         t = np.clip(np.sum((p - a) * (bb - a), -1) / np.sum((bb - a) ** 2, -1), 0, 1)
         ref = np.min(np.linalg.norm(p - a - t[:, None] * (bb - a), axis=-1))
         assert dist == pytest.approx(ref, abs=1e-6)
+
+
+def test_nearest_point_on_polygon():
+  square = jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [9.0, 9.0]])
+  valid = jnp.array([True, True, True, True, False])  # the last slot is padding
+  xy = jnp.array([[0.3, 0.6], [2.0, 0.5], [2.0, 2.0], [-1.0, 0.25]])
+  got = mat.nearest_point_on_polygon(xy, jnp.broadcast_to(square, (4, 5, 2)), jnp.broadcast_to(valid, (4, 5)))
+  np.testing.assert_allclose(np.asarray(got), [[0.3, 0.6], [1.0, 0.5], [1.0, 1.0], [0.0, 0.25]], atol=1e-6)
+  # consistent with the distance
+  d = mat.point_polygon_distance(xy, square, valid)
+  np.testing.assert_allclose(np.asarray(d), np.linalg.norm(np.asarray(xy - got), axis=-1), atol=1e-6)

@@ -9,10 +9,10 @@ seven keys plus the model's name, landmark and foot vertex ids and a format vers
 """
 
 import os
-import secrets
 
 import numpy as np
 
+from .._files import atomic_write
 from .._pickle import UnsafePickleError, safe_load_pickle
 from .model import BodyModel, make_body_model
 
@@ -203,21 +203,4 @@ def save_body_model(model: BodyModel, path) -> None:
     ids = getattr(model, key)
     if ids is not None:
       arrays[key] = np.asarray(ids, dtype=np.int64)
-  directory = os.path.dirname(os.path.abspath(target))
-  tmp = os.path.join(directory, f".{os.path.basename(target)}.{secrets.token_hex(6)}.tmp")
-  try:
-    with open(tmp, "xb") as f:  # exclusive create, with the usual umask-derived permissions
-      np.savez_compressed(f, **arrays)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, target)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
-  if os.name == "posix":  # make the rename itself durable
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-      os.fsync(fd)
-    finally:
-      os.close(fd)
+  atomic_write(target, lambda f: np.savez_compressed(f, **arrays))

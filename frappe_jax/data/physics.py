@@ -123,26 +123,6 @@ def ground_reaction(com, mass, dt, airborne=None, *, g=G):
   return force, zmp
 
 
-def _nearest_on_polygon(xy, points, valid):
-  """``(..., 2)`` points -> nearest points of the convex polygons ``points (..., K, 2)`` (boundary
-  or inside; the point itself when inside)."""
-  k = points.shape[-2]
-  idx = jnp.arange(k)
-  marked = jnp.where(valid, idx, k)
-  shifted = jnp.concatenate([marked[..., 1:], jnp.full_like(marked[..., :1], k)], axis=-1)
-  later = jax.lax.cummin(shifted, axis=valid.ndim - 1, reverse=True)
-  nxt = jnp.where(later < k, later, jnp.min(marked, axis=-1, keepdims=True))
-  b = jnp.take_along_axis(points, jnp.where(valid, nxt, idx)[..., None], axis=-2)
-  edge = b - points
-  rel = xy[..., None, :] - points
-  len2 = jnp.sum(edge * edge, -1)
-  t = jnp.clip(jnp.sum(rel * edge, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-  foot = points + t[..., None] * edge
-  d2 = jnp.where(valid, jnp.sum((xy[..., None, :] - foot) ** 2, -1), jnp.inf)
-  best = jnp.argmin(d2, axis=-1)
-  return jnp.take_along_axis(foot, best[..., None, None], axis=-2)[..., 0, :]
-
-
 def _splat(vertices, weights, geometry):
   """Bilinear splat of per-vertex weights onto raw cells: ``(C, V, 3), (C, V) -> (C, H, W)``."""
   h, w = geometry.shape
@@ -193,7 +173,7 @@ def _tilt(base, target, geometry):
   target = target - mid
   points = points - mid
   dist = mat.point_polygon_distance(target, points, valid)
-  clipped = _nearest_on_polygon(target, points, valid)
+  clipped = mat.nearest_point_on_polygon(target, points, valid)
   target = jnp.where((dist > 0)[:, None], mean + _CLIP_SHRINK * (clipped - mean), target)
   loaded = b > 0
 

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import mat
+from .._files import fsync_dir
 from ..body import BodyModel, axis_angle_to_matrix, joints_only, mesh_volume
 from ..body.builtin import NAME as BUILTIN_NAME
 from .motionpro import NUM_BETAS, find_sequences, read_sequence, split_subjects
@@ -73,15 +74,6 @@ def body_model_sha256(model: BodyModel) -> str:
 
 
 # --------------------------------------------------------------------------- atomic files
-
-
-def _fsync_dir(directory: pathlib.Path) -> None:
-  if os.name == "posix":  # make the renames themselves durable
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-      os.fsync(fd)
-    finally:
-      os.close(fd)
 
 
 class _RowWriter:
@@ -328,7 +320,7 @@ def prepare(
                transl=(transl_sum / train_count).astype(np.float32))  # fmt: skip
       f.flush()
       os.fsync(f.fileno())
-    _fsync_dir(tmp)
+    fsync_dir(tmp)
     # From here on the directory mixes old and new arrays until the new index lands: without an
     # index it is not a dataset, so no reader can pair the old index with new arrays.
     (out / "index.json").unlink(missing_ok=True)
@@ -351,7 +343,7 @@ def prepare(
       f.flush()
       os.fsync(f.fileno())
     os.replace(tmp / "index.json", out / "index.json")
-    _fsync_dir(out)
+    fsync_dir(out)
   finally:
     for w in writers.values():
       w.file.close()

@@ -29,9 +29,7 @@ import functools
 import hashlib
 import io
 import json
-import os
 import pathlib
-import tempfile
 import zipfile
 
 import jax
@@ -39,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from frappe_jax import body, mat
+from frappe_jax._files import atomic_write_bytes
 from frappe_jax.data import physics
 from frappe_jax.data.motionpro import CONTACT_JOINTS
 from frappe_jax.data.motions import FREE, MOTIONS
@@ -359,22 +358,6 @@ class _Renderer:
 # --------------------------------------------------------------------------- files
 
 
-def _atomic_write(path: pathlib.Path, data: bytes) -> None:
-  """Write ``data`` to ``path`` through a temporary file in the same folder, fsync, rename."""
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
-
-
 def _npy_bytes(array, allow_pickle=False) -> bytes:
   buf = io.BytesIO()
   np.save(buf, array, allow_pickle=allow_pickle)
@@ -525,7 +508,7 @@ def generate_dataset(
         )
         files["feature_hrnet.npy"] = _npy_bytes(feats.astype(np.float32))
       for name, data in files.items():
-        _atomic_write(folder / name, data)
+        atomic_write_bytes(folder / name, data)
       sequences.append(
         {
           "name": f"{sname}/{DATE}/{mname}",
@@ -558,5 +541,5 @@ def generate_dataset(
     "motions": {m: MOTIONS[m].category for m in names},
     "sequences": sequences,
   }
-  _atomic_write(root / "frappe_synthetic.json", _json_bytes(summary))
+  atomic_write_bytes(root / "frappe_synthetic.json", _json_bytes(summary))
   return summary
