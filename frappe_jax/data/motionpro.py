@@ -305,13 +305,19 @@ def _read_frames(path: pathlib.Path) -> np.ndarray:
   return f
 
 
-def _read_subject(path: pathlib.Path) -> dict:
+def read_json_object(path: pathlib.Path) -> dict:
+  """A JSON file that must hold an object; errors name the file."""
   try:
     info = json.loads(path.read_text())
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise ValueError(f"{path}: not valid JSON ({e})") from e
   if not isinstance(info, dict):
     raise ValueError(f"{path}: expected a JSON object, got {type(info).__name__}")
+  return info
+
+
+def _read_subject(path: pathlib.Path) -> dict:
+  info = read_json_object(path)
   for key in ("mass", "stature"):
     if key in info:
       value = info[key]

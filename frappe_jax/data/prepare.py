@@ -40,7 +40,7 @@ from .. import mat
 from .._files import fsync_dir
 from ..body import BodyModel, axis_angle_to_matrix, joints_only, mesh_volume
 from ..body.builtin import NAME as BUILTIN_NAME
-from .motionpro import NUM_BETAS, find_sequences, read_sequence, split_subjects
+from .motionpro import NUM_BETAS, find_sequences, read_json_object, read_sequence, split_subjects
 
 __all__ = ["BODY_DENSITY", "FORMAT", "VERSION", "body_model_sha256", "prepare"]
 
@@ -172,13 +172,7 @@ def _read_meta(root: pathlib.Path) -> dict | None:
   path = root / "frappe_synthetic.json"
   if not path.is_file():
     return None
-  try:
-    meta = json.loads(path.read_text())
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise ValueError(f"{path}: not valid JSON ({e})") from e
-  if not isinstance(meta, dict):
-    raise ValueError(f"{path}: expected a JSON object, got {type(meta).__name__}")
-  return meta
+  return read_json_object(path)
 
 
 # --------------------------------------------------------------------------- prepare
