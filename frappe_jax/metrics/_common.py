@@ -20,14 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from frappe_jax.body import CONTACT_JOINTS, LOWER_BODY_JOINTS
 from frappe_jax.body.alignment import kabsch_rotation
 from frappe_jax.body.svd3 import kabsch_rotation3
 
 FPS = 30.0
 M2MM = 1000.0
-# SMPL joint subsets of DESIGN.md §1 / METRICS.md §5.
-LOWER_BODY = (0, 1, 2, 4, 5, 7, 8, 10, 11)
-CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
+# SMPL joint subsets of DESIGN.md §1 / METRICS.md §5 (CONTACT_JOINTS from body, re-exported).
+LOWER_BODY = LOWER_BODY_JOINTS
 FOOT_JOINTS = (7, 8, 10, 11)
 HIP_MIDPOINT = (1, 2)  # WHAM's pelvis for SMPL-24 joints
 # From this many 3 x 3 fits on, the element-wise Jacobi solver (body.svd3, ~10x faster than LAPACK
