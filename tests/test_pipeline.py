@@ -297,3 +297,13 @@ def test_one_worker_process_gives_the_same_batches_and_resumes(prepared):
     resumed.close()
   for x, y in zip(local + local[2:], got):
     assert_trees_equal(x, y)
+
+
+def test_neighbouring_seeds_do_not_share_epochs(prepared):
+  root = prepared[0]
+  kw = dict(batch_size=1, stride=1, num_epochs=2, drop_remainder=False)
+  a = [int(b["seq_id"][0]) * 1000 + int(b["start"][0]) for b in pipeline.make_train_iterator(root, seed=0, **kw)]
+  b = [int(b["seq_id"][0]) * 1000 + int(b["start"][0]) for b in pipeline.make_train_iterator(root, seed=1, **kw)]
+  half = len(a) // 2
+  assert sorted(a[:half]) == sorted(a[half:])  # each epoch covers every window once
+  assert a[half:] != b[:half]  # epoch 2 of seed 0 is not epoch 1 of seed 1

@@ -403,7 +403,8 @@ def make_train_dataset(dataset, *, batch_size=64, window=20, stride=20, seed=0, 
     dataset: a ``PreparedDataset`` or its path.
     batch_size: windows per batch, ``B``.
     window, stride: as in ``WindowSource``.
-    seed: the shuffle seed, ``0 <= seed < 2**32``. Grain seeds epoch ``e`` with ``seed + e``.
+    seed: the shuffle seed, ``0 <= seed < 2**32``. Grain seeds epoch ``e`` with ``base + e``, so
+      ``base`` is a hash of ``seed``: runs with seeds 0 and 1 do not share shifted epoch orders.
     shuffle: False keeps the window order (sequence, then start).
     num_epochs: passes over the windows, or None for an endless stream.
     worker_count: Grain worker processes (``mp_prefetch``); 0 reads in this process, which on a
@@ -432,7 +433,7 @@ def make_train_dataset(dataset, *, batch_size=64, window=20, stride=20, seed=0, 
   if len(ds) == 0:
     raise ValueError(f"shard {index} of {count} has no windows ({len(source)} in all)")
   if shuffle:
-    ds = ds.shuffle(seed=seed)
+    ds = ds.shuffle(seed=int(np.random.SeedSequence(seed).generate_state(1)[0] >> 1))
   ds = ds.repeat(num_epochs).batch(batch_size, drop_remainder=drop_remainder).map(source.read)
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
                                                prefetch_buffer_size=read_buffer))
