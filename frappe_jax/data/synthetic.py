@@ -26,7 +26,6 @@ Per sequence (``generate_sequence``):
 
 import dataclasses
 import functools
-import hashlib
 import io
 import json
 import pathlib
@@ -41,6 +40,9 @@ from frappe_jax._files import atomic_write_bytes
 from frappe_jax.data import physics
 from frappe_jax.data.motionpro import CONTACT_JOINTS
 from frappe_jax.data.motions import FREE, MOTIONS
+from frappe_jax.data.prepare import body_model_sha256
+from frappe_jax.render import camera as camera_lib
+from frappe_jax.render import encode, encoder_params, rasterize
 
 GENERATOR_VERSION = "1.0"
 FPS = 30
@@ -222,8 +224,7 @@ def generate_sequence(
     body_model: the body model (default: the built-in one).
     geometry: mat geometry (preset name, ``MatGeometry`` or mapping).
     seconds: duration (s); ``round(seconds * FPS)`` frames.
-    frames: also render ``(T, 128, 128)`` uint8 frames with the default frontal camera (needs
-      ``frappe_jax.render``).
+    frames: also render ``(T, 128, 128)`` uint8 frames with the default frontal camera.
     camera: the camera for ``frames`` (default ``render.camera.default_camera()``).
     dead_cells: optional ``(H, W)`` bool mask of cells that always read 0.
 
@@ -278,8 +279,6 @@ def generate_sequence(
   dead = jnp.zeros(geometry.shape, bool) if dead_cells is None else jnp.asarray(dead_cells, bool)
   render_fn = None
   if frames:
-    from frappe_jax.render import rasterize
-
     cam = _default_camera() if camera is None else camera
     render_fn = _Renderer(cam, faces, rasterize.render)
   key = jax.random.key(seed)
@@ -327,8 +326,6 @@ def generate_sequence(
 @functools.cache
 def _default_camera():
   """One default camera object, so the compiled pass B (keyed on it) is reused across calls."""
-  from frappe_jax.render import camera as camera_lib
-
   return camera_lib.default_camera()
 
 
@@ -379,29 +376,6 @@ def _json_bytes(obj) -> bytes:
   return (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode()
 
 
-def _model_sha256(model) -> str:
-  try:
-    from frappe_jax.data.prepare import body_model_sha256
-  except ImportError:  # the reader's helper is the reference; this is the same idea, local
-    h = hashlib.sha256()
-    for leaf in jax.tree_util.tree_leaves(model):
-      a = np.ascontiguousarray(np.asarray(leaf))
-      h.update(str((a.dtype, a.shape)).encode())
-      h.update(a.tobytes())
-    return h.hexdigest()
-  return body_model_sha256(model)
-
-
-def _encoder():
-  """``(encoder_params, encode)`` of the frozen image encoder of ``frappe_jax.render``, or None
-  when that unit is not installed."""
-  try:
-    from frappe_jax.render import encode, encoder_params
-  except ImportError:
-    return None
-  return encoder_params, encode
-
-
 def generate_dataset(
   out_dir,
   *,
@@ -450,13 +424,10 @@ def generate_dataset(
   seeds = np.random.SeedSequence(seed)
   dead_rng, *subject_seeds = (np.random.default_rng(s) for s in seeds.spawn(1 + num_subjects))
   dead = dead_rng.random(geometry.shape) < dead_cell_fraction
-  encoder = _encoder() if features else None
-  enc_params = None if encoder is None else encoder[0](seed)
-  from frappe_jax.render import camera as camera_lib
-
+  enc_params = encoder_params(seed) if features else None
   camera = _default_camera()
   camera_json = camera_lib.camera_to_json(camera)
-  render_frames = frames or encoder is not None
+  render_frames = frames or features
   sequences = []
   for si, rng in enumerate(subject_seeds):
     subject = sample_subject(rng, model)
@@ -499,10 +470,10 @@ def generate_dataset(
       }
       if frames:
         files["frames.npy"] = _npy_bytes(seq["frames"])
-      if encoder is not None:
+      if features:
         feats = np.concatenate(
           [
-            np.asarray(encoder[1](enc_params, seq["frames"][i : i + CHUNK]))
+            np.asarray(encode(enc_params, seq["frames"][i : i + CHUNK]))
             for i in range(0, len(seq["frames"]), CHUNK)
           ]
         )
@@ -523,7 +494,7 @@ def generate_dataset(
     "generator_version": GENERATOR_VERSION,
     "seed": int(seed),
     "fps": FPS,
-    "body_model": {"name": model.name, "sha256": _model_sha256(model)},
+    "body_model": {"name": model.name, "sha256": body_model_sha256(model)},
     "geometry": geometry.to_dict(),
     "calibration": physics.CALIBRATION,
     "sensor": {
@@ -537,7 +508,7 @@ def generate_dataset(
     "density": DENSITY,
     "seconds": float(seconds),
     "frames": bool(frames),
-    "features": encoder is not None,
+    "features": features,
     "motions": {m: MOTIONS[m].category for m in names},
     "sequences": sequences,
   }
