@@ -1,12 +1,9 @@
-"""Synthetic generator with frames and features (needs frappe_jax.render's renderer and encoder)."""
+"""Synthetic generator with frames and features (frappe_jax.render's renderer and encoder)."""
 
 import numpy as np
-import pytest
 
-from frappe_jax import body, mat
+from frappe_jax import body, mat, render
 from frappe_jax.data import synthetic
-
-render = pytest.importorskip("frappe_jax.render")
 
 
 def test_frames_and_features_files(tmp_path, builtin_model):
