@@ -330,3 +330,12 @@ def test_ridge_probe_recovers_pose_from_features(builtin_model):
 
   ratio = mpjpe(pred) / mpjpe(np.broadcast_to(y_mean, pred.shape))
   assert ratio <= 0.7, f"probe error / mean-predictor error = {ratio:.3f}"
+
+
+def test_encoder_params_inside_a_trace_are_concrete_and_cached():
+  # FRAPPE's frames path asks for the weights while being traced: they must be computed eagerly,
+  # not staged per step, and the cache must not keep tracers.
+  inside = jax.jit(lambda: encoder_params(7, 8)["proj"].sum())()
+  outside = encoder_params(7, 8)["proj"]
+  assert isinstance(outside, jax.Array) and not isinstance(outside, jax.core.Tracer)
+  np.testing.assert_allclose(float(inside), float(np.asarray(outside).sum()), rtol=1e-5)  # sum order

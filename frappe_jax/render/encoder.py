@@ -26,8 +26,10 @@ DEFAULT_GRID = 4
 @functools.lru_cache(maxsize=8)
 def _params(seed: int, features: int, grid: int):
   # Drawn on the CPU whatever the default device, so that no backend's rounding of the scaling
-  # step can differ.
-  with jax.threefry_partitionable(False), jax.default_device(jax.devices("cpu")[0]):
+  # step can differ; eagerly even inside a jit trace (FRAPPE's frames path calls this while
+  # tracing), so the cache never holds tracers and no step recomputes the weights.
+  with (jax.ensure_compile_time_eval(), jax.threefry_partitionable(False),
+        jax.default_device(jax.devices("cpu")[0])):  # fmt: skip
     keys = jax.random.split(jax.random.key(seed), len(LAYERS) + 1)
     params = {}
     channels = 1
