@@ -123,15 +123,29 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
   else:
     w_fit = w
   x, y = (a.reshape((3,) + lead + (nb, segment * j)) for a in (p, g))
-  wp = jnp.repeat(w_fit.reshape(lead + (nb, segment)), j, axis=-1)  # (..., nb, L*J)
+  if first is not None:
+    # Only the `first` fit frames of each block carry weight: gather them instead of weighting
+    # every frame (the same sums, ~segment/first times less work).
+    wf = w_fit.reshape(lead + (nb, segment))
+    csum = jnp.cumsum(wf, axis=-1)
+    ks = jnp.arange(1, first + 1, dtype=csum.dtype)
+    pos = jnp.argmax(csum[..., None, :] >= ks[:, None], axis=-1)  # (..., nb, first)
+    present = (csum[..., -1:] >= ks).astype(p.dtype)
+    fx, fy = (jnp.take_along_axis(a.reshape((3,) + lead + (nb, segment, j)),
+                                  pos[None, ..., None], axis=-2).reshape((3,) + lead + (nb, first * j))
+              for a in (p, g))  # fmt: skip
+    wp = jnp.repeat(present, j, axis=-1)  # (..., nb, first*J)
+  else:
+    fx, fy = x, y
+    wp = jnp.repeat(w_fit.reshape(lead + (nb, segment)), j, axis=-1)  # (..., nb, L*J)
   # Two passes (means, then centred moments) keep float32 exact for bodies far from the origin.
   n = _merge(jnp.sum(wp, axis=-1), seg, 0)
-  sx = _merge(jnp.moveaxis(jnp.sum(wp * x, axis=-1), 0, -1), seg, 1)  # (..., nb, 3)
-  sy = _merge(jnp.moveaxis(jnp.sum(wp * y, axis=-1), 0, -1), seg, 1)
+  sx = _merge(jnp.moveaxis(jnp.sum(wp * fx, axis=-1), 0, -1), seg, 1)  # (..., nb, 3)
+  sy = _merge(jnp.moveaxis(jnp.sum(wp * fy, axis=-1), 0, -1), seg, 1)
   safe = jnp.where(n > 0, n, 1.0)[..., None]
   mu_x, mu_y = (c.components(_spread(m / safe, seg, 1))[..., None] for m in (sx, sy))
   x0, y0 = x - mu_x, y - mu_y
-  cov, var = c.cross_moments(x0, y0, wp)
+  cov, var = c.cross_moments(fx - mu_x, fy - mu_y, wp)
   s, r = c.fit(_merge(cov, seg, 2), _merge(var, seg, 0), scale=True)
   res = c.residual(_spread(s, seg, 0), _spread(r, seg, 2), x0, y0)
   e = jnp.mean(res.reshape(lead + (nb * segment, j)), axis=-1) * c.M2MM
