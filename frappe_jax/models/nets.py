@@ -22,6 +22,7 @@ import ml_collections
 import numpy as np
 
 from frappe_jax import body
+from frappe_jax.render import encoder
 
 from .attention import FCAM, LSAM
 from .encoders import PressureEncoder
@@ -297,8 +298,6 @@ class FRAPPE(PressureNet):
         raise ValueError(
           f"frames must have shape (B, T, h, w) with B, T = {mask.shape}, got {frames.shape}"
         )
-      from frappe_jax.render import encoder  # only this path needs the renderer leaf
-
       params = encoder.encoder_params(self.image_encoder_seed, self.image_encoder_features)
       image_features = jax.lax.stop_gradient(encoder.encode(params, frames))
     if image_features.ndim != 3 or image_features.shape[:2] != mask.shape:
