@@ -23,7 +23,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from _common import emit_json, print_table, time_jitted  # noqa: E402
-from frappe_jax import losses  # noqa: E402
+from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.models import (  # noqa: E402
   batch_inputs,
@@ -67,16 +67,11 @@ def bench(size, kind, batch, body_model, runs):
   def forward(variables, inputs):
     return model.apply(variables, **inputs)
 
+  loss_config = {"weights": weights, "rho": "squared", "pose_representation": "chordal"}
+
   def loss(params, batch_stats, batch, key):
-    out, updates = model.apply(
-      {"params": params, "batch_stats": batch_stats},
-      **batch_inputs(model, batch),
-      train=True,
-      rngs={"dropout": key},
-      mutable=["batch_stats"],
-    )
-    total, _ = losses.total_loss(out, batch, weights, body_model)
-    return total, updates["batch_stats"]
+    return train.loss_fn(model, params, batch_stats, batch, key, body_model,
+                         loss_config=loss_config)  # fmt: skip
 
   grad = jax.value_and_grad(loss, has_aux=True)
   fwd = time_jitted(forward, variables, inputs, runs=runs)

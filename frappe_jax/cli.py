@@ -1,7 +1,9 @@
 """The ``frappe-jax`` command line.
 
 Subcommands:
-  quickstart     the main job on the built-in defaults (for now: the body-model report below)
+  quickstart     the main job: synthetic data -> train pressure-only and FRAPPE -> paper tables
+  train          train a config (``--config NAME_OR_PATH``) in a work directory
+  eval           evaluate a trained work directory against the baselines B1-B3
   body           report on a body model: size, volume, masses, centre of mass, speed
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
@@ -22,7 +24,7 @@ import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frappe_jax import body, data, mat  # noqa: E402
+from frappe_jax import body, data, mat, train  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
 
 BODY_DENSITY = 1010.0  # kg/m^3, DESIGN.md §13
@@ -115,17 +117,33 @@ def body_report(model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int =
   return report
 
 
-def _load(path):
-  return body.builtin_body_model() if path in (None, "builtin") else body.load_body_model(path)
-
-
 def cmd_quickstart(args):
-  print("frappe-jax quickstart: the built-in body model (synthetic, not SMPL)")
-  body_report(body.builtin_body_model(), runs=args.runs)
+  train.quickstart(size=args.size, workdir=args.workdir)
+
+
+def cmd_train(args):
+  if args.config is None:
+    if not args.resume:
+      raise ValueError("train needs --config NAME_OR_PATH (or --resume in an existing --workdir)")
+    config = train.stored_config(args.workdir)
+  else:
+    config = train.load_config(args.config)
+  config = train.apply_overrides(config, args.set)
+  summary = train.train(config, args.workdir, data=args.data, resume=args.resume)
+  final = summary["final"] or {}
+  shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
+  print(f"trained {summary['steps']} steps in {summary['seconds']:.1f} s -> {summary['workdir']}"
+        f" (best step {summary['best_step']})")  # fmt: skip
+  print("  " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+
+
+def cmd_eval(args):
+  train.evaluate_workdir(args.workdir, data=args.data, checkpoint=args.checkpoint,
+                         figures=not args.no_figures)  # fmt: skip
 
 
 def cmd_body(args):
-  body_report(_load(args.model), batch=args.batch, runs=args.runs)
+  body_report(train.load_body(args.model), batch=args.batch, runs=args.runs)
 
 
 def cmd_convert_smpl(args):
@@ -153,7 +171,7 @@ def cmd_synth(args):
   motions = None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
   summary = synthetic.generate_dataset(
     args.out, num_subjects=args.subjects, seconds=args.seconds, motions=motions, seed=args.seed,
-    geometry=parse_geometry(args.geometry) or mat.DEFAULT_GEOMETRY, body_model=_load(args.model),
+    geometry=parse_geometry(args.geometry) or mat.DEFAULT_GEOMETRY, body_model=train.load_body(args.model),
     frames=not args.no_frames, features=not args.no_features,
   )  # fmt: skip
   n_seq = len(summary.get("sequences", []))
@@ -162,7 +180,7 @@ def cmd_synth(args):
 
 
 def cmd_prepare(args):
-  model = _load(args.model)
+  model = train.load_body(args.model)
   summary = data.prepare(
     args.data, args.out, body_model=model, geometry=parse_geometry(args.geometry), repair=args.repair,
     allow_model_mismatch=args.allow_model_mismatch,
@@ -184,8 +202,30 @@ def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
   p = sub.add_parser("quickstart", help="the main job on the built-in defaults")
-  p.add_argument("--runs", type=int, default=5, help="timed runs per speed figure")
+  p.add_argument("--size", choices=list(train.QUICKSTART_DATA), default="default",
+                 help="default: the README's run (<= 10 min on 2 cores); notebook: shorter; "
+                      "smoke: tiny models, a check that everything runs")  # fmt: skip
+  p.add_argument("--workdir", default=None, help="where data, runs and reports go "
+                 "(default: a new temporary directory)")  # fmt: skip
   p.set_defaults(fn=cmd_quickstart)
+  p = sub.add_parser("train", help="train a config in a work directory")
+  p.add_argument("--config", default=None,
+                 help=f"a config name ({', '.join(train.config_names())}) or a .py file with "
+                      "get_config(); NAME:ARG passes ARG to get_config")  # fmt: skip
+  p.add_argument("--workdir", required=True, help="checkpoints, logs and config.json go here")
+  p.add_argument("--data", default=None,
+                 help="a prepared dataset or a raw MotionPRO-layout root (default: the config's)")
+  p.add_argument("--resume", action="store_true",
+                 help="continue from the latest complete checkpoint in --workdir")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a config field, e.g. --set train.num_steps=1000 (repeatable)")
+  p.set_defaults(fn=cmd_train)
+  p = sub.add_parser("eval", help="evaluate a trained work directory and the baselines B1-B3")
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--data", default=None, help="the dataset (default: the one it was trained on)")
+  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+  p.set_defaults(fn=cmd_eval)
   p = sub.add_parser("body", help="report on a body model")
   p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
   p.add_argument("--batch", type=int, default=WINDOW_BATCH, help="frames per timed batch")

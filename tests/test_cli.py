@@ -74,3 +74,57 @@ def test_synth_then_prepare_end_to_end(tmp_path):
   assert np.load(prepared / "pressure.npy", mmap_mode="r").shape == (60, 40, 30)
   r = _run("synth", "--out", str(raw), "--geometry", "40by30", cwd=tmp_path)
   assert r.returncode == 2 and "ROWSxCOLS@CELL" in r.stderr
+
+
+def test_train_resume_eval_at_smoke_size(tmp_path):
+  raw, work = tmp_path / "raw", tmp_path / "run"
+  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions",
+           "stand,walk", "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  # A raw dataset root is prepared into the workdir on first use.
+  r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "trained 6 steps" in r.stdout and "val/mpjpe" in r.stdout
+  assert (work / "prepared" / "index.json").is_file() and (work / "config.json").is_file()
+  assert "frappe [" in r.stderr and "steps/s" in r.stderr  # the progress bar
+  r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
+  assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
+  r = _run("train", "--workdir", str(work), "--resume", "--set", "train.num_steps=9", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "resumed" in r.stdout and "trained 9 steps" in r.stdout
+  records = [json.loads(line) for line in (work / "log.jsonl").read_text().splitlines()]
+  assert [r_["step"] for r_ in records if r_["kind"] == "train"] == list(range(1, 10))
+  r = _run("eval", "--workdir", str(work), "--checkpoint", "latest", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  for row in ("frappe (small, step 9)", "B1 mean pose", "B2 untrained", "B3 mean pose at CoP"):
+    assert row in r.stdout, row
+  assert "SYNTHETIC" in r.stdout
+  report = json.loads((work / "eval" / "report.json").read_text())
+  assert report["step"] == 9 and report["reports"]["B1 mean pose"]["synthetic"]
+  pngs = sorted(p.name for p in (work / "eval").glob("*.png"))
+  assert len(pngs) == 5 and any("training" in p for p in pngs), pngs
+  r = _run("eval", "--workdir", str(work), "--checkpoint", "3", cwd=tmp_path)
+  assert r.returncode == 2 and "step 3" in r.stderr
+  r = _run("train", "--config", "nope", "--workdir", str(tmp_path / "x"), cwd=tmp_path)
+  assert r.returncode == 2 and "unknown config" in r.stderr
+
+
+def test_quickstart_at_smoke_size(tmp_path):
+  work = tmp_path / "qs"
+  r = _run("quickstart", "--size", "smoke", "--workdir", str(work), cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  out = r.stdout
+  assert "SYNTHETIC" in out and "40 x 30 cells of 5 cm" in out
+  for row in ("pressure-only (small)", "FRAPPE (small)", "B1 mean pose", "B2 untrained FRAPPE",
+              "B3 mean pose at CoP"):
+    assert row in out, row
+  assert "the pressure-only model on MPJPE" in out and "phases:" in out
+  result = json.loads((work / "quickstart_report.json").read_text())
+  assert result["synthetic"] and set(result["logs"]) == {"pressure_only", "frappe"}
+  mpjpe = result["mpjpe"]
+  assert result["frappe_beats_pressure"] == (mpjpe["frappe"] < mpjpe["pressure_only"])
+  # A non-empty directory that is no earlier quickstart is refused.
+  (tmp_path / "mine").mkdir()
+  (tmp_path / "mine" / "keep.txt").write_text("x")
+  r = _run("quickstart", "--size", "smoke", "--workdir", str(tmp_path / "mine"), cwd=tmp_path)
+  assert r.returncode == 2 and "not empty" in r.stderr

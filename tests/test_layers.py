@@ -6,6 +6,8 @@ import pathlib
 import pytest
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "frappe_jax"
+# configs/ sits at the repository root and installs as frappe_jax.configs.
+CONFIGS = PKG.parent / "configs"
 
 # Each top-level unit of the package and the units it may import (besides itself).
 LEAVES = {"body", "mat", "render"}
@@ -13,21 +15,28 @@ MIDDLE = {"data", "models", "losses", "metrics", "viz"}
 ALLOWED = {
   **{leaf: set() for leaf in LEAVES},
   **{mid: set(LEAVES) for mid in MIDDLE},
-  "train": LEAVES | MIDDLE,
+  "train": LEAVES | MIDDLE | {"configs"},
   "cli": LEAVES | MIDDLE | {"train", "configs"},
-  "configs": set(LEAVES),
+  # Configs name the models' and losses' defaults; they never reach data, metrics or training.
+  "configs": LEAVES | {"models", "losses"},
 }
 
 
+def _parts(path: pathlib.Path) -> list[str]:
+  """The module path below frappe_jax: ``configs/x.py`` -> ``["configs", "x"]``."""
+  if path.is_relative_to(CONFIGS):
+    return ["configs", *path.relative_to(CONFIGS).with_suffix("").parts]
+  return list(path.relative_to(PKG).with_suffix("").parts)
+
+
 def _unit(path: pathlib.Path) -> str:
-  rel = path.relative_to(PKG)
-  return rel.parts[0].removesuffix(".py")
+  return _parts(path)[0]
 
 
 def _imported_units(path: pathlib.Path) -> set[str]:
   """Top-level frappe_jax units imported by a module, relative imports resolved."""
   tree = ast.parse(path.read_text(), filename=str(path))
-  module_parts = ["frappe_jax", *path.relative_to(PKG).with_suffix("").parts]
+  module_parts = ["frappe_jax", *_parts(path)]
   if module_parts[-1] == "__init__":
     module_parts = module_parts[:-1]
   package = module_parts if path.name == "__init__.py" else module_parts[:-1]
@@ -51,7 +60,7 @@ def _imported_units(path: pathlib.Path) -> set[str]:
 
 
 def _modules():
-  return sorted(p for p in PKG.rglob("*.py"))
+  return sorted(PKG.rglob("*.py")) + sorted(CONFIGS.rglob("*.py"))
 
 
 def _check(path):
@@ -67,10 +76,10 @@ def _check(path):
   return bad
 
 
-@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(PKG)))
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: "/".join(_parts(p)))
 def test_module_imports_only_lower_layers(path):
   bad = _check(path)
-  assert not bad, f"{path.relative_to(PKG)} imports {sorted(bad)}, which DESIGN.md §9 forbids"
+  assert not bad, f"{'/'.join(_parts(path))} imports {sorted(bad)}, which DESIGN.md §9 forbids"
 
 
 def test_checker_catches_a_violation(tmp_path, monkeypatch):

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from frappe_jax import body, losses
+from frappe_jax import body, losses, train
 from frappe_jax.models import (
   FCAM,
   FRAPPE,
@@ -73,15 +73,8 @@ def frappe():
   apply = jax.jit(lambda v, x: model.apply(v, **x))
 
   def loss(params, batch_stats, batch, weights, body_model, key):
-    out, updates = model.apply(
-      {"params": params, "batch_stats": batch_stats},
-      **batch_inputs(model, batch),
-      train=True,
-      rngs={"dropout": key},
-      mutable=["batch_stats"],
-    )
-    total, terms = losses.total_loss(out, batch, weights, body_model)
-    return total, (terms, updates["batch_stats"], out)
+    config = {"weights": weights, "rho": "squared", "pose_representation": "chordal"}
+    return train.loss_fn(model, params, batch_stats, batch, key, body_model, loss_config=config)
 
   grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
   return model, variables, apply, grad

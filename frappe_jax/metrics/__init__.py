@@ -22,6 +22,7 @@ from .evaluation import (
   bucket_length,
   evaluate,
   joint_metrics,
+  markdown_tables,
   pad_frames,
 )
 from .humanoid import com_support_error, completeness, cop_support_error, frechet
@@ -53,6 +54,7 @@ __all__ = [
   "gtraj",
   "jitter",
   "joint_metrics",
+  "markdown_tables",
   "lower_body_mpjpe",
   "lower_body_pa_mpjpe",
   "mpjpe",

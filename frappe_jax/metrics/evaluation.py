@@ -170,34 +170,47 @@ class EvalReport:
             "notes": list(self.notes)}  # fmt: skip
 
   def markdown(self, digits: int = 1) -> str:
-    """The tables as Markdown, units in the headers, invalid-entry counts next to the numbers.
+    """The tables as Markdown (``markdown_tables([self], digits)``)."""
+    return markdown_tables([self], digits)
 
-    ``n/a``: the inputs the column needs were not given; ``NaN (0 entries)``: computed but empty.
-    Humanoid numbers get one more digit, as in the paper.
-    """
-    lines = []
-    for name, cols in self.tables.items():
-      title = TABLES[name][0] if name in TABLES else name
-      lines.append(f"### {'SYNTHETIC — ' if self.synthetic else ''}{title}")
-      lines.append("")
-      header = ["method"] + [f"{col} ({self.units[key]})" for col, key in self.columns[name]]
-      lines.append("| " + " | ".join(header) + " |")
-      lines.append("|" + "---|" * len(header))
-      cells = [self.label + (" (SYNTHETIC)" if self.synthetic else "")]
-      for col, _ in self.columns[name]:
-        res = cols[col]
-        if res is None:  # the inputs it needs were not given
-          cells.append("n/a")
-          continue
-        if res.count == 0:  # computed, but no entry is defined (e.g. no contact at all)
-          text = "NaN (0 entries)"
-        else:
-          text = f"{res.mean:.{digits + (name == 'humanoid')}f}"
-        cells.append(text + (f" ({res.invalid} invalid)" if res.invalid else ""))
+
+def _cell(res, digits) -> str:
+  if res is None:  # the inputs it needs were not given
+    return "n/a"
+  # NaN (0 entries): computed, but no entry is defined (e.g. no contact at all).
+  text = "NaN (0 entries)" if res.count == 0 else f"{res.mean:.{digits}f}"
+  return text + (f" ({res.invalid} invalid)" if res.invalid else "")
+
+
+def markdown_tables(reports: Sequence[EvalReport], digits: int = 1) -> str:
+  """Markdown tables with one row per report (a method or a baseline), units in the headers.
+
+  The tables and columns are the first report's; a report that lacks a table shows ``n/a``.
+  ``n/a``: the inputs the column needs were not given; ``NaN (0 entries)``: computed but empty;
+  invalid-entry counts follow the numbers. Humanoid numbers get one more digit, as in the paper.
+  Titles and rows say SYNTHETIC when any report is synthetic.
+  """
+  reports = list(reports)
+  if not reports:
+    raise ValueError("markdown_tables needs at least one report")
+  first, synthetic = reports[0], any(r.synthetic for r in reports)
+  lines = []
+  for name in first.tables:
+    title = TABLES[name][0] if name in TABLES else name
+    lines += [f"### {'SYNTHETIC — ' if synthetic else ''}{title}", ""]
+    header = ["method"] + [f"{col} ({first.units[key]})" for col, key in first.columns[name]]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "---|" * len(header))
+    for rep in reports:
+      cols = rep.tables.get(name, {})
+      cells = [rep.label + (" (SYNTHETIC)" if rep.synthetic else "")]
+      places = digits + (name == "humanoid")
+      cells += [_cell(cols.get(col), places) for col, _ in first.columns[name]]
       lines.append("| " + " | ".join(cells) + " |")
-      lines.append("")
-    lines += [f"Note: {n}" for n in self.notes]
-    return "\n".join(lines).rstrip() + "\n"
+    lines.append("")
+  notes = dict.fromkeys(n for rep in reports for n in rep.notes)  # unique, in order
+  lines += [f"Note: {n}" for n in notes]
+  return "\n".join(lines).rstrip() + "\n"
 
 
 # --------------------------------------------------------------------------- body chunks

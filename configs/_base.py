@@ -1,0 +1,61 @@
+"""The one full config every experiment config starts from (DESIGN.md §5-§6 defaults).
+
+Fields (a ``ml_collections.ConfigDict``):
+  model: ``frappe_jax.models.model_config(size, kind)`` (kind, widths, ablation switches).
+  init_pose: ``"mean"`` (the training-set mean pose of ``prepare``'s ``mean_pose.npz``) or
+    ``"fallback"`` (identity joints, root Rx(+90 deg), pelvis 0.9 m over the origin).
+  body_model: ``"builtin"`` or the path of an SMPL ``.pkl`` / ``.npz``.
+  data: ``path`` (a prepared dataset, or a raw MotionPRO-layout root that ``train`` prepares into
+    ``<workdir>/prepared``), ``window`` / ``stride`` (training windows), ``batch_size`` (global,
+    windows), ``eval_stride`` / ``eval_batch_size``, ``seed`` (shuffle), ``worker_count`` /
+    ``read_threads`` (Grain), ``geometry`` (None: as recorded).
+  loss: ``weights`` (term -> weight, ``frappe_jax.losses.TERMS``), ``rho`` ("squared" | "huber"),
+    ``pose_representation`` ("chordal" | "axis_angle").
+  optim: AdamW ``learning_rate`` / ``weight_decay``, ``clip_norm`` (None: no clipping),
+    ``schedule`` ("constant" | "cosine" | "warmup_cosine"), ``warmup_steps``, ``final_lr_factor``
+    (the cosine's end, a fraction of the peak), reduce-on-plateau ``plateau_factor`` /
+    ``plateau_patience`` (evaluations) / ``plateau_rtol``, ``freeze`` (top-level parameter
+    blocks that get no update, e.g. ``("pressure_encoder",)``).
+  train: ``num_steps``, ``eval_every`` / ``log_every`` (steps), ``seed`` (init and dropout),
+    ``best_metric`` (an eval-log key, e.g. ``"val/loss"`` or ``"val/mpjpe"``, lower is better),
+    ``keep_best`` (best checkpoints kept besides the latest), ``eval_tables`` (tables computed at
+    each evaluation during training; the final evaluation computes every table).
+  distributed: ``coordinator_address`` / ``num_processes`` / ``process_id`` for
+    ``jax.distributed.initialize`` (None: a single-host run).
+"""
+
+import ml_collections
+
+from frappe_jax import losses
+from frappe_jax.models import model_config
+
+
+def base_config(kind: str = "frappe", size: str = "published") -> ml_collections.ConfigDict:
+  """The published setup (paper §5, DESIGN.md §6) for a model kind and size."""
+  weights = losses.FRAPPE_WEIGHTS if kind == "frappe" else losses.PRESSURE_WEIGHTS
+  config = ml_collections.ConfigDict()
+  config.model = model_config(size, kind)
+  config.init_pose = "mean"
+  config.body_model = "builtin"
+  config.data = ml_collections.ConfigDict(dict(
+    path="", window=20, stride=20, batch_size=64, eval_stride=10, eval_batch_size=64, seed=0,
+    worker_count=0, read_threads=4, geometry=ml_collections.config_dict.placeholder(str),
+  ))  # fmt: skip
+  config.loss = ml_collections.ConfigDict(dict(
+    weights=dict(weights), rho="squared", pose_representation="chordal",
+  ))  # fmt: skip
+  config.optim = ml_collections.ConfigDict(dict(
+    learning_rate=5e-5, weight_decay=1e-3, clip_norm=ml_collections.config_dict.placeholder(float),
+    schedule="constant", warmup_steps=0, final_lr_factor=0.0, plateau_factor=0.5,
+    plateau_patience=5, plateau_rtol=1e-4, freeze=(),
+  ))  # fmt: skip
+  config.train = ml_collections.ConfigDict(dict(
+    num_steps=100_000, eval_every=1_000, log_every=50, seed=0, best_metric="val/loss",
+    keep_best=1, eval_tables=("pressure_only",),
+  ))  # fmt: skip
+  config.distributed = ml_collections.ConfigDict(dict(
+    coordinator_address=ml_collections.config_dict.placeholder(str),
+    num_processes=ml_collections.config_dict.placeholder(int),
+    process_id=ml_collections.config_dict.placeholder(int),
+  ))  # fmt: skip
+  return config

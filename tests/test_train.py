@@ -1,0 +1,320 @@
+"""Training: the step (loss goes down, determinism, the non-finite guard, freezing, schedules),
+stitched evaluation, baselines, checkpoints with exact resume, logs, configs.
+
+Everything runs on one tiny synthetic dataset (6 subjects, 16 x 12 mat) and the ``smoke`` config's
+tiny FRAPPE; the compiled step is shared through module fixtures.
+"""
+
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from frappe_jax import body, mat, train
+from frappe_jax.data import pipeline, prepare
+from frappe_jax.data.synthetic import generate_dataset
+
+GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, builtin_model):
+  root = tmp_path_factory.mktemp("train_data")
+  generate_dataset(root / "raw", num_subjects=6, seconds=0.5, motions=["stand", "walk"],
+                   geometry=GEOMETRY, body_model=builtin_model, frames=False, features=True)
+  prepare(root / "raw", root / "prepared", body_model=builtin_model)
+  return pipeline.PreparedDataset(root / "prepared")
+
+
+def _config(**train_fields):
+  config = train.load_config("smoke")
+  config.train.update(train_fields)
+  return config
+
+
+@pytest.fixture(scope="module")
+def run(dataset, tmp_path_factory):
+  return train.build_run(_config(), tmp_path_factory.mktemp("run"), data=dataset.path)
+
+
+def _batch(run, index=0):
+  it = pipeline.make_train_iterator(run.dataset, batch_size=4, window=8, stride=8, seed=index)
+  return train.shard_batch(next(it), run.mesh, run.keys)
+
+
+def _leaves_equal(a, b):
+  return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_owner_starts_matches_brute_force():
+  rng = np.random.default_rng(0)
+  for window, stride in ((20, 10), (20, 20), (20, 7), (8, 3), (5, 1)):
+    for length in [1, window - 1, window, window + 1] + list(rng.integers(1, 90, 6)):
+      starts = pipeline.window_starts(int(length), window, stride)
+      frames = np.arange(length)
+      got = train.owner_starts(frames, length, window, stride)
+      c = (window - 1) / 2
+      for f in frames:
+        holding = [s for s in starts if s <= f < s + window]
+        dist = [abs(f - s - c) for s in holding]
+        want = holding[int(np.argmin(dist))]  # argmin takes the first: the earlier window
+        assert got[f] == want, (window, stride, length, f)
+  # Window 20, stride 10, 45 frames: windows start at 0, 10, 20, 30 (the last runs past the end);
+  # window 0 owns frames 0..14, window 10 owns 15..24, window 20 owns 25..34, window 30 the rest.
+  frames = np.array([0, 14, 15, 24, 25, 34, 35, 44])
+  np.testing.assert_array_equal(train.owner_starts(frames, 45, 20, 10),
+                                [0, 0, 10, 10, 20, 20, 30, 30])
+
+
+def test_steps_on_a_fixed_batch_lower_the_loss(run):
+  batch = _batch(run)
+  state = run.fresh_state()
+  key = jax.random.key(0)
+  losses = []
+  for _ in range(8):
+    state, m = run.train_step(state, batch, key, run.body_model)
+    losses.append(float(m["loss"]))
+  assert losses[-1] < 0.7 * losses[0], losses
+  assert int(state.step) == 8 and int(state.nonfinite) == 0
+  assert set(m) >= {"loss", "loss/pose", "loss/joints3d", "loss/proj2d", "loss/trans",
+                    "loss/contact", "grad_norm", "lr", "finite"}  # fmt: skip
+  # The reported total is the weighted sum of the terms (smoke: the FRAPPE weights).
+  weights = run.config.loss.weights
+  total = sum(weights[t] * float(m[f"loss/{t}"]) for t in weights)
+  assert float(m["loss"]) == pytest.approx(total, rel=1e-5)
+  assert float(m["lr"]) == pytest.approx(run.config.optim.learning_rate)
+
+
+def test_same_seed_same_run_other_seed_other_run(run, dataset, tmp_path):
+  batch = _batch(run)
+
+  def two_steps(r):
+    state = r.fresh_state()
+    for _ in range(2):
+      state, _ = r.train_step(state, batch, jax.random.key(3), r.body_model)
+    return state.params
+
+  a, b = two_steps(run), two_steps(run)
+  assert _leaves_equal(a, b)
+  other = train.build_run(_config(seed=1), tmp_path, data=dataset.path)
+  assert not _leaves_equal(a, two_steps(other))
+
+
+def test_non_finite_loss_leaves_the_state_unchanged(run):
+  batch = dict(_batch(run))
+  state = run.fresh_state()
+  state, _ = run.train_step(state, batch, jax.random.key(0), run.body_model)  # a real opt state
+  before = jax.device_get(state)
+  bad = dict(batch, transl=batch["transl"].at[0, 0, 0].set(jnp.nan))
+  state, m = run.train_step(state, bad, jax.random.key(0), run.body_model)
+  assert not bool(m["finite"]) and not math.isfinite(float(m["loss"]))
+  assert int(state.nonfinite) == 1 and int(state.step) == 2
+  for field in ("params", "opt_state", "batch_stats"):
+    assert _leaves_equal(getattr(before, field), getattr(state, field)), field
+  state, m = run.train_step(state, batch, jax.random.key(0), run.body_model)
+  assert bool(m["finite"]) and int(state.nonfinite) == 1
+  assert not _leaves_equal(before.params, state.params)
+
+
+def test_frozen_blocks_get_no_update(run):
+  config = _config()
+  config.optim.freeze = ("pressure_encoder",)
+  opt = train.make_optimizer(config.optim, 10, run.initial["params"])
+  step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
+  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt, run.mesh)
+  before = jax.device_get(state.params)
+  state, _ = step(state, _batch(run), jax.random.key(0), run.body_model)
+  after = jax.device_get(state.params)
+  assert _leaves_equal(before["pressure_encoder"], after["pressure_encoder"])
+  assert not _leaves_equal(before["regressor"], after["regressor"])
+  config.optim.freeze = ("no_such_block",)
+  with pytest.raises(ValueError, match="no_such_block"):
+    train.make_optimizer(config.optim, 10, run.initial["params"])
+
+
+def test_schedules_and_plateau(run):
+  config = _config()
+  config.optim.update(schedule="warmup_cosine", warmup_steps=4, learning_rate=1e-2,
+                      final_lr_factor=0.1, plateau_patience=2, plateau_factor=0.5)
+  opt = train.make_optimizer(config.optim, 20, run.initial["params"])
+  sched = [float(opt.schedule(s)) for s in (0, 2, 4, 20)]
+  np.testing.assert_allclose(sched, [0.0, 5e-3, 1e-2, 1e-3], rtol=1e-6, atol=1e-9)
+  config.optim.schedule = "triangle"
+  with pytest.raises(ValueError, match="optim.schedule"):
+    train.make_optimizer(config.optim, 20, run.initial["params"])
+  # Patience 2 counts evaluations, as torch's ReduceLROnPlateau: a flat validation loss (the first
+  # call sets the best value) is tolerated twice and halves the scale at the third; an
+  # improvement resets the count.
+  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt)
+  scales = []
+  for value in (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5):
+    state = train.plateau_update(state, opt, value)
+    scales.append(float(state.plateau.scale))
+  assert scales == [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.25]
+
+
+def test_stitching_gives_each_frame_its_most_central_window(run, dataset):
+  """A stand-in eval step that writes each window's (sequence, start, position) as the
+  translation: the stitched result must name the owner window of every frame."""
+
+  def fake_step(variables, batch, body_model):
+    b, t = batch["mask"].shape
+    pos = jnp.broadcast_to(jnp.arange(t, dtype=jnp.float32), (b, t))
+    start = jnp.broadcast_to(batch["start"][:, None].astype(jnp.float32), (b, t))
+    seq = jnp.broadcast_to(batch["seq_id"][:, None].astype(jnp.float32), (b, t))
+    transl = jnp.stack([seq, start, pos], -1)
+    rot = jnp.broadcast_to(jnp.eye(3), (b, t, 24, 3, 3))
+    return rot, transl, jnp.float32(2.0), {"pose": jnp.float32(1.0)}, jnp.sum(batch["mask"])
+
+  preds = train.predict_split(fake_step, None, dataset, None, window=8, stride=3, batch_size=5,
+                              mesh=run.mesh, keys=("mask", "start", "seq_id"))  # fmt: skip
+  assert preds.seq_ids == dataset.split("val") and preds.loss == pytest.approx(2.0)
+  assert preds.terms == {"pose": pytest.approx(1.0)}
+  for sid, tr in zip(preds.seq_ids, preds.transl):
+    n = dataset.sequences[sid].length
+    owner = train.owner_starts(np.arange(n), n, 8, 3)
+    np.testing.assert_array_equal(tr[:, 0], sid)
+    np.testing.assert_array_equal(tr[:, 1], owner)
+    np.testing.assert_array_equal(tr[:, 1] + tr[:, 2], np.arange(n))  # start + position = frame
+
+
+def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_model):
+  seq_ids = dataset.split("val")
+  joints = dataset.array("joints")
+  train_rows = np.concatenate([np.arange(dataset.sequences[i].offset,
+                                         dataset.sequences[i].offset + dataset.sequences[i].length)
+                               for i in dataset.split("train")])  # fmt: skip
+  height = joints[train_rows, 0, 2].mean()
+  b1 = train.baseline_predictions(dataset, builtin_model, seq_ids, "B1")
+  b3 = train.baseline_predictions(dataset, builtin_model, seq_ids, "B3")
+  mean_rot = np.asarray(body.rot6d_to_matrix(jnp.asarray(dataset.mean_pose()["pose6d"])))
+  for k, sid in enumerate(seq_ids):
+    info = dataset.sequences[sid]
+    betas = jnp.asarray(dataset.array("betas")[sid])
+    for preds, name in ((b1, "B1"), (b3, "B3")):
+      np.testing.assert_allclose(preds.rotmat[k], np.broadcast_to(mean_rot, preds.rotmat[k].shape),
+                                 atol=1e-6)  # fmt: skip
+      pelvis = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(preds.rotmat[k]),
+                                           jnp.asarray(preds.transl[k])))[:, 0]  # fmt: skip
+      np.testing.assert_allclose(pelvis[:, 2], height, atol=1e-5, err_msg=name)
+    p1 = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(b1.rotmat[k]),
+                                     jnp.asarray(b1.transl[k])))[:, 0]  # fmt: skip
+    centre = np.broadcast_to(train.mat_center(GEOMETRY), (info.length, 2))
+    np.testing.assert_allclose(p1[:, :2], centre, atol=1e-5)  # fmt: skip
+    press = dataset.array("pressure")[info.offset:info.offset + info.length].astype(np.float64)
+    centres = np.asarray(mat.cell_centers(GEOMETRY))[..., :2]  # (H, W, 2) world xy of each cell
+    total = press.sum((1, 2))
+    cop = np.einsum("thw,hwc->tc", press, centres) / np.maximum(total, 1e-12)[:, None]
+    cop = np.where(total[:, None] > 0, cop, train.mat_center(GEOMETRY))
+    p3 = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(b3.rotmat[k]),
+                                     jnp.asarray(b3.transl[k])))[:, 0]  # fmt: skip
+    np.testing.assert_allclose(p3[:, :2], cop, atol=1e-4)
+  with pytest.raises(ValueError, match="B2"):
+    train.baseline_predictions(dataset, builtin_model, seq_ids, "B2")
+
+
+def _params_of(workdir, run, checkpoint="latest"):
+  variables, step = train.restore_variables(
+    train.build_run(train.stored_config(workdir), workdir), checkpoint)
+  return jax.device_get(variables), step
+
+
+def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset, tmp_path):
+  config = _config(num_steps=6, eval_every=2, log_every=1)
+  straight = train.train(config, tmp_path / "straight", data=dataset.path, progress=False)
+  parted = tmp_path / "parted"
+  first = train.train(config, parted, data=dataset.path, progress=False, stop_after=4)
+  assert first["steps"] == 4
+  with pytest.raises(ValueError, match="--resume"):
+    train.train(config, parted, data=dataset.path, progress=False)
+  # A save killed half-way leaves an orbax temporary directory: it must be ignored.
+  junk = parted / "checkpoints" / "6.orbax-checkpoint-tmp"
+  junk.mkdir()
+  (junk / "_CHECKPOINT_METADATA").write_text("{")
+  second = train.train(config, parted, data=dataset.path, progress=False, resume=True)
+  assert second["steps"] == 6
+  a, b = jax.device_get(straight["state"]), jax.device_get(second["state"])
+  for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
+    assert _leaves_equal(getattr(a, field), getattr(b, field)), field
+  # Logs: the resumed run's records continue the first one's, nothing doubled.
+  steps = [(r["kind"], r["step"]) for r in train.read_log(parted / "log.jsonl")]
+  straight_log = train.read_log(tmp_path / "straight" / "log.jsonl")
+  assert steps == [(r["kind"], r["step"]) for r in straight_log]
+  assert [s for k, s in steps if k == "train"] == [1, 2, 3, 4, 5, 6]
+  assert os.listdir(parted / "tensorboard")
+
+
+def test_log_schema(dataset, tmp_path):
+  summary = train.train(_config(num_steps=2, eval_every=2), tmp_path, data=dataset.path,
+                        progress=False)  # fmt: skip
+  records = train.read_log(tmp_path / "log.jsonl")
+  kinds = [r["kind"] for r in records]
+  assert kinds == ["train", "train", "eval"]
+  tr, ev = records[1], records[2]
+  for key in ("step", "time", "loss", "loss/pose", "loss/joints3d", "loss/proj2d", "loss/trans",
+              "loss/contact", "grad_norm", "lr", "nonfinite", "steps_per_s"):
+    assert key in tr, key
+  for key in ("val/loss", "val/mpjpe", "val/gtraj", "val/pa_mpjpe", "lr_scale"):
+    assert key in ev, key
+  assert ev == summary["final"]
+  assert json.loads((tmp_path / "config.json").read_text())["train"]["num_steps"] == 2
+  (tmp_path / "bad.jsonl").write_text('{"kind": "train", "step": 1}\nnot json\n')
+  with pytest.raises(ValueError, match="bad.jsonl:2"):
+    train.read_log(tmp_path / "bad.jsonl")
+
+
+def test_configs_load_and_ablations_change_one_thing():
+  names = train.config_names()
+  assert {"frappe", "pressure_only", "smoke", "quickstart", "frappe_no_lsam", "frappe_no_fcam",
+          "frappe_no_contact", "frappe_no_2d"} <= set(names)  # fmt: skip
+  full = train.load_config("frappe").to_dict()
+  assert full["optim"]["learning_rate"] == 5e-5 and full["optim"]["weight_decay"] == 1e-3
+  assert full["data"]["batch_size"] == 64 and full["data"]["window"] == 20
+  assert full["loss"]["weights"] == {"pose": 1.0, "joints3d": 10.0, "proj2d": 5.0, "trans": 1.0,
+                                     "contact": 5.0}  # fmt: skip
+  assert full["model"]["size"] == "published" and full["optim"]["plateau_patience"] == 5
+  pressure = train.load_config("pressure_only").to_dict()
+  assert pressure["loss"]["weights"]["proj2d"] == 0.0 and pressure["model"]["kind"] == "pressure"
+
+  def diff(a, b, prefix=""):
+    out = []
+    for k in a:
+      if isinstance(a[k], dict):
+        out += diff(a[k], b[k], prefix + k + ".")
+      elif a[k] != b[k]:
+        out.append(prefix + k)
+    return out
+
+  expected = {
+    "frappe_no_lsam": ["model.use_lsam"], "frappe_no_fcam": ["model.fusion"],
+    "frappe_no_contact": ["loss.weights.contact"], "frappe_no_2d": ["loss.weights.proj2d"],
+  }
+  for name, fields in expected.items():
+    assert diff(full, train.load_config(name).to_dict()) == fields, name
+  assert train.load_config("quickstart:frappe,notebook").model.kind == "frappe"
+  with pytest.raises(ValueError, match="unknown config"):
+    train.load_config("nope")
+  with pytest.raises(ValueError, match="KIND,SIZE"):
+    train.load_config("quickstart:frappe,huge")
+
+
+def test_config_files_and_overrides(tmp_path):
+  path = tmp_path / "mine.py"
+  path.write_text("from frappe_jax.configs import smoke\n\ndef get_config():\n"
+                  "  c = smoke.get_config()\n  c.train.num_steps = 3\n  return c\n")  # fmt: skip
+  config = train.load_config(str(path))
+  assert config.train.num_steps == 3
+  config = train.apply_overrides(config, ["train.num_steps=7", "optim.learning_rate=2e-3",
+                                          "model.fusion=concat", "optim.freeze=('regressor',)"])
+  assert config.train.num_steps == 7 and config.optim.learning_rate == 2e-3
+  assert config.model.fusion == "concat" and tuple(config.optim.freeze) == ("regressor",)
+  with pytest.raises(ValueError, match="train.nope"):
+    train.apply_overrides(config, ["train.nope=1"])
+  with pytest.raises(ValueError, match="KEY=VALUE"):
+    train.apply_overrides(config, ["train.num_steps"])
+  with pytest.raises(FileNotFoundError, match="missing.py"):
+    train.load_config(str(tmp_path / "missing.py"))
