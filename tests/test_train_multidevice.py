@@ -53,7 +53,7 @@ for n in (1, 8):
                                                   jax.random.key(2), body_model,
                                                   loss_config=loss_config)[0]))
   grads = [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(jax.device_get(grad(
-    jax.device_put(variables["params"], train.NamedSharding(mesh, train.PartitionSpec())))))]
+    jax.device_put(variables["params"], train.replicated(mesh)))))]
   losses = []
   for i in range(3):
     state, m = step(state, train.shard_batch(batch, mesh), jax.random.key(1), body_model)

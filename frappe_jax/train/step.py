@@ -1,0 +1,234 @@
+"""The training state and the one jitted train step: AdamW, plateau, freezing, the non-finite
+guard, data parallel over a one-axis mesh."""
+
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+from frappe_jax import losses
+from frappe_jax.models import batch_inputs
+
+LOSS_FIELDS = ("theta", "transl", "contact", "betas", "cam_R", "mask")
+DATA_AXIS = "data"
+
+
+@struct.dataclass
+class TrainState:
+  """Everything a step changes (a pytree; orbax saves and restores it as is).
+
+  Attributes:
+    step: int32 scalar, steps taken (skipped non-finite ones included).
+    params: the model's parameters.
+    batch_stats: BatchNorm running statistics.
+    opt_state: the optax state of ``Optimizer.tx``.
+    plateau: ``optax.contrib`` reduce-on-plateau state (its ``scale`` multiplies the learning
+      rate; fed the validation loss once per evaluation).
+    nonfinite: int32 scalar, steps whose loss or gradient was not finite (their update skipped).
+  """
+
+  step: jax.Array
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+  plateau: Any
+  nonfinite: jax.Array
+
+
+class Optimizer(NamedTuple):
+  """AdamW (+ clipping, freezing), the plateau rule and the learning-rate schedule of a config."""
+
+  tx: optax.GradientTransformation
+  plateau: optax.GradientTransformation
+  schedule: Callable
+
+
+def _schedule(optim, num_steps):
+  lr, kind = float(optim.learning_rate), optim.schedule
+  warmup = int(optim.warmup_steps)
+  if kind == "constant":
+    if warmup:
+      return optax.linear_schedule(0.0, lr, warmup)  # holds lr after the warmup
+    return optax.constant_schedule(lr)
+  if kind in ("cosine", "warmup_cosine"):
+    end = lr * float(optim.final_lr_factor)
+    return optax.warmup_cosine_decay_schedule(0.0 if warmup else lr, lr, max(warmup, 0),
+                                              max(int(num_steps), warmup + 1), end)  # fmt: skip
+  raise ValueError(f"optim.schedule must be 'constant', 'cosine' or 'warmup_cosine', got {kind!r}")
+
+
+def make_optimizer(optim, num_steps: int, params) -> Optimizer:
+  """The optimizer of ``config.optim`` for ``params`` (whose top-level blocks ``freeze`` names).
+
+  AdamW with decoupled weight decay; ``clip_norm`` clips the global gradient norm first; frozen
+  blocks get a zero update (no decay either). The plateau rule multiplies the learning rate by
+  ``plateau_factor`` after more than ``plateau_patience`` evaluations without a relative
+  improvement of ``plateau_rtol`` (torch's ``ReduceLROnPlateau`` semantics).
+  """
+  schedule = _schedule(optim, num_steps)
+  tx = optax.adamw(schedule, weight_decay=float(optim.weight_decay))
+  if optim.clip_norm is not None:
+    tx = optax.chain(optax.clip_by_global_norm(float(optim.clip_norm)), tx)
+  freeze = tuple(optim.freeze or ())
+  if freeze:
+    unknown = sorted(set(freeze) - set(params))
+    if unknown:
+      raise ValueError(f"optim.freeze names {unknown}, which are no parameter blocks; the "
+                       f"model has {sorted(params)}")  # fmt: skip
+    labels = {k: ("frozen" if k in freeze else "train") for k in params}
+    tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+  # torch's ReduceLROnPlateau (the published code) tolerates ``patience`` evaluations without
+  # improvement and cuts at the next one; optax cuts at the ``patience``-th.
+  plateau = optax.contrib.reduce_on_plateau(
+    factor=float(optim.plateau_factor), patience=int(optim.plateau_patience) + 1,
+    rtol=float(optim.plateau_rtol),
+  )  # fmt: skip
+  return Optimizer(tx, plateau, schedule)
+
+
+def loss_fn(model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config,
+            train: bool = True):  # fmt: skip
+  """The training objective of one batch.
+
+  Args:
+    model: ``PressureNet`` or ``FRAPPE``.
+    params, batch_stats: the model's variables.
+    batch: a DESIGN.md §2.3 batch (pressure stays uint8: the model scales it).
+    rng: the dropout key (unused when ``train`` is False).
+    body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
+    loss_config: ``weights``, ``rho`` and ``pose_representation`` (``config.loss``).
+    train: train mode (dropout, BatchNorm batch statistics over the valid frames).
+
+  Returns:
+    ``(total, (terms, new_batch_stats, pred))``.
+  """
+  variables = {"params": params, "batch_stats": batch_stats}
+  inputs = batch_inputs(model, batch)
+  if train:
+    pred, updates = model.apply(variables, **inputs, train=True, rngs={"dropout": rng},
+                                mutable=["batch_stats"])  # fmt: skip
+    batch_stats = updates["batch_stats"]
+  else:
+    pred = model.apply(variables, **inputs)
+  total, terms = losses.total_loss(
+    pred, batch, dict(loss_config["weights"]), body_model, rho=loss_config["rho"],
+    pose_representation=loss_config["pose_representation"],
+  )  # fmt: skip
+  return total, (terms, batch_stats, pred)
+
+
+def data_mesh(devices=None) -> jax.sharding.Mesh:
+  """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto (STACK.md §5)."""
+  devices = jax.devices() if devices is None else list(devices)
+  return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,),
+                       devices=devices)  # fmt: skip
+
+
+def replicated(mesh):
+  return NamedSharding(mesh, PartitionSpec())
+
+
+def shard_batch(batch: Mapping, mesh, keys=None) -> dict:
+  """This process's part of a global batch -> global arrays sharded along ``B`` over ``mesh``.
+
+  Args:
+    batch: NumPy arrays with leading axis ``B / process_count`` (this process's windows).
+    mesh: from ``data_mesh``; ``B`` must divide by its size.
+    keys: the fields to keep, where present (default: all).
+  """
+  sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+  keys = list(batch) if keys is None else [k for k in keys if k in batch]
+  out = {}
+  for k in keys:
+    x = np.asarray(batch[k])
+    if (x.shape[0] * jax.process_count()) % mesh.size:
+      raise ValueError(f"the global batch ({x.shape[0] * jax.process_count()} windows) must divide"
+                       f" by the number of devices ({mesh.size})")  # fmt: skip
+    out[k] = jax.make_array_from_process_local_data(sharding, x)
+  return out
+
+
+def step_keys(model) -> tuple[str, ...]:
+  """The batch fields ``train_step`` reads for ``model`` (the rest stay on the host)."""
+  image = ("image_features", "frames") if type(model).__name__ == "FRAPPE" else ()
+  return ("pressure",) + image + LOSS_FIELDS
+
+
+def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
+  """``train_step(state, batch, rng, body_model) -> (state, metrics)``, jitted, state donated.
+
+  ``rng`` is the run's dropout key: each step folds in ``state.step``, so a resumed run draws
+  the same dropout masks as an uninterrupted one. A non-finite loss or gradient norm leaves
+  params, optimizer state and batch statistics unchanged and counts in ``state.nonfinite``
+  (``optax.apply_if_finite`` semantics; ``step`` still advances). ``metrics``: ``loss``,
+  ``loss/<term>`` for every term of ``losses.TERMS``, ``grad_norm`` (before clipping), ``lr``
+  (schedule times plateau scale) and ``finite``.
+
+  With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
+  """
+  loss_config = {k: loss_config[k] for k in ("weights", "rho", "pose_representation")}
+
+  def train_step(state, batch, rng, body_model):
+    key = jax.random.fold_in(rng, state.step)
+    grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
+    (total, (terms, batch_stats, _)), grads = grad_fn(
+      model, state.params, state.batch_stats, batch, key, body_model, loss_config=loss_config
+    )
+    grad_norm = optax.tree.norm(grads)
+    updates, opt_state = optimizer.tx.update(grads, state.opt_state, state.params)
+    scale = state.plateau.scale
+    updates = jax.tree.map(lambda u: (u * scale).astype(u.dtype), updates)
+    finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
+
+    def keep(new, old):
+      return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+
+    state = state.replace(
+      step=state.step + 1,
+      params=keep(optax.apply_updates(state.params, updates), state.params),
+      opt_state=keep(opt_state, state.opt_state),
+      batch_stats=keep(batch_stats, state.batch_stats),
+      nonfinite=state.nonfinite + (~finite).astype(jnp.int32),
+    )
+    out = {"loss": total, **{f"loss/{k}": v for k, v in terms.items()},
+           "grad_norm": grad_norm, "lr": optimizer.schedule(state.step - 1) * scale,
+           "finite": finite}  # fmt: skip
+    return state, out
+
+  if mesh is None:
+    return jax.jit(train_step, donate_argnums=(0,))
+  repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+  return jax.jit(train_step, donate_argnums=(0,), in_shardings=(repl, data, repl, repl),
+                 out_shardings=(repl, repl))  # fmt: skip
+
+
+def init_variables(model, example_batch, seed: int) -> dict:
+  """``model.init`` (jitted) on one window of ``example_batch`` with ``jax.random.key(seed)``."""
+  one = {k: np.asarray(v)[:1] for k, v in batch_inputs(model, example_batch).items()}
+  params_key, dropout_key = jax.random.split(jax.random.key(seed))
+  variables = jax.jit(model.init)({"params": params_key, "dropout": dropout_key}, **one)
+  return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+
+def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
+  """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``)."""
+  params = variables["params"]
+  state = TrainState(
+    step=jnp.zeros((), jnp.int32), params=params, batch_stats=variables["batch_stats"],
+    opt_state=optimizer.tx.init(params), plateau=optimizer.plateau.init(params),
+    nonfinite=jnp.zeros((), jnp.int32),
+  )  # fmt: skip
+  return state if mesh is None else jax.device_put(state, replicated(mesh))
+
+
+def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:
+  """Feed one validation loss to the reduce-on-plateau rule (patience counts these calls)."""
+  _, plateau = optimizer.plateau.update(updates=state.params, state=state.plateau,
+                                        value=jnp.asarray(value, jnp.float32))  # fmt: skip
+  return state.replace(plateau=plateau)
