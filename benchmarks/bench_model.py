@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from _common import emit_json, print_table, time_jitted  # noqa: E402
 from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
+from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.models import (  # noqa: E402
   batch_inputs,
   build_model,
@@ -35,24 +36,6 @@ from frappe_jax.models import (  # noqa: E402
 
 FRAME_SHAPE = (160, 120)
 FEATURE_DIM = 2048
-
-
-def make_batch(b, t, seed=0):
-  """A random DESIGN.md §2.3 batch; the last window is half padding."""
-  rng = np.random.default_rng(seed)
-  mask = np.ones((b, t), bool)
-  mask[-1, t // 2 :] = False
-  batch = {
-    "pressure": rng.integers(0, 256, (b, t) + FRAME_SHAPE).astype(np.uint8),
-    "image_features": rng.normal(size=(b, t, FEATURE_DIM)).astype(np.float32),
-    "theta": rng.normal(scale=0.3, size=(b, t, 24, 3)).astype(np.float32),
-    "transl": rng.normal(scale=0.3, size=(b, t, 3)).astype(np.float32),
-    "contact": (rng.random((b, t, 10)) < 0.3).astype(np.float32),
-    "betas": rng.normal(scale=0.5, size=(b, 10)).astype(np.float32),
-    "cam_R": np.broadcast_to(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32), (b, 3, 3)),
-    "mask": mask,
-  }
-  return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
 def bench(size, kind, batch, body_model, runs):
@@ -113,7 +96,9 @@ def main(argv=None):
   for size in sizes:
     for kind in ("pressure", "frappe"):
       print(param_table(model_config(size, kind), FRAME_SHAPE, FEATURE_DIM, depth=1), "\n")
-  batch, body_model = make_batch(b, args.window), builtin_body_model()
+  batch = {k: jnp.asarray(v) for k, v in pipeline.random_batch(
+    b, args.window, FRAME_SHAPE, feature_dim=FEATURE_DIM).items()}
+  body_model = builtin_body_model()
   rows = [bench(s, k, batch, body_model, args.runs) for s in sizes for k in ("pressure", "frappe")]
   print(f"batch {b} x {args.window} frames of {FRAME_SHAPE}, features {FEATURE_DIM}, "
         f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})")  # fmt: skip

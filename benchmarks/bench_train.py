@@ -31,31 +31,15 @@ from frappe_jax import train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.configs import quickstart, smoke  # noqa: E402
 from frappe_jax.configs._base import base_config  # noqa: E402
+from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.models import build_model, param_counts  # noqa: E402
 
 FEATURES = 256  # the synthetic features' width (frappe_jax.render.encoder)
 
 
-def make_batch(b, t, frame_shape, seed=0):
-  """A random §2.3 batch; the last window is half padding, a third of the labels in contact."""
-  rng = np.random.default_rng(seed)
-  mask = np.ones((b, t), bool)
-  mask[-1, t // 2 :] = False
-  return {
-    "pressure": rng.integers(0, 256, (b, t, *frame_shape)).astype(np.uint8),
-    "image_features": rng.normal(size=(b, t, FEATURES)).astype(np.float32),
-    "theta": rng.normal(scale=0.3, size=(b, t, 24, 3)).astype(np.float32),
-    "transl": rng.normal(scale=0.3, size=(b, t, 3)).astype(np.float32),
-    "contact": (rng.random((b, t, 10)) < 0.3).astype(np.float32),
-    "betas": rng.normal(scale=0.5, size=(b, 10)).astype(np.float32),
-    "cam_R": np.broadcast_to(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32), (b, 3, 3)),
-    "mask": mask,
-  }
-
-
 def bench(name, config, b, t, frame_shape, body_model, runs):
   model = build_model(config.model)
-  batch = make_batch(b, t, frame_shape)
+  batch = pipeline.random_batch(b, t, frame_shape, feature_dim=FEATURES)
   mesh = train.data_mesh()
   start = time.perf_counter()
   variables = train.init_variables(model, batch, 0)

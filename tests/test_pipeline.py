@@ -307,3 +307,21 @@ def test_neighbouring_seeds_do_not_share_epochs(prepared):
   half = len(a) // 2
   assert sorted(a[:half]) == sorted(a[half:])  # each epoch covers every window once
   assert a[half:] != b[:half]  # epoch 2 of seed 0 is not epoch 1 of seed 1
+
+
+def test_random_batch_layout_and_padding():
+  from frappe_jax.data.pipeline import random_batch
+
+  b = random_batch(3, 5, (4, 6), feature_dim=7, lengths=[5, 2, 0], seed=1)
+  shapes = {k: v.shape for k, v in b.items()}
+  assert shapes == {"pressure": (3, 5, 4, 6), "theta": (3, 5, 24, 3), "transl": (3, 5, 3),
+                    "contact": (3, 5, 10), "betas": (3, 10), "cam_R": (3, 3, 3), "mask": (3, 5),
+                    "seq_id": (3,), "start": (3,), "image_features": (3, 5, 7)}  # fmt: skip
+  assert b["pressure"].dtype == np.uint8 and b["mask"].dtype == bool
+  np.testing.assert_array_equal(b["mask"].sum(1), [5, 2, 0])
+  for k in ("pressure", "theta", "transl", "contact", "image_features"):
+    assert not np.any(b[k][~b["mask"]]), k  # padding is zero
+    assert np.any(b[k][b["mask"]]), k
+  np.testing.assert_array_equal(random_batch(2, 4, (3, 3))["mask"].sum(1), [4, 2])
+  with pytest.raises(ValueError, match="lengths"):
+    random_batch(2, 4, (3, 3), lengths=[1, 2, 3])

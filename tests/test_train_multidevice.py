@@ -21,24 +21,14 @@ import jax, jax.numpy as jnp, numpy as np
 from frappe_jax import train
 from frappe_jax.body import builtin_body_model
 from frappe_jax.configs import smoke
+from frappe_jax.data import pipeline
 from frappe_jax.models import build_model
 
 assert len(jax.devices()) == 8, jax.devices()
 config = smoke.get_config()
 model = build_model(config.model)
-rng = np.random.default_rng(0)
-B, T, H, W, F = 8, 4, 16, 12, 10
-mask = np.arange(T)[None] < np.array([4, 4, 3, 4, 2, 4, 4, 1])[:, None]
-batch = {
-  "pressure": (rng.integers(0, 256, (B, T, H, W)) * mask[..., None, None]).astype(np.uint8),
-  "image_features": rng.normal(size=(B, T, F)).astype(np.float32),
-  "theta": rng.normal(scale=0.3, size=(B, T, 24, 3)).astype(np.float32),
-  "transl": rng.normal(scale=0.3, size=(B, T, 3)).astype(np.float32),
-  "contact": (rng.random((B, T, 10)) < 0.5).astype(np.float32),
-  "betas": rng.normal(scale=0.5, size=(B, 10)).astype(np.float32),
-  "cam_R": np.broadcast_to(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32), (B, 3, 3)),
-  "mask": mask,
-}
+batch = pipeline.random_batch(8, 4, (16, 12), feature_dim=10,
+                             lengths=[4, 4, 3, 4, 2, 4, 4, 1])
 body_model = builtin_body_model()
 variables = train.init_variables(model, batch, 0)
 out = {}

@@ -470,3 +470,55 @@ def make_eval_windows(dataset, split="val", window=20, stride=10,
   padded = -(-len(source) // batch_size) * batch_size
   indices = np.where(np.arange(padded) < len(source), np.arange(padded), -1)
   return grain.MapDataset.source(indices).batch(batch_size).map(source.read)
+
+
+# World -> camera rotation of the default frontal camera (DESIGN.md §1): x -> x, z -> -y, y -> z.
+_FRONTAL_R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)
+
+
+def random_batch(batch_size, window, frame_shape, *, feature_dim=None, lengths=None,
+                 seed=0) -> dict:  # fmt: skip
+  """A random batch of the DESIGN.md §2.3 layout, for shapes, benchmarks and tests.
+
+  Values are noise of plausible scale, not motion: pressure uniform uint8, poses ~N(0, 0.3) rad,
+  translations ~N(0, 0.3) m, a third of the contact labels set, betas ~N(0, 0.5), the default
+  frontal camera. Padded frames are zero with ``mask`` False.
+
+  Args:
+    batch_size, window: ``B`` and ``T``.
+    frame_shape: ``(H, W)`` of the pressure frames.
+    feature_dim: adds ``image_features`` ``(B, T, F)`` when given.
+    lengths: ``(B,)`` valid frames per window (default: all ``T``, the last window half).
+    seed: the NumPy seed.
+
+  Returns:
+    A dict of NumPy arrays.
+  """
+  rng = np.random.default_rng(seed)
+  b, t = int(batch_size), int(window)
+  if lengths is None:
+    lengths = np.full(b, t)
+    lengths[-1] = t // 2
+  lengths = np.asarray(lengths)
+  if lengths.shape != (b,):
+    raise ValueError(f"lengths must have shape ({b},), got {lengths.shape}")
+  mask = np.arange(t)[None] < lengths[:, None]
+
+  def per_frame(x):  # zero on padded frames
+    return x * mask.reshape(mask.shape + (1,) * (x.ndim - 2))
+
+  batch = {
+    "pressure": per_frame(rng.integers(0, 256, (b, t, *frame_shape))).astype(np.uint8),
+    "theta": per_frame(rng.normal(scale=0.3, size=(b, t, NUM_JOINTS, 3))).astype(np.float32),
+    "transl": per_frame(rng.normal(scale=0.3, size=(b, t, 3))).astype(np.float32),
+    "contact": per_frame(rng.random((b, t, NUM_CONTACT)) < 0.3).astype(np.float32),
+    "betas": rng.normal(scale=0.5, size=(b, NUM_BETAS)).astype(np.float32),
+    "cam_R": np.broadcast_to(_FRONTAL_R, (b, 3, 3)).copy(),
+    "mask": mask,
+    "seq_id": np.arange(b, dtype=np.int32),
+    "start": np.zeros(b, np.int32),
+  }  # fmt: skip
+  if feature_dim is not None:
+    features = rng.normal(size=(b, t, int(feature_dim)))
+    batch["image_features"] = per_frame(features).astype(np.float32)
+  return batch
