@@ -9,7 +9,7 @@ and a cosine decay, gradients clipped at norm 1.
 from frappe_jax.configs import smoke
 from frappe_jax.configs._base import base_config
 
-STEPS = {"default": 400, "notebook": 60, "smoke": 4}
+STEPS = {"default": 400, "notebook": 90, "smoke": 4}
 
 
 def get_config(arg: str = "pressure,default"):

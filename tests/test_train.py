@@ -229,8 +229,14 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   parted = tmp_path / "parted"
   first = train.train(config, parted, data=dataset.path, progress=False, stop_after=4)
   assert first["steps"] == 4
+  stored = (parted / "config.json").read_text()
   with pytest.raises(ValueError, match="--resume"):
     train.train(config, parted, data=dataset.path, progress=False)
+  other = _config(num_steps=6, eval_every=2, log_every=1)
+  other.data.batch_size = 2  # another batch order: the saved iterator position means nothing
+  with pytest.raises(ValueError, match="data.batch_size"):
+    train.train(other, parted, data=dataset.path, progress=False, resume=True)
+  assert (parted / "config.json").read_text() == stored  # refused runs leave it alone
   # A save killed half-way leaves an orbax temporary directory: it must be ignored.
   junk = parted / "checkpoints" / "6.orbax-checkpoint-tmp"
   junk.mkdir()

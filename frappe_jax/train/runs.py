@@ -195,15 +195,18 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
   t0 = time.perf_counter()
   workdir = os.path.abspath(workdir)
   run = build_run(config, workdir, data=data, out=out)
+  manager = run.manager()
+  latest = manager.latest_step()
+  if latest is not None:
+    if not resume:
+      raise ValueError(f"{workdir} already holds checkpoints (latest step {latest}); pass "
+                       f"--resume to continue, or use another --workdir")  # fmt: skip
+    _check_resumable(stored_config(workdir), config, workdir)
+  # Only now: a refused run must not overwrite the stored config of the run it was refused.
   config = save_config(config, workdir, data or config.data.path)
   tr = config.train
   num_steps, eval_every, log_every = int(tr.num_steps), int(tr.eval_every), int(tr.log_every)
-  manager = run.manager()
   iterator = run.iterator()
-  latest = manager.latest_step()
-  if latest is not None and not resume:
-    raise ValueError(f"{workdir} already holds checkpoints (latest step {latest}); pass --resume "
-                     f"to continue, or use another --workdir")  # fmt: skip
   state = run.fresh_state() if latest is None else run.restore(manager, latest, iterator)
   start = int(state.step)
   if latest is not None:
@@ -244,6 +247,26 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
              "params": param_counts(state.params)["total"], "state": state, "run": run}  # fmt: skip
   manager.close()
   return summary
+
+
+# What a checkpoint's state and data-iterator position depend on: these must not change on resume.
+RESUME_FIXED = ("model", "init_pose", "body_model", "data.window", "data.stride",
+                "data.batch_size", "data.seed", "data.worker_count", "optim.freeze", "train.seed")
+
+
+def _check_resumable(stored, config, workdir) -> None:
+  """Refuse to resume with a config whose model or data order differs from the stored run's."""
+
+  def plain(c, key):
+    node = json.loads(c.to_json())
+    for part in key.split("."):
+      node = node.get(part) if isinstance(node, dict) else None
+    return node
+
+  changed = [k for k in RESUME_FIXED if plain(stored, k) != plain(config, k)]
+  if changed:
+    raise ValueError(f"cannot resume {workdir}: {', '.join(changed)} differ from its config.json "
+                     f"(the checkpoint was made with them); start a new --workdir instead")
 
 
 def _evaluate_during_training(run, state, log, step):
