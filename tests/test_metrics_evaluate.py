@@ -149,6 +149,29 @@ def test_evaluate_equals_pooled_metrics(data):
   assert hum["E_cop"].mean == 0.0
 
 
+def test_joint_subset_drops_the_hands(data):
+  """``joints=22``: the joint-error columns over the losses' 22 joints, against the metrics."""
+  model, pred, gt, *_ = data
+  (pj, _, _), masks = _direct(model, pred)
+  (gj, _, _), _ = _direct(model, gt)
+  rep = M.evaluate(model, pred, gt, joints=22, tables=("pressure_only", "trajectory"), chunk=CHUNK)
+  kw = {"return_valid": True, "joints": 22}
+  runs = list(zip(pj, gj, masks))
+  for col, fn in (("MPJPE", M.mpjpe), ("PMPJPE", M.pa_mpjpe), ("GMPJPE", M.gmpjpe)):
+    want = _pooled([fn(p, g, m, **kw) for p, g, m in runs])
+    np.testing.assert_allclose(rep.tables["pressure_only"][col].mean, want[0], rtol=2e-5)
+  want = _pooled([M.jitter(p, m, **kw) for p, _, m in runs])
+  np.testing.assert_allclose(rep.tables["trajectory"]["Jitter"].mean, want[0], rtol=2e-5)
+  full = M.evaluate(model, pred, gt, tables=("pressure_only",), chunk=CHUNK)
+  assert abs(full.tables["pressure_only"]["MPJPE"].mean
+             - rep.tables["pressure_only"]["MPJPE"].mean) > 1e-3  # the hands did count
+  # GTraj is the root's: the same either way.
+  np.testing.assert_allclose(full.tables["pressure_only"]["GTraj"].mean,
+                             rep.tables["pressure_only"]["GTraj"].mean, rtol=1e-6)
+  with pytest.raises(ValueError, match="joints"):
+    M.evaluate(model, pred, gt, joints=30, tables=("pressure_only",), chunk=CHUNK)
+
+
 def test_report_dict_markdown_and_na(data):
   model, pred, gt, contact, _ = data
   rep = M.evaluate(model, pred, gt, contact=contact, chunk=CHUNK, synthetic=True,

@@ -62,9 +62,10 @@ def _root(joints, root, name):
   return jnp.moveaxis(c.root_point(c.components(c.points(name, joints)), root), 0, -1)
 
 
-@c.jitted("root", "rte_normalize", "chunking", "segment", "fps")
+@c.jitted("root", "rte_normalize", "chunking", "segment", "fps", "joints")
 def joint_metrics(pred, target, mask=None, *, contact=None, pred_feet=None, target_feet=None,
-                  root=0, rte_normalize=None, chunking="wham", segment=100, fps=c.FPS):  # fmt: skip
+                  root=0, rte_normalize=None, chunking="wham", segment=100, fps=c.FPS,
+                  joints=None):  # fmt: skip
   """Every joint-based metric of the tables in one traceable pass (jit it once per shape).
 
   Args:
@@ -79,26 +80,30 @@ def joint_metrics(pred, target, mask=None, *, contact=None, pred_feet=None, targ
     chunking: W/WA-MPJPE remainder handling (``"wham"`` or ``"tram"``).
     segment: W/WA-MPJPE segment length.
     fps: frame rate of Accel and Jitter.
+    joints: the joints of MPJPE, PA-MPJPE, GMPJPE, W-/WA-MPJPE and Jitter: None (all), an int
+      ``n`` (the first ``n``; 22 drops SMPL's hands, as the losses do) or a tuple of indices.
+      The lower-body columns keep their own joints; Accel, GTraj and RTE use every joint / the root.
 
   Returns:
     ``{name: (values, valid)}`` with names ``mpjpe, lower_mpjpe, pa_mpjpe, lower_pa_mpjpe,
     gtraj, gmpjpe, accel, wmpjpe, wampjpe, rte, jitter`` (+ ``wbce``, ``fs``).
   """
   kw = {"return_valid": True}
+  j = {"joints": joints}
   out = {
-    "mpjpe": mpjpe(pred, target, mask, root=root, **kw),
+    "mpjpe": mpjpe(pred, target, mask, root=root, **j, **kw),
     "lower_mpjpe": lower_body_mpjpe(pred, target, mask, root=root, **kw),
-    "pa_mpjpe": pa_mpjpe(pred, target, mask, **kw),
+    "pa_mpjpe": pa_mpjpe(pred, target, mask, **j, **kw),
     "lower_pa_mpjpe": lower_body_pa_mpjpe(pred, target, mask, **kw),
     "gtraj": gtraj(pred, target, mask, root=root, **kw),
-    "gmpjpe": gmpjpe(pred, target, mask, **kw),
+    "gmpjpe": gmpjpe(pred, target, mask, **j, **kw),
     "accel": accel_error(pred, target, mask, root=root, fps=fps, **kw),
-    "wmpjpe": wmpjpe(pred, target, mask, segment=segment, chunking=chunking, **kw),
-    "wampjpe": wampjpe(pred, target, mask, segment=segment, chunking=chunking, **kw),
+    "wmpjpe": wmpjpe(pred, target, mask, segment=segment, chunking=chunking, **j, **kw),
+    "wampjpe": wampjpe(pred, target, mask, segment=segment, chunking=chunking, **j, **kw),
     "rte": rte(
       _root(pred, root, "pred"), _root(target, root, "target"), mask, normalize=rte_normalize, **kw
     ),
-    "jitter": jitter(pred, mask, fps=fps, **kw),
+    "jitter": jitter(pred, mask, fps=fps, **j, **kw),
   }
   if contact is not None:
     out["wbce"] = wbce(pred, contact, mask, **kw)
@@ -280,12 +285,12 @@ def _body_chunk(model, pred, gt, mask, pressure, cop, threshold, *, root, vertic
 
 
 # The one program per bucket length (a plain jit, so tests can count its compiles).
-@functools.partial(jax.jit, static_argnames=("root", "rte_normalize", "chunking"))
+@functools.partial(jax.jit, static_argnames=("root", "rte_normalize", "chunking", "joints"))
 def _sequence_pass(pred, target, mask, contact, pred_feet, target_feet, *, root, rte_normalize,
-                   chunking):  # fmt: skip
+                   chunking, joints):  # fmt: skip
   return joint_metrics(pred, target, mask, contact=contact, pred_feet=pred_feet,
                        target_feet=target_feet, root=root, rte_normalize=rte_normalize,
-                       chunking=chunking)  # fmt: skip
+                       chunking=chunking, joints=joints)  # fmt: skip
 
 
 @jax.jit
@@ -332,6 +337,7 @@ def evaluate(
   humanoid=None,
   tables: Sequence[str] = tuple(TABLES),
   root=0,
+  joints=None,
   fs_points: str = "vertices",
   rte_normalize=None,
   chunking: str = "wham",
@@ -361,6 +367,8 @@ def evaluate(
       gives completeness; ``cop`` (per sequence ``(T, 2)``) replaces the mat's CoP in E_cop.
     tables: which tables to build (keys of ``TABLES``).
     root: root joint(s) for MPJPE, Accel, GTraj, RTE and PVE (0: pelvis; ``(1, 2)``: WHAM).
+    joints: the joints of the joint-error columns (``joint_metrics``): None (all 24) or 22 (the
+      losses' joints, SMPL's hands dropped), or a tuple of indices.
     fs_points: ``"vertices"`` (the model's 4 foot vertices, default) or ``"joints"`` (7, 8, 10, 11).
     rte_normalize: None (mm, MotionPRO) or ``"path_length"`` (WHAM %).
     chunking: W/WA-MPJPE remainder handling, ``"wham"`` or ``"tram"``.
@@ -393,6 +401,8 @@ def evaluate(
     raise ValueError("pressure needs a mat geometry (geometry=...)")
   geometry = None if geometry is None else mat.get_geometry(geometry)
   root = root if isinstance(root, (int, np.integer)) else tuple(int(r) for r in root)
+  if joints is not None:
+    joints = int(joints) if isinstance(joints, (int, np.integer)) else tuple(int(j) for j in joints)
   humanoid = dict(humanoid or {})
   robot = _per_sequence(humanoid.get("robot_joints"), n_seq, "humanoid['robot_joints']")
   robot_cop = _per_sequence(humanoid.get("cop"), n_seq, "humanoid['cop']")
@@ -459,7 +469,7 @@ def evaluate(
         fp, fg = jp[:, list(c.FOOT_JOINTS)], jg[:, list(c.FOOT_JOINTS)]
       fp, fg = pad_frames(fp, length)[0], pad_frames(fg, length)[0]
     res = _sequence_pass(jp_b, jg_b, mask, lab, fp, fg, root=root, rte_normalize=rte_normalize,
-                         chunking=chunking)  # fmt: skip
+                         chunking=chunking, joints=joints)  # fmt: skip
     for key, (values, valid) in res.items():
       if key in keys:
         acc.add(key, values, valid)
