@@ -128,3 +128,34 @@ def test_quickstart_at_smoke_size(tmp_path):
   (tmp_path / "mine" / "keep.txt").write_text("x")
   r = _run("quickstart", "--size", "smoke", "--workdir", str(tmp_path / "mine"), cwd=tmp_path)
   assert r.returncode == 2 and "not empty" in r.stderr
+
+
+def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(tmp_path):
+  """SIGKILL while checkpoints are being written (one per step), then ``--resume``."""
+  import signal
+  import time
+
+  raw, work = tmp_path / "raw", tmp_path / "run"
+  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions",
+           "stand", "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  args = ["train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), "--set",
+          "train.num_steps=16", "--set", "train.eval_every=1"]
+  proc = subprocess.Popen([sys.executable, "-m", "frappe_jax.cli", *args], cwd=tmp_path,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  deadline = time.monotonic() + 300
+  try:
+    while time.monotonic() < deadline and proc.poll() is None:
+      steps = [p for p in (work / "checkpoints").glob("*") if p.name.split(".")[0].isdigit()]
+      if len(steps) >= 2:
+        break
+      time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+  finally:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+  r = _run("train", "--workdir", str(work), "--resume", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "resumed" in r.stdout and "trained 16 steps" in r.stdout
+  records = [json.loads(line) for line in (work / "log.jsonl").read_text().splitlines()]
+  assert [x["step"] for x in records if x["kind"] == "train"] == list(range(1, 17))
