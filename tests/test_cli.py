@@ -76,11 +76,17 @@ def test_synth_then_prepare_end_to_end(tmp_path):
   assert r.returncode == 2 and "ROWSxCOLS@CELL" in r.stderr
 
 
-def test_train_resume_eval_at_smoke_size(tmp_path):
-  raw, work = tmp_path / "raw", tmp_path / "run"
-  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions",
-           "stand,walk", "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)
+def _tiny_raw(tmp_path, motions):
+  """A SYNTHETIC raw dataset: 6 subjects of 0.5 s on a 16 x 12 mat, features but no frames."""
+  raw = tmp_path / "raw"
+  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions", motions,
+           "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)  # fmt: skip
   assert r.returncode == 0, r.stderr
+  return raw
+
+
+def test_train_resume_eval_at_smoke_size(tmp_path):
+  raw, work = _tiny_raw(tmp_path, "stand,walk"), tmp_path / "run"
   # A raw dataset root is prepared into the workdir on first use.
   r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
   assert r.returncode == 0, r.stderr
@@ -135,10 +141,7 @@ def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(tmp
   import signal
   import time
 
-  raw, work = tmp_path / "raw", tmp_path / "run"
-  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions",
-           "stand", "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)
-  assert r.returncode == 0, r.stderr
+  raw, work = _tiny_raw(tmp_path, "stand"), tmp_path / "run"
   args = ["train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), "--set",
           "train.num_steps=16", "--set", "train.eval_every=1"]
   proc = subprocess.Popen([sys.executable, "-m", "frappe_jax.cli", *args], cwd=tmp_path,
