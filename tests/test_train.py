@@ -126,11 +126,18 @@ def test_frozen_blocks_get_no_update(run):
   opt = train.make_optimizer(config.optim, 10, run.initial["params"])
   step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
   state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt, run.mesh)
-  before = jax.device_get(state.params)
-  state, _ = step(state, _batch(run), jax.random.key(0), run.body_model)
-  after = jax.device_get(state.params)
-  assert _leaves_equal(before["pressure_encoder"], after["pressure_encoder"])
-  assert not _leaves_equal(before["regressor"], after["regressor"])
+  before = jax.device_get(state)
+  state, m = step(state, _batch(run), jax.random.key(0), run.body_model)
+  after = jax.device_get(state)
+  assert _leaves_equal(before.params["pressure_encoder"], after.params["pressure_encoder"])
+  assert not _leaves_equal(before.params["regressor"], after.params["regressor"])
+  # No running statistics either: the frozen encoder's eval output must not drift.
+  enc = "pressure_encoder"
+  assert _leaves_equal(before.batch_stats[enc], after.batch_stats[enc])
+  # The gradient norm is the trained blocks' only: below the same step's norm unfrozen.
+  _, full = run.train_step(run.fresh_state(), _batch(run), jax.random.key(0), run.body_model)
+  assert 0 < float(m["grad_norm"]) < float(full["grad_norm"])
+  np.testing.assert_allclose(float(m["loss"]), float(full["loss"]), rtol=1e-6)
   config.optim.freeze = ("no_such_block",)
   with pytest.raises(ValueError, match="no_such_block"):
     train.make_optimizer(config.optim, 10, run.initial["params"])
@@ -149,6 +156,17 @@ def test_schedules_and_plateau(run):
   # Patience 2 counts evaluations, as torch's ReduceLROnPlateau: a flat validation loss (the first
   # call sets the best value) is tolerated twice and halves the scale at the third; an
   # improvement resets the count.
+  # The logged learning rate is the one the update used: a skipped step does not advance the
+  # schedule (its count lives in the optimizer state that the guard holds back).
+  step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
+  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt, run.mesh)
+  batch = dict(_batch(run))
+  bad = dict(batch, transl=batch["transl"].at[0, 0, 0].set(jnp.nan))
+  lrs = []
+  for b in (bad, batch, batch):
+    state, m = step(state, b, jax.random.key(0), run.body_model)
+    lrs.append(float(m["lr"]))
+  np.testing.assert_allclose(lrs, [0.0, 0.0, 2.5e-3], atol=1e-9)
   state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt)
   scales = []
   for value in (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5):
@@ -227,8 +245,9 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   config = _config(num_steps=6, eval_every=2, log_every=1)
   straight = train.train(config, tmp_path / "straight", data=dataset.path, progress=False)
   parted = tmp_path / "parted"
-  first = train.train(config, parted, data=dataset.path, progress=False, stop_after=4)
-  assert first["steps"] == 4
+  # Stopped between two evaluations (step 3 of eval_every 2), as an interruption would be.
+  first = train.train(config, parted, data=dataset.path, progress=False, stop_after=3)
+  assert first["steps"] == 3
   stored = (parted / "config.json").read_text()
   with pytest.raises(ValueError, match="--resume"):
     train.train(config, parted, data=dataset.path, progress=False)
@@ -238,7 +257,7 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
     train.train(other, parted, data=dataset.path, progress=False, resume=True)
   assert (parted / "config.json").read_text() == stored  # refused runs leave it alone
   # A save killed half-way leaves an orbax temporary directory: it must be ignored.
-  junk = parted / "checkpoints" / "6.orbax-checkpoint-tmp"
+  junk = parted / "checkpoints" / "4.orbax-checkpoint-tmp"
   junk.mkdir()
   (junk / "_CHECKPOINT_METADATA").write_text("{")
   second = train.train(config, parted, data=dataset.path, progress=False, resume=True)
@@ -251,6 +270,7 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   straight_log = train.read_log(tmp_path / "straight" / "log.jsonl")
   assert steps == [(r["kind"], r["step"]) for r in straight_log]
   assert [s for k, s in steps if k == "train"] == [1, 2, 3, 4, 5, 6]
+  assert [s for k, s in steps if k == "eval"] == [2, 4, 6]
   assert os.listdir(parted / "tensorboard")
 
 
@@ -271,6 +291,14 @@ def test_log_schema(dataset, tmp_path):
   (tmp_path / "bad.jsonl").write_text('{"kind": "train", "step": 1}\nnot json\n')
   with pytest.raises(ValueError, match="bad.jsonl:2"):
     train.read_log(tmp_path / "bad.jsonl")
+
+
+def test_evaluation_settings_are_checked_before_training(dataset, tmp_path):
+  with pytest.raises(ValueError, match="best_metric 'val/pve'"):
+    train.build_run(_config(best_metric="val/pve"), tmp_path, data=dataset.path)  # fusion table
+  assert train.build_run(_config(best_metric="val/mpjpe"), tmp_path, data=dataset.path)
+  with pytest.raises(ValueError, match="eval_tables"):
+    train.build_run(_config(eval_tables=("humanoid",)), tmp_path, data=dataset.path)
 
 
 def test_configs_load_and_ablations_change_one_thing():

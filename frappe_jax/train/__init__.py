@@ -20,7 +20,14 @@ A run's work directory::
 
 from frappe_jax._log import read_log
 
-from .config import apply_overrides, config_names, load_config, save_config, stored_config
+from .config import (
+  apply_overrides,
+  config_names,
+  load_config,
+  resolve_config,
+  save_config,
+  stored_config,
+)
 from .evaluation import (
   SequencePredictions,
   baseline_predictions,
@@ -63,6 +70,7 @@ from .step import (
   plateau_update,
   replicated,
   shard_batch,
+  shard_global_batch,
   step_keys,
 )
 
@@ -73,6 +81,7 @@ __all__ = [
   "create_state", "data_mesh", "evaluate_workdir", "flat_metrics", "init_variables", "load_body",
   "load_config", "loss_fn", "make_eval_step", "make_optimizer", "make_train_step", "mat_center",
   "model_for", "open_dataset", "owner_starts", "plateau_update", "predict_split", "quickstart",
-  "read_log", "replicated", "report_of", "restore_variables", "save_config", "sequence_rows",
-  "shard_batch", "step_keys", "stored_config", "targets", "train",
+  "read_log", "replicated", "report_of", "resolve_config", "restore_variables", "save_config",
+  "sequence_rows", "shard_batch", "shard_global_batch", "step_keys", "stored_config", "targets",
+  "train",
 ]

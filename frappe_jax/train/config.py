@@ -78,14 +78,19 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides) -> ml_collecti
   return config
 
 
-def save_config(config, workdir, data_path) -> ml_collections.ConfigDict:
-  """Write ``config`` (its data path made absolute) to ``<workdir>/config.json``; return it."""
-  stored = ml_collections.ConfigDict(config.to_dict())
-  stored.data.path = os.path.abspath(data_path) if data_path else stored.data.path
+def resolve_config(config, data_path=None) -> ml_collections.ConfigDict:
+  """A copy of ``config`` with ``data.path`` replaced by ``data_path`` (when given), absolute."""
+  resolved = ml_collections.ConfigDict(config.to_dict())
+  path = data_path or resolved.data.path
+  resolved.data.path = os.path.abspath(path) if path else path
+  return resolved
+
+
+def save_config(config, workdir) -> None:
+  """Write ``config`` to ``<workdir>/config.json`` (atomically; process 0 of a multi-host run)."""
   if jax.process_index() == 0:
     _files.atomic_write_bytes(os.path.join(workdir, "config.json"),
-                              stored.to_json(indent=2).encode())  # fmt: skip
-  return stored
+                              config.to_json(indent=2).encode())  # fmt: skip
 
 
 def stored_config(workdir) -> ml_collections.ConfigDict:

@@ -14,7 +14,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from frappe_jax import body, mat, metrics
 from frappe_jax.data import pipeline
 
-from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_batch
+from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
 
 def owner_starts(frames, length, window: int, stride: int) -> np.ndarray:
   """The start of the window that owns each frame: the one in which it is most central.
@@ -99,11 +99,8 @@ def predict_split(eval_step, variables, dataset, body_model, *, split="val", win
   loss_sum, term_sums, frames_sum = 0.0, {}, 0
   batches = pipeline.make_eval_windows(dataset, split=split, window=window, stride=stride,
                                        batch_size=batch_size)  # fmt: skip
-  pid, count = jax.process_index(), jax.process_count()
-  per_process = batch_size // count
   for batch in batches.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=2)):
-    part = {k: v[pid * per_process:(pid + 1) * per_process] for k, v in batch.items()}
-    r, t, loss, terms, n = eval_step(variables, shard_batch(part, mesh, keys), body_model)
+    r, t, loss, terms, n = eval_step(variables, shard_global_batch(batch, mesh, keys), body_model)
     r, t = (np.asarray(multihost_utils.process_allgather(x, tiled=True)) for x in (r, t))
     n = int(n)
     loss_sum += float(loss) * n
@@ -164,8 +161,8 @@ def baseline_predictions(dataset, body_model, seq_ids, kind: str) -> SequencePre
     raise ValueError(f"kind must be 'B1' or 'B3' (B2 is the untrained model), got {kind!r}")
   mean = dataset.mean_pose()
   rot = np.asarray(body.rot6d_to_matrix(jnp.asarray(mean["pose6d"])), np.float32)
-  train_rows = np.concatenate([np.arange(sequence_rows(dataset, i).start, sequence_rows(dataset, i).stop)
-                               for i in dataset.split("train")])  # fmt: skip
+  train_rows = np.concatenate([np.arange(dataset.num_frames)[sequence_rows(dataset, i)]
+                               for i in dataset.split("train")])
   height = float(np.mean(dataset.array("joints")[train_rows, 0, 2]))
   center = mat_center(dataset.geometry)
   rotmat, transl = [], []

@@ -20,16 +20,16 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
-from frappe_jax import _files, body, mat, metrics
+from frappe_jax import _files, body, losses, mat, metrics
 from frappe_jax.data import body_model_sha256, pipeline, prepare
 from frappe_jax.models import build_model, param_counts
 
-from .config import load_config, save_config, stored_config
+from .config import load_config, resolve_config, save_config, stored_config
 from .evaluation import (SequencePredictions, baseline_predictions, flat_metrics, make_eval_step,
                          predict_split, report_of, sequence_rows, targets)
 from .logs import Progress, RunLog
 from .step import (Optimizer, TrainState, create_state, data_mesh, init_variables, make_optimizer,
-                   make_train_step, plateau_update, shard_batch, step_keys)
+                   make_train_step, plateau_update, replicated, shard_batch, step_keys)
 
 def _initialize_distributed(dist) -> None:
   if dist.coordinator_address is None:
@@ -151,15 +151,21 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
   if dataset.body_model.get("sha256") != body_model_sha256(body_model):
     out(f"WARNING: {dataset.path} was prepared with body model "
         f"{dataset.body_model.get('name')!r}, training uses {body_model.name!r}")  # fmt: skip
+  if not dataset.split("val"):
+    raise ValueError(f"{dataset.path} has no validation sequences (evaluation needs them)")
+  _check_eval_config(config)
   model = model_for(config, dataset)
   mesh = data_mesh()
   if int(config.data.batch_size) % mesh.size:
     raise ValueError(f"data.batch_size ({config.data.batch_size}) must divide by the number of "
                      f"devices ({mesh.size})")  # fmt: skip
+  # Placed once: a step's replicated arguments are then never broadcast again.
+  body_model = jax.device_put(body_model, replicated(mesh))
   source = pipeline.WindowSource(dataset, split="train", window=int(config.data.window),
                                  stride=int(config.data.stride))  # fmt: skip
   example = source.read(np.array([0]))
-  initial = init_variables(model, example, int(config.train.seed))
+  initial = jax.device_put(init_variables(model, example, int(config.train.seed)),
+                           replicated(mesh))
   optimizer = make_optimizer(config.optim, int(config.train.num_steps), initial["params"])
   loss_config = config.loss.to_dict()
   return Run(config=config, workdir=workdir, dataset=dataset, body_model=body_model, model=model,
@@ -194,30 +200,46 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
   """
   t0 = time.perf_counter()
   workdir = os.path.abspath(workdir)
-  run = build_run(config, workdir, data=data, out=out)
-  manager = run.manager()
-  latest = manager.latest_step()
-  if latest is not None:
-    if not resume:
-      raise ValueError(f"{workdir} already holds checkpoints (latest step {latest}); pass "
-                       f"--resume to continue, or use another --workdir")  # fmt: skip
-    _check_resumable(stored_config(workdir), config, workdir)
-  # Only now: a refused run must not overwrite the stored config of the run it was refused.
-  config = save_config(config, workdir, data or config.data.path)
-  tr = config.train
+  config = resolve_config(config, data)
+  run = build_run(config, workdir, out=out)
+  with run.manager() as manager:
+    latest = manager.latest_step()
+    if latest is not None:
+      if not resume:
+        raise ValueError(f"{workdir} already holds checkpoints (latest step {latest}); pass "
+                         f"--resume to continue, or use another --workdir")  # fmt: skip
+      _check_resumable(stored_config(workdir), config, workdir, out)
+    # Only now: a refused run must not overwrite the stored config of the run it was refused.
+    save_config(config, workdir)
+    iterator = run.iterator()
+    state = run.fresh_state() if latest is None else run.restore(manager, latest, iterator)
+    if latest is not None:
+      out(f"resumed {workdir} at step {int(state.step)}")
+    state, last_eval = _loop(run, manager, iterator, state, progress, stop_after)
+    summary = {"workdir": workdir, "steps": int(state.step), "final": last_eval,
+               "best_step": manager.best_step(), "seconds": time.perf_counter() - t0,
+               "params": param_counts(state.params)["total"], "state": state, "run": run}
+  return summary
+
+
+def _loop(run, manager, iterator, state, progress, stop_after):
+  """Steps from ``state.step`` to ``num_steps`` (or ``stop_after``): log, evaluate, checkpoint."""
+  config, tr = run.config, run.config.train
   num_steps, eval_every, log_every = int(tr.num_steps), int(tr.eval_every), int(tr.log_every)
-  iterator = run.iterator()
-  state = run.fresh_state() if latest is None else run.restore(manager, latest, iterator)
   start = int(state.step)
-  if latest is not None:
-    out(f"resumed {workdir} at step {start}")
-  log = RunLog(workdir, start)
+  log = RunLog(run.workdir, start)
   dropout = jax.random.fold_in(jax.random.key(int(tr.seed)), 1)
   bar = (Progress(num_steps, label=config.model.kind, lines=progress == "lines") if progress
          else None)  # fmt: skip
   last_eval = None
   end = num_steps if stop_after is None else min(num_steps, int(stop_after))
   tick, tick_step = time.perf_counter(), start
+
+  def save(step, value):
+    manager.save(step, args=ocp.args.Composite(
+      state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)),
+      metrics={tr.best_metric: math.inf if value is None else value})  # fmt: skip
+
   try:
     for step in range(start + 1, end + 1):
       batch = shard_batch(next(iterator), run.mesh, run.keys)
@@ -231,31 +253,44 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
         log.write("train", step, {**rec, "nonfinite": int(state.nonfinite), "steps_per_s": rate})
         if bar:
           bar.update(step, f"loss {float(m['loss']):.4f}")
-      if step % eval_every == 0 or step == end:
+      if step % eval_every == 0 or step == num_steps:
         last_eval, state = _evaluate_during_training(run, state, log, step)
-        metric = last_eval.get(tr.best_metric)
-        manager.save(step, args=ocp.args.Composite(
-          state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)),
-          metrics={tr.best_metric: metric if metric is not None else math.inf})  # fmt: skip
+        save(step, last_eval.get(tr.best_metric))
+    if end < num_steps and end > start and end % eval_every:
+      # Stopped between evaluations, as an interruption would: keep the work, evaluate nothing
+      # (an extra evaluation would move the plateau rule off the uninterrupted schedule).
+      save(end, None)
   finally:
     if bar:
       bar.close()
     manager.wait_until_finished()
     log.close()
-  summary = {"workdir": workdir, "steps": int(state.step), "final": last_eval,
-             "best_step": manager.best_step(), "seconds": time.perf_counter() - t0,
-             "params": param_counts(state.params)["total"], "state": state, "run": run}  # fmt: skip
-  manager.close()
-  return summary
+  return state, last_eval
+
+
+def _check_eval_config(config) -> None:
+  """``train.eval_tables`` and ``train.best_metric`` name things evaluation produces."""
+  tables = tuple(config.train.eval_tables)
+  unknown = [t for t in tables if t not in metrics.TABLES or t == "humanoid"]
+  if unknown:
+    raise ValueError(f"train.eval_tables: {unknown} are not tables of a run's evaluation; choose "
+                     f"from {[t for t in metrics.TABLES if t != 'humanoid']}")  # fmt: skip
+  keys = {"val/loss", *(f"val/{t}" for t in losses.TERMS),
+          *(f"val/{key}" for t in tables for _, key in metrics.TABLES[t][1])}
+  if config.train.best_metric not in keys:
+    raise ValueError(f"train.best_metric {config.train.best_metric!r} is not an evaluation value "
+                     f"of train.eval_tables {list(tables)}; choose from {sorted(keys)}")
 
 
 # What a checkpoint's state and data-iterator position depend on: these must not change on resume.
-RESUME_FIXED = ("model", "init_pose", "body_model", "data.window", "data.stride",
-                "data.batch_size", "data.seed", "data.worker_count", "optim.freeze", "train.seed")
+RESUME_FIXED = ("model", "init_pose", "body_model", "data.path", "data.window", "data.stride",
+                "data.batch_size", "data.seed", "data.worker_count", "optim.freeze",
+                "optim.clip_norm", "train.seed")
 
 
-def _check_resumable(stored, config, workdir) -> None:
-  """Refuse to resume with a config whose model or data order differs from the stored run's."""
+def _check_resumable(stored, config, workdir, out) -> None:
+  """Refuse to resume with a config whose model, optimizer layout or data order differs from the
+  stored run's; warn when the schedule's length changes."""
 
   def plain(c, key):
     node = json.loads(c.to_json())
@@ -267,6 +302,11 @@ def _check_resumable(stored, config, workdir) -> None:
   if changed:
     raise ValueError(f"cannot resume {workdir}: {', '.join(changed)} differ from its config.json "
                      f"(the checkpoint was made with them); start a new --workdir instead")
+  steps = plain(stored, "train.num_steps"), plain(config, "train.num_steps")
+  if steps[0] != steps[1] and config.optim.schedule != "constant":
+    out(f"WARNING: train.num_steps changed from {steps[0]} to {steps[1]}: the "
+        f"{config.optim.schedule} schedule is stretched from here on, so this is not the run "
+        f"either length would give")
 
 
 def _evaluate_during_training(run, state, log, step):
@@ -481,9 +521,16 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
                  data=os.path.join(workdir, "prepared"))  # fmt: skip
 
   with _phase(phases, "train both models", out):
-    with concurrent.futures.ThreadPoolExecutor(len(names)) as pool:
-      futures = {name: pool.submit(run_one, name) for name in names}
-      summaries = {name: f.result() for name, f in futures.items()}
+    pool = concurrent.futures.ThreadPoolExecutor(len(names))
+    futures = {name: pool.submit(run_one, name) for name in names}
+    # The first failure is reported at once, not after the other run has finished.
+    done, _ = concurrent.futures.wait(futures.values(),
+                                      return_when=concurrent.futures.FIRST_EXCEPTION)
+    failed = [f for f in done if f.exception() is not None]
+    pool.shutdown(wait=not failed)
+    if failed:
+      raise failed[0].exception()
+    summaries = {name: f.result() for name, f in futures.items()}
   for name, summary in summaries.items():
     out(f"  {name}: {summary['steps']} steps, {summary['params']:,} parameters, "
         f"{summary['seconds']:.1f} s")  # fmt: skip

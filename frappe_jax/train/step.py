@@ -47,6 +47,7 @@ class Optimizer(NamedTuple):
   tx: optax.GradientTransformation
   plateau: optax.GradientTransformation
   schedule: Callable
+  frozen: tuple = ()  # top-level parameter blocks that are not trained
 
 
 def _schedule(optim, num_steps):
@@ -67,9 +68,10 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   """The optimizer of ``config.optim`` for ``params`` (whose top-level blocks ``freeze`` names).
 
   AdamW with decoupled weight decay; ``clip_norm`` clips the global gradient norm first; frozen
-  blocks get a zero update (no decay either). The plateau rule multiplies the learning rate by
-  ``plateau_factor`` after more than ``plateau_patience`` evaluations without a relative
-  improvement of ``plateau_rtol`` (torch's ``ReduceLROnPlateau`` semantics).
+  blocks get a zero update (no decay either) and keep their BatchNorm statistics. The plateau
+  rule multiplies the learning rate by ``plateau_factor`` after more than ``plateau_patience``
+  evaluations without a relative improvement of ``plateau_rtol`` (torch's ``ReduceLROnPlateau``
+  semantics).
   """
   schedule = _schedule(optim, num_steps)
   tx = optax.adamw(schedule, weight_decay=float(optim.weight_decay))
@@ -89,7 +91,7 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
     factor=float(optim.plateau_factor), patience=int(optim.plateau_patience) + 1,
     rtol=float(optim.plateau_rtol),
   )  # fmt: skip
-  return Optimizer(tx, plateau, schedule)
+  return Optimizer(tx, plateau, schedule, freeze)
 
 
 def loss_fn(model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config,
@@ -154,6 +156,24 @@ def shard_batch(batch: Mapping, mesh, keys=None) -> dict:
   return out
 
 
+def shard_global_batch(batch: Mapping, mesh, keys=None) -> dict:
+  """A global batch that every process holds whole -> arrays sharded along ``B`` over ``mesh``.
+
+  Each device takes its own rows, wherever the mesh puts it (evaluation: every process reads
+  the same windows).
+  """
+  sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+  keys = list(batch) if keys is None else [k for k in keys if k in batch]
+  out = {}
+  for k in keys:
+    x = np.asarray(batch[k])
+    if x.shape[0] % mesh.size:
+      raise ValueError(f"the batch ({x.shape[0]} windows) must divide by the number of devices "
+                       f"({mesh.size})")
+    out[k] = jax.make_array_from_callback(x.shape, sharding, lambda index, x=x: x[index])
+  return out
+
+
 def step_keys(model) -> tuple[str, ...]:
   """The batch fields ``train_step`` reads for ``model`` (the rest stay on the host)."""
   image = ("image_features", "frames") if type(model).__name__ == "FRAPPE" else ()
@@ -167,8 +187,9 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
   the same dropout masks as an uninterrupted one. A non-finite loss or gradient norm leaves
   params, optimizer state and batch statistics unchanged and counts in ``state.nonfinite``
   (``optax.apply_if_finite`` semantics; ``step`` still advances). ``metrics``: ``loss``,
-  ``loss/<term>`` for every term of ``losses.TERMS``, ``grad_norm`` (before clipping), ``lr``
-  (schedule times plateau scale) and ``finite``.
+  ``loss/<term>`` for every term of ``losses.TERMS``, ``grad_norm`` (before clipping, frozen
+  blocks excluded), ``lr`` (the schedule at the updates applied so far times the plateau scale)
+  and ``finite``.
 
   With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
   """
@@ -180,9 +201,17 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
     (total, (terms, batch_stats, _)), grads = grad_fn(
       model, state.params, state.batch_stats, batch, key, body_model, loss_config=loss_config
     )
+    # Frozen blocks: a zero gradient (so XLA prunes their backward pass and a NaN there cannot
+    # veto the update), and their running statistics stay as they are.
+    grads = {k: jax.tree.map(jnp.zeros_like, g) if k in optimizer.frozen else g
+             for k, g in grads.items()}  # fmt: skip
+    batch_stats = {k: state.batch_stats[k] if k in optimizer.frozen else v
+                   for k, v in batch_stats.items()}  # fmt: skip
     grad_norm = optax.tree.norm(grads)
-    updates, opt_state = optimizer.tx.update(grads, state.opt_state, state.params)
+    # The schedule counts the updates applied (skipped non-finite steps hold its count back).
     scale = state.plateau.scale
+    lr = optimizer.schedule(state.step - state.nonfinite) * scale
+    updates, opt_state = optimizer.tx.update(grads, state.opt_state, state.params)
     updates = jax.tree.map(lambda u: (u * scale).astype(u.dtype), updates)
     finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
 
@@ -197,7 +226,7 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
       nonfinite=state.nonfinite + (~finite).astype(jnp.int32),
     )
     out = {"loss": total, **{f"loss/{k}": v for k, v in terms.items()},
-           "grad_norm": grad_norm, "lr": optimizer.schedule(state.step - 1) * scale,
+           "grad_norm": grad_norm, "lr": lr,
            "finite": finite}  # fmt: skip
     return state, out
 
