@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -75,6 +76,13 @@ def model_for(config, dataset) -> nn.Module:
   return build_model(model_cfg)
 
 
+# Orbax's checkpoint operations share process-wide state (the signals of its futures): two
+# managers saving at once in one process (the quickstart's two runs) collided on a temporary
+# directory (FileExistsError on "<step>.orbax-checkpoint-tmp"). Every creation, save (to its
+# end) and restore runs alone under this lock; the checkpoints here are small.
+ORBAX_LOCK = threading.Lock()
+
+
 @dataclasses.dataclass
 class Run:
   """A run assembled from a config: data, model, optimizer, compiled steps, checkpoints."""
@@ -94,7 +102,9 @@ class Run:
   def keys(self):
     return step_keys(self.model)
 
-  def manager(self) -> ocp.CheckpointManager:
+  @contextlib.contextmanager
+  def manager(self):
+    """The run's orbax ``CheckpointManager`` (latest + best), closed on leaving the block."""
     train = self.config.train
     metric = train.best_metric
 
@@ -110,8 +120,14 @@ class Run:
         checkpoint_managers.BestN(get_metric_fn=best, reverse=True, n=int(train.keep_best)),
       ]),
     )  # fmt: skip
-    return ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"), options=options,
-                                 item_names=("state", "data"))  # fmt: skip
+    with ORBAX_LOCK:
+      manager = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"), options=options,
+                                      item_names=("state", "data"))  # fmt: skip
+    try:
+      yield manager
+    finally:
+      with ORBAX_LOCK:
+        manager.close()
 
   def iterator(self):
     data = self.config.data
@@ -131,7 +147,8 @@ class Run:
     items = {"state": ocp.args.StandardRestore(abstract)}
     if iterator is not None:
       items["data"] = grain.checkpoint.CheckpointRestore(iterator)
-    return manager.restore(step, args=ocp.args.Composite(**items))["state"]
+    with ORBAX_LOCK:
+      return manager.restore(step, args=ocp.args.Composite(**items))["state"]
 
   def predict(self, variables, split="val") -> SequencePredictions:
     data = self.config.data
@@ -236,9 +253,11 @@ def _loop(run, manager, iterator, state, progress, stop_after):
   tick, tick_step = time.perf_counter(), start
 
   def save(step, value):
-    manager.save(step, args=ocp.args.Composite(
-      state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)),
-      metrics={tr.best_metric: math.inf if value is None else value})  # fmt: skip
+    with ORBAX_LOCK:
+      manager.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)),
+        metrics={tr.best_metric: math.inf if value is None else value})  # fmt: skip
+      manager.wait_until_finished()
 
   try:
     for step in range(start + 1, end + 1):
@@ -325,8 +344,7 @@ def _evaluate_during_training(run, state, log, step):
 
 def restore_variables(run: Run, checkpoint="best") -> tuple[dict, int]:
   """The variables of checkpoint ``"best"``, ``"latest"`` or a step number in ``run.workdir``."""
-  manager = run.manager()
-  try:
+  with run.manager() as manager:
     steps = manager.all_steps()
     if not steps:
       raise FileNotFoundError(f"{run.workdir}/checkpoints holds no complete checkpoint")
@@ -339,8 +357,6 @@ def restore_variables(run: Run, checkpoint="best") -> tuple[dict, int]:
       if step not in steps:
         raise ValueError(f"no checkpoint at step {step} in {run.workdir}; have {sorted(steps)}")
     state = run.restore(manager, step)
-  finally:
-    manager.close()
   return _variables(state), step
 
 
