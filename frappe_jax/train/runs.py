@@ -32,10 +32,10 @@ from .logs import Progress, RunLog
 from .step import (Optimizer, TrainState, create_state, data_mesh, init_variables, make_optimizer,
                    make_train_step, plateau_update, replicated, shard_batch, step_keys)
 
+
 def _initialize_distributed(dist) -> None:
-  if dist.coordinator_address is None:
-    return
-  if jax.distributed.is_initialized():
+  """``jax.distributed.initialize`` for a multi-host run (``config.distributed``), once."""
+  if dist.coordinator_address is None or jax.distributed.is_initialized():
     return
   jax.distributed.initialize(coordinator_address=dist.coordinator_address,
                              num_processes=dist.num_processes, process_id=dist.process_id)
@@ -361,7 +361,7 @@ def restore_variables(run: Run, checkpoint="best") -> tuple[dict, int]:
 
 
 def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=True,
-            tables=tuple(metrics.TABLES)) -> dict:  # fmt: skip
+            tables=tuple(metrics.TABLES)) -> tuple[dict, dict]:  # fmt: skip
   """Evaluate named variable sets of ``run``'s model (and the baselines) on ``split``.
 
   Args:
@@ -370,8 +370,7 @@ def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=True
     baselines: add B1, B2 (``run.initial``: the untrained model, same seed) and B3.
 
   Returns:
-    ``{label: EvalReport}`` in row order (models first), plus the predictions under
-    ``"_predictions"``.
+    ``({label: EvalReport}, {label: SequencePredictions})``, in row order (models first).
   """
   seq_ids = run.dataset.split(split)
   truth = targets(run.dataset, seq_ids)
@@ -382,8 +381,7 @@ def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=True
     preds["B3 mean pose at CoP"] = baseline_predictions(run.dataset, run.body_model, seq_ids, "B3")
   reports = {label: report_of(p, run.dataset, run.body_model, label=label, tables=tables,
                               truth=truth) for label, p in preds.items()}  # fmt: skip
-  reports["_predictions"] = preds
-  return reports
+  return reports, preds
 
 
 def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figures=True) -> dict:
@@ -397,8 +395,7 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
   run = build_run(config, workdir, data=data, out=out)
   variables, step = restore_variables(run, checkpoint)
   label = f"{config.model.kind} ({config.model.size}, step {step})"
-  reports = compare(run, {label: variables})
-  preds = reports.pop("_predictions")
+  reports, preds = compare(run, {label: variables})
   markdown = metrics.markdown_tables(list(reports.values()))
   out(markdown)
   eval_dir = os.path.join(workdir, "eval")
@@ -557,8 +554,7 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
     labels = {"pressure_only": "pressure-only (small)", "frappe": "FRAPPE (small)"}
     reports = {}
     for name, run in runs.items():
-      rep = compare(run, {labels[name]: variables[name]}, baselines=True)
-      rep.pop("_predictions")
+      rep, _ = compare(run, {labels[name]: variables[name]}, baselines=True)
       for label, r in rep.items():
         if label.startswith("B2"):
           label = f"B2 untrained {labels[name].split(' ')[0]}"
