@@ -233,6 +233,11 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
     np.testing.assert_allclose(p3[:, :2], cop, atol=1e-4)
   with pytest.raises(ValueError, match="B2"):
     train.baseline_predictions(dataset, builtin_model, seq_ids, "B2")
+  reports, preds = train.compare(run, {}, baselines=("B1",))
+  assert list(reports) == list(preds) == ["B1 mean pose"]
+  np.testing.assert_array_equal(preds["B1 mean pose"].transl[0], b1.transl[0])
+  with pytest.raises(ValueError, match="B4"):
+    train.compare(run, {}, baselines=("B4",))
 
 
 def _params_of(workdir, run, checkpoint="latest"):

@@ -360,24 +360,29 @@ def restore_variables(run: Run, checkpoint="best") -> tuple[dict, int]:
   return _variables(state), step
 
 
-def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=True,
+def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=("B1", "B2", "B3"),
             tables=tuple(metrics.TABLES)) -> tuple[dict, dict]:  # fmt: skip
   """Evaluate named variable sets of ``run``'s model (and the baselines) on ``split``.
 
   Args:
     run: from ``build_run``.
     models: ``{row label: variables}``.
-    baselines: add B1, B2 (``run.initial``: the untrained model, same seed) and B3.
+    baselines: which of B1, B2 (``run.initial``: the untrained model, same seed) and B3 to add.
 
   Returns:
     ``({label: EvalReport}, {label: SequencePredictions})``, in row order (models first).
   """
+  unknown = set(baselines) - {"B1", "B2", "B3"}
+  if unknown:
+    raise ValueError(f"baselines must be among B1, B2, B3, got {sorted(unknown)}")
   seq_ids = run.dataset.split(split)
   truth = targets(run.dataset, seq_ids)
   preds = {label: run.predict(v, split) for label, v in models.items()}
-  if baselines:
+  if "B1" in baselines:
     preds["B1 mean pose"] = baseline_predictions(run.dataset, run.body_model, seq_ids, "B1")
+  if "B2" in baselines:
     preds["B2 untrained"] = run.predict(run.initial, split)
+  if "B3" in baselines:
     preds["B3 mean pose at CoP"] = baseline_predictions(run.dataset, run.body_model, seq_ids, "B3")
   reports = {label: report_of(p, run.dataset, run.body_model, label=label, tables=tables,
                               truth=truth) for label, p in preds.items()}  # fmt: skip
@@ -554,12 +559,14 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
     labels = {"pressure_only": "pressure-only (small)", "frappe": "FRAPPE (small)"}
     reports = {}
     for name, run in runs.items():
-      rep, _ = compare(run, {labels[name]: variables[name]}, baselines=True)
+      # B1 and B3 depend on the data only: the first run's are everyone's; B2 is per model.
+      rep, _ = compare(run, {labels[name]: variables[name]},
+                       baselines=("B2",) if reports else ("B1", "B2", "B3"))  # fmt: skip
       for label, r in rep.items():
         if label.startswith("B2"):
           label = f"B2 untrained {labels[name].split(' ')[0]}"
           r = dataclasses.replace(r, label=label)
-        reports.setdefault(label, r)
+        reports[label] = r
   order = [labels["pressure_only"], labels["frappe"], "B1 mean pose",
            "B2 untrained pressure-only", "B2 untrained FRAPPE", "B3 mean pose at CoP"]
   ordered = [reports[k] for k in order]
