@@ -109,8 +109,8 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   assert report["step"] == 9 and report["reports"]["B1 mean pose"]["synthetic"]
   pngs = sorted(p.name for p in (work / "eval").glob("*.png"))
   assert len(pngs) == 5 and any("training" in p for p in pngs), pngs
-  r = _run("eval", "--workdir", str(work), "--checkpoint", "3", cwd=tmp_path)
-  assert r.returncode == 2 and "step 3" in r.stderr
+  r = _run("eval", "--workdir", str(work), "--checkpoint", "4", cwd=tmp_path)
+  assert r.returncode == 2 and "step 4" in r.stderr  # checkpoints are kept at evaluations (3, 6, 9) only
   r = _run("train", "--config", "nope", "--workdir", str(tmp_path / "x"), cwd=tmp_path)
   assert r.returncode == 2 and "unknown config" in r.stderr
 
