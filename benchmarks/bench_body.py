@@ -42,10 +42,28 @@ FULL_VS_SMPLX_TARGET, FULL_VS_SMPLX_AIM = 3.0, 5.0
 JOINTS_VS_FULL_TARGET = 50.0
 # smplx's vertex_ids keys in the order of its 21 extra joints (= BodyModel.landmark_ids order).
 SMPLX_LANDMARK_KEYS = (
-  "nose", "reye", "leye", "rear", "lear", "LBigToe", "LSmallToe", "LHeel", "RBigToe", "RSmallToe",
-  "RHeel", "lthumb", "lindex", "lmiddle", "lring", "lpinky", "rthumb", "rindex", "rmiddle", "rring",
+  "nose",
+  "reye",
+  "leye",
+  "rear",
+  "lear",
+  "LBigToe",
+  "LSmallToe",
+  "LHeel",
+  "RBigToe",
+  "RSmallToe",
+  "RHeel",
+  "lthumb",
+  "lindex",
+  "lmiddle",
+  "lring",
+  "lpinky",
+  "rthumb",
+  "rindex",
+  "rmiddle",
+  "rring",
   "rpinky",
-)  # fmt: skip
+)
 
 
 def random_smpl_arrays(seed: int = 0, num_vertices: int = 6890) -> dict:
@@ -143,9 +161,12 @@ def smplx_cases(torch, smplx, arrays: dict, landmark_ids, args_np) -> dict:
   with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(io.StringIO()):
     # smplx prints a warning for files with 10 shape directions; the body is what counts.
     body = smplx.create(
-      write_smpl_pkl(arrays, tmp), model_type="smpl", gender="neutral", batch_size=batch,
+      write_smpl_pkl(arrays, tmp),
+      model_type="smpl",
+      gender="neutral",
+      batch_size=batch,
       vertex_ids=dict(zip(SMPLX_LANDMARK_KEYS, landmark_ids)),
-    )  # fmt: skip
+    )
   body.requires_grad_(False)
   orient, body_pose = pose[:, 0].contiguous(), pose[:, 1:].reshape(batch, 69).contiguous()
 
@@ -196,9 +217,13 @@ def main(argv=None) -> None:
       ms, cpu_ms = 1e3 * r["median_s"], 1e3 * r["cpu_median_s"]
       rows.append([name, path, direction, lib, ms, cpu_ms, fps, r["compile_s"], ratio])
       fig[f"{lib}/{path}/{direction}"] = {
-        "ms_per_batch": ms, "frames_per_s": fps, "compile_s": r["compile_s"],
-        "ms_runs": [1e3 * t for t in r["runs_s"]], "cpu_ms": cpu_ms, "ratio_vs_smplx_full": ratio,
-      }  # fmt: skip
+        "ms_per_batch": ms,
+        "frames_per_s": fps,
+        "compile_s": r["compile_s"],
+        "ms_runs": [1e3 * t for t in r["runs_s"]],
+        "cpu_ms": cpu_ms,
+        "ratio_vs_smplx_full": ratio,
+      }
     full_bwd = results[("full", "fwd+bwd", "frappe_jax")]["median_s"]
     speedup = full_bwd / results[("joints_only", "fwd+bwd", "frappe_jax")]["median_s"]
     fig["joints_only_speedup_vs_full_fwd_bwd"] = speedup

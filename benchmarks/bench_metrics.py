@@ -158,8 +158,9 @@ def np_rodrigues(aa):
   theta = np.linalg.norm(aa, axis=-1, keepdims=True)
   k = aa / np.maximum(theta, 1e-8)
   zero = np.zeros_like(k[..., 0])
-  kx = np.stack([zero, -k[..., 2], k[..., 1], k[..., 2], zero, -k[..., 0], -k[..., 1], k[..., 0],
-                 zero], -1).reshape(k.shape[:-1] + (3, 3))  # fmt: skip
+  kx = np.stack(
+    [zero, -k[..., 2], k[..., 1], k[..., 2], zero, -k[..., 0], -k[..., 1], k[..., 0], zero], -1
+  ).reshape(k.shape[:-1] + (3, 3))
   s, c = np.sin(theta)[..., None], np.cos(theta)[..., None]
   return np.eye(3, dtype=aa.dtype) + s * kx + (1 - c) * (kx @ kx)
 
@@ -263,8 +264,13 @@ def bench_joints(args, rng):
   for name, t_np in np_per.items():
     c_j = compile_time(JAX[name], *dev[0])
     t_j = median_over(JAX[name], dev, args.runs)
-    per[name] = {"numpy_s": t_np, "jax_s": t_j["median_s"], "compile_s": c_j,
-                 "speedup": t_np / t_j["median_s"], "jax_cpu_s": t_j["cpu_median_s"]}  # fmt: skip
+    per[name] = {
+      "numpy_s": t_np,
+      "jax_s": t_j["median_s"],
+      "compile_s": c_j,
+      "speedup": t_np / t_j["median_s"],
+      "jax_cpu_s": t_j["cpu_median_s"],
+    }
     rows.append([name, t_np, t_j["median_s"], per[name]["speedup"], c_j])
   speed = np_total / fused_t["median_s"]
   rows.append(["ALL (fused pass)", np_total, fused_t["median_s"], speed, comp])
@@ -282,16 +288,24 @@ def bench_joints(args, rng):
     row += [per[row[0]]["jax_rel_err"], per[row[0]]["numpy_rel_err"]]
   rows[-1] += [None, None]
   print(f"\n1. joint metrics: {args.sequences} x {args.frames} frames x 24 joints, float32")
-  print_table(["metric", "numpy s", "jax s", "speedup", "jax compile s", "jax rel err",
-               "numpy rel err"], rows)  # fmt: skip
-  return {"per_metric": per, "numpy_s": np_total, "jax_s": fused_t["median_s"],
-          "jax_cpu_s": fused_t["cpu_median_s"], "compile_s": comp, "speedup": speed}  # fmt: skip
+  print_table(
+    ["metric", "numpy s", "jax s", "speedup", "jax compile s", "jax rel err", "numpy rel err"], rows
+  )
+  return {
+    "per_metric": per,
+    "numpy_s": np_total,
+    "jax_s": fused_t["median_s"],
+    "jax_cpu_s": fused_t["cpu_median_s"],
+    "compile_s": comp,
+    "speedup": speed,
+  }
 
 
 def bench_vertices(args, rng):
   model = builtin_body_model()
-  arrays = {k: np.asarray(getattr(model, k)) for k in
-            ("v_template", "shapedirs", "J_regressor", "weights")}  # fmt: skip
+  arrays = {
+    k: np.asarray(getattr(model, k)) for k in ("v_template", "shapedirs", "J_regressor", "weights")
+  }
   assert not model.has_posedirs  # the NumPy forward below has no pose correctives
   feet = list(model.foot_ids)
   seqs = []
@@ -327,13 +341,22 @@ def bench_vertices(args, rng):
   e_j, (fs_j, ok) = jax_run(*dev[0])
   np.testing.assert_allclose(np.asarray(e_j), e_np, rtol=1e-3, atol=1e-2)
   np.testing.assert_allclose(np.asarray(fs_j)[np.asarray(ok)], fs_np, rtol=1e-3, atol=1e-2)
-  print(f"\n2. PVE + FS from SMPL parameters: {args.pve_sequences} x {args.pve_frames} frames, "
-        f"{model.num_vertices} vertices (forward of both bodies included)")  # fmt: skip
+  print(
+    f"\n2. PVE + FS from SMPL parameters: {args.pve_sequences} x {args.pve_frames} frames, "
+    f"{model.num_vertices} vertices (forward of both bodies included)"
+  )
   speed = t_np["median_s"] / t_j["median_s"]
-  print_table(["part", "numpy s", "jax s", "speedup", "jax compile s"],
-              [["forward + PVE + FS", t_np["median_s"], t_j["median_s"], speed, comp]])  # fmt: skip
-  return {"numpy_s": t_np["median_s"], "jax_s": t_j["median_s"], "speedup": speed,
-          "compile_s": comp, "vertices": model.num_vertices}  # fmt: skip
+  print_table(
+    ["part", "numpy s", "jax s", "speedup", "jax compile s"],
+    [["forward + PVE + FS", t_np["median_s"], t_j["median_s"], speed, comp]],
+  )
+  return {
+    "numpy_s": t_np["median_s"],
+    "jax_s": t_j["median_s"],
+    "speedup": speed,
+    "compile_s": comp,
+    "vertices": model.num_vertices,
+  }
 
 
 def np_frechet_batch(p, q):
@@ -370,8 +393,13 @@ def bench_frechet(args, rng):
     ["part", "numpy s", "jax s", "speedup", "jax compile s"],
     [["frechet", t_np["median_s"], t_j["median_s"], speed, comp]],
   )
-  return {"numpy_s": t_np["median_s"], "jax_s": t_j["median_s"], "speedup": speed,
-          "compile_s": comp, "pairs": s * 24}  # fmt: skip
+  return {
+    "numpy_s": t_np["median_s"],
+    "jax_s": t_j["median_s"],
+    "speedup": speed,
+    "compile_s": comp,
+    "pairs": s * 24,
+  }
 
 
 def main():
@@ -397,14 +425,27 @@ def main():
   print(
     f"\noverall joint metrics: {joints['speedup']:.1f}x NumPy ({verdict} the {TARGET:.0f}x target)"
   )
-  emit_json("bench_metrics", {
-    "sizes": {"sequences": args.sequences, "frames": args.frames, "joints": 24,
-              "pve_sequences": args.pve_sequences, "pve_frames": args.pve_frames,
-              "frechet_segments": args.frechet_segments, "runs": args.runs},
-    "backend": jax.default_backend(), "dtype": "float32",
-    "joint_metrics": joints, "pve_fs": vertices, "frechet": fre,
-    "target_speedup": TARGET, "meets_target": joints["speedup"] >= TARGET,
-  })  # fmt: skip
+  emit_json(
+    "bench_metrics",
+    {
+      "sizes": {
+        "sequences": args.sequences,
+        "frames": args.frames,
+        "joints": 24,
+        "pve_sequences": args.pve_sequences,
+        "pve_frames": args.pve_frames,
+        "frechet_segments": args.frechet_segments,
+        "runs": args.runs,
+      },
+      "backend": jax.default_backend(),
+      "dtype": "float32",
+      "joint_metrics": joints,
+      "pve_fs": vertices,
+      "frechet": fre,
+      "target_speedup": TARGET,
+      "meets_target": joints["speedup"] >= TARGET,
+    },
+  )
 
 
 if __name__ == "__main__":

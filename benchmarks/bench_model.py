@@ -21,8 +21,8 @@ _env.apply_speed_settings()
 import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
 from _common import emit_json, print_table, time_jitted  # noqa: E402
+
 from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.data import pipeline  # noqa: E402
@@ -53,8 +53,9 @@ def bench(size, kind, batch, body_model, runs):
   loss_config = {"weights": weights, "rho": "squared", "pose_representation": "chordal"}
 
   def loss(params, batch_stats, batch, key):
-    return train.loss_fn(model, params, batch_stats, batch, key, body_model,
-                         loss_config=loss_config)  # fmt: skip
+    return train.loss_fn(
+      model, params, batch_stats, batch, key, body_model, loss_config=loss_config
+    )
 
   grad = jax.value_and_grad(loss, has_aux=True)
   fwd = time_jitted(forward, variables, inputs, runs=runs)
@@ -96,19 +97,28 @@ def main(argv=None):
   for size in sizes:
     for kind in ("pressure", "frappe"):
       print(param_table(model_config(size, kind), FRAME_SHAPE, FEATURE_DIM, depth=1), "\n")
-  batch = {k: jnp.asarray(v) for k, v in pipeline.random_batch(
-    b, args.window, FRAME_SHAPE, feature_dim=FEATURE_DIM).items()}
+  batch = {
+    k: jnp.asarray(v)
+    for k, v in pipeline.random_batch(b, args.window, FRAME_SHAPE, feature_dim=FEATURE_DIM).items()
+  }
   body_model = builtin_body_model()
   rows = [bench(s, k, batch, body_model, args.runs) for s in sizes for k in ("pressure", "frappe")]
-  print(f"batch {b} x {args.window} frames of {FRAME_SHAPE}, features {FEATURE_DIM}, "
-        f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})")  # fmt: skip
+  print(
+    f"batch {b} x {args.window} frames of {FRAME_SHAPE}, features {FEATURE_DIM}, "
+    f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})"
+  )
   keys = list(rows[0])
   print_table(keys, [[r[k] for k in keys] for r in rows])
   emit_json(
     "bench_model",
-    {"batch": b, "window": args.window, "backend": jax.default_backend(),
-     "device": jax.devices()[0].device_kind, "results": rows},
-  )  # fmt: skip
+    {
+      "batch": b,
+      "window": args.window,
+      "backend": jax.default_backend(),
+      "device": jax.devices()[0].device_kind,
+      "results": rows,
+    },
+  )
 
 
 if __name__ == "__main__":

@@ -25,8 +25,8 @@ from frappe_jax import _env
 _env.apply_speed_settings()
 
 import numpy as np  # noqa: E402
-
 from _common import emit_json, print_table, time_runs  # noqa: E402
+
 from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.mat import get_geometry  # noqa: E402
 
@@ -41,7 +41,7 @@ def _write(root, name, shape, dtype, fill) -> None:
   out = np.lib.format.open_memmap(os.path.join(root, f"{name}.npy"), "w+", dtype, shape)
   for first in range(0, shape[0], 10_000):
     n = min(10_000, shape[0] - first)
-    out[first:first + n] = fill(first, n)
+    out[first : first + n] = fill(first, n)
   out.flush()
   del out
 
@@ -77,13 +77,28 @@ def write_dataset(root, num_frames, feature_dim=None, share=None) -> None:
   for name, tail in (("betas", (10,)), ("mass", ()), ("cam_R", (3, 3)), ("cam_T", (3,))):
     np.save(os.path.join(root, f"{name}.npy"), rng.normal(size=(num_seq, *tail)).astype(np.float32))
   index = {
-    "format": pipeline.FORMAT, "version": pipeline.VERSION, "num_frames": num_frames,
-    "sequences": [{"name": f"bench/{i:04d}", "subject": f"p{i % 10}", "motion": f"m{i}",
-                   "split": "val" if i % 10 == 9 else "train", "offset": i * SEQ_LEN,
-                   "length": SEQ_LEN} for i in range(num_seq)],
-    "geometry": geometry.to_dict(), "body_model": {"name": "builtin", "sha256": ""},
-    "synthetic": True, "model_mismatch": False, "feature_dim": feature_dim, "frame_shape": None,
-    "max_keypoint_deviation_m": None, "source": "bench_pipeline (tiled)",
+    "format": pipeline.FORMAT,
+    "version": pipeline.VERSION,
+    "num_frames": num_frames,
+    "sequences": [
+      {
+        "name": f"bench/{i:04d}",
+        "subject": f"p{i % 10}",
+        "motion": f"m{i}",
+        "split": "val" if i % 10 == 9 else "train",
+        "offset": i * SEQ_LEN,
+        "length": SEQ_LEN,
+      }
+      for i in range(num_seq)
+    ],
+    "geometry": geometry.to_dict(),
+    "body_model": {"name": "builtin", "sha256": ""},
+    "synthetic": True,
+    "model_mismatch": False,
+    "feature_dim": feature_dim,
+    "frame_shape": None,
+    "max_keypoint_deviation_m": None,
+    "source": "bench_pipeline (tiled)",
   }
   with open(os.path.join(root, "index.json"), "w") as f:
     json.dump(index, f)
@@ -106,8 +121,11 @@ def measure(batches_iter, num_batches, runs) -> dict:
 
   timing = time_runs(pull, runs=runs, warmup=1)
   per_run = sorted(num_batches * BATCH / t for t in timing["runs_s"])
-  return {"windows_s": num_batches * BATCH / timing["median_s"],
-          "min_windows_s": per_run[0], "max_windows_s": per_run[-1]}
+  return {
+    "windows_s": num_batches * BATCH / timing["median_s"],
+    "min_windows_s": per_run[0],
+    "max_windows_s": per_run[-1],
+  }
 
 
 def endless(ds):
@@ -121,8 +139,13 @@ def main():
   parser.add_argument("--frames", type=int, default=50_000)
   parser.add_argument("--batches", type=int, default=100, help="batches per timed run")
   parser.add_argument("--runs", type=int, default=5)
-  parser.add_argument("--threads", type=int, nargs="+", default=[1, 2, 4, 8],
-                      help="reader-thread counts to time (read ahead: 8 batches or the count)")
+  parser.add_argument(
+    "--threads",
+    type=int,
+    nargs="+",
+    default=[1, 2, 4, 8],
+    help="reader-thread counts to time (read ahead: 8 batches or the count)",
+  )
   parser.add_argument("--workers", type=int, default=2, help="also time this many processes")
   parser.add_argument("--features", type=int, default=2048, help="0: skip the fusion row")
   parser.add_argument("--quick", action="store_true", help="10,000 frames, 20 batches per run")
@@ -143,8 +166,10 @@ def main():
       warm_page_cache(root)
     ds = pipeline.PreparedDataset(plain)
     num_windows = len(pipeline.WindowSource(ds))
-    print(f"{ds.num_frames} frames, {len(ds.sequences)} sequences, {num_windows} train windows "
-          f"of 20 at stride 20; batch {BATCH}; {args.runs} runs of {args.batches} batches")
+    print(
+      f"{ds.num_frames} frames, {len(ds.sequences)} sequences, {num_windows} train windows "
+      f"of 20 at stride 20; batch {BATCH}; {args.runs} runs of {args.batches} batches"
+    )
 
     configs = [("pressure", "train", t, 0) for t in args.threads]
     if args.workers:
@@ -154,8 +179,13 @@ def main():
     configs.append(("pressure", "eval", None, 0))
     for data, mode, threads, workers in configs:
       if mode == "train":
-        it = pipeline.make_train_iterator(datasets[data], batch_size=BATCH, read_threads=threads,
-                                          read_buffer=max(8, threads), worker_count=workers)
+        it = pipeline.make_train_iterator(
+          datasets[data],
+          batch_size=BATCH,
+          read_threads=threads,
+          read_buffer=max(8, threads),
+          worker_count=workers,
+        )
       else:
         it = endless(pipeline.make_eval_windows(datasets[data], batch_size=BATCH))
       try:
@@ -165,18 +195,40 @@ def main():
           it.close()
       label = f"{data}_{mode}" + (f"_t{threads}_w{workers}" if mode == "train" else "")
       figures[label] = out
-      rows.append([data, mode, threads if threads is not None else "default", workers,
-                   out["windows_s"], out["min_windows_s"], out["max_windows_s"],
-                   out["windows_s"] / BATCH])
+      rows.append(
+        [
+          data,
+          mode,
+          threads if threads is not None else "default",
+          workers,
+          out["windows_s"],
+          out["min_windows_s"],
+          out["max_windows_s"],
+          out["windows_s"] / BATCH,
+        ]
+      )
 
-  print_table(["data", "mode", "threads", "workers", "windows/s (median)", "min", "max",
-               "batches/s"], rows)
+  print_table(
+    ["data", "mode", "threads", "workers", "windows/s (median)", "min", "max", "batches/s"], rows
+  )
   best = max(v["windows_s"] for k, v in figures.items() if k.startswith("pressure_train"))
-  print(f"best pressure-only training rate {best:.0f} windows/s; target >= {TARGET_WINDOWS_S:.0f}: "
-        f"{'met' if best >= TARGET_WINDOWS_S else 'NOT met'}")
-  emit_json("pipeline", {"frames": ds.num_frames, "batch": BATCH, "batches_per_run": args.batches,
-                         "runs": args.runs, "results": figures, "best_windows_s": best,
-                         "target_windows_s": TARGET_WINDOWS_S, "cpu_count": os.cpu_count()})
+  print(
+    f"best pressure-only training rate {best:.0f} windows/s; target >= {TARGET_WINDOWS_S:.0f}: "
+    f"{'met' if best >= TARGET_WINDOWS_S else 'NOT met'}"
+  )
+  emit_json(
+    "pipeline",
+    {
+      "frames": ds.num_frames,
+      "batch": BATCH,
+      "batches_per_run": args.batches,
+      "runs": args.runs,
+      "results": figures,
+      "best_windows_s": best,
+      "target_windows_s": TARGET_WINDOWS_S,
+      "cpu_count": os.cpu_count(),
+    },
+  )
 
 
 if __name__ == "__main__":

@@ -25,12 +25,12 @@ _env.apply_speed_settings()
 
 import jax  # noqa: E402  (after the speed settings, on purpose)
 import numpy as np  # noqa: E402
-
 from _common import emit_json, print_table  # noqa: E402
-from frappe_jax import train  # noqa: E402
-from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.configs import quickstart, smoke  # noqa: E402
 from frappe_jax.configs._base import base_config  # noqa: E402
+
+from frappe_jax import train  # noqa: E402
+from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.models import build_model, param_counts  # noqa: E402
 
@@ -63,19 +63,29 @@ def bench(name, config, b, t, frame_shape, body_model, runs):
     times.append(time.perf_counter() - start)
   median = float(np.median(times))
   return {
-    "row": name, "kind": config.model.kind, "size": config.model.size, "batch": f"{b}x{t}",
-    "mat": f"{frame_shape[0]}x{frame_shape[1]}", "params": param_counts(state.params)["total"],
-    "init_s": init_s, "compile_s": compile_s, "step_ms": 1e3 * median,
-    "steps_per_s": 1.0 / median, "frames_per_s": b * t / median,
+    "row": name,
+    "kind": config.model.kind,
+    "size": config.model.size,
+    "batch": f"{b}x{t}",
+    "mat": f"{frame_shape[0]}x{frame_shape[1]}",
+    "params": param_counts(state.params)["total"],
+    "init_s": init_s,
+    "compile_s": compile_s,
+    "step_ms": 1e3 * median,
+    "steps_per_s": 1.0 / median,
+    "frames_per_s": b * t / median,
     "finite": bool(m["finite"]),
-  }  # fmt: skip
+  }
 
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--runs", type=int, default=5)
-  parser.add_argument("--paper-mat", action="store_true",
-                      help="also small at 64 x 20 on 160 x 120 (tens of seconds a step on CPU)")
+  parser.add_argument(
+    "--paper-mat",
+    action="store_true",
+    help="also small at 64 x 20 on 160 x 120 (tens of seconds a step on CPU)",
+  )
   parser.add_argument("--quick", action="store_true", help="the smoke row only")
   args = parser.parse_args(argv)
   accelerator = jax.default_backend() != "cpu"
@@ -92,14 +102,22 @@ def main(argv=None):
       for kind in ("pressure", "frappe"):
         rows.append(("published", base_config(kind, "published"), 64, 20, (160, 120)))
   results = [bench(*r, body_model=body_model, runs=args.runs) for r in rows]
-  print(f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
-        f"{len(jax.devices())} device(s), median of {args.runs} steps")  # fmt: skip
+  print(
+    f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
+    f"{len(jax.devices())} device(s), median of {args.runs} steps"
+  )
   keys = list(results[0])
   print_table(keys, [[r[k] for k in keys] for r in results])
-  emit_json("bench_train", {
-    "backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
-    "devices": len(jax.devices()), "runs": args.runs, "results": results,
-  })
+  emit_json(
+    "bench_train",
+    {
+      "backend": jax.default_backend(),
+      "device": jax.devices()[0].device_kind,
+      "devices": len(jax.devices()),
+      "runs": args.runs,
+      "results": results,
+    },
+  )
 
 
 if __name__ == "__main__":

@@ -37,25 +37,57 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
   config.model = model_config(size, kind)
   config.init_pose = "mean"
   config.body_model = "builtin"
-  config.data = ml_collections.ConfigDict(dict(
-    path="", window=20, stride=20, batch_size=64, eval_stride=10, eval_batch_size=64, seed=0,
-    worker_count=0, read_threads=4, geometry=ml_collections.config_dict.placeholder(str),
-  ))  # fmt: skip
-  config.loss = ml_collections.ConfigDict(dict(
-    weights=dict(weights), rho="squared", pose_representation="chordal",
-  ))  # fmt: skip
-  config.optim = ml_collections.ConfigDict(dict(
-    learning_rate=5e-5, weight_decay=1e-3, clip_norm=ml_collections.config_dict.placeholder(float),
-    schedule="constant", warmup_steps=0, final_lr_factor=0.0, plateau_factor=0.5,
-    plateau_patience=5, plateau_rtol=1e-4, freeze=(),
-  ))  # fmt: skip
-  config.train = ml_collections.ConfigDict(dict(
-    num_steps=100_000, eval_every=1_000, log_every=50, seed=0, best_metric="val/loss",
-    keep_best=1, eval_tables=("pressure_only",),
-  ))  # fmt: skip
-  config.distributed = ml_collections.ConfigDict(dict(
-    coordinator_address=ml_collections.config_dict.placeholder(str),
-    num_processes=ml_collections.config_dict.placeholder(int),
-    process_id=ml_collections.config_dict.placeholder(int),
-  ))  # fmt: skip
+  config.data = ml_collections.ConfigDict(
+    dict(
+      path="",
+      window=20,
+      stride=20,
+      batch_size=64,
+      eval_stride=10,
+      eval_batch_size=64,
+      seed=0,
+      worker_count=0,
+      read_threads=4,
+      geometry=ml_collections.config_dict.placeholder(str),
+    )
+  )
+  config.loss = ml_collections.ConfigDict(
+    dict(
+      weights=dict(weights),
+      rho="squared",
+      pose_representation="chordal",
+    )
+  )
+  config.optim = ml_collections.ConfigDict(
+    dict(
+      learning_rate=5e-5,
+      weight_decay=1e-3,
+      clip_norm=ml_collections.config_dict.placeholder(float),
+      schedule="constant",
+      warmup_steps=0,
+      final_lr_factor=0.0,
+      plateau_factor=0.5,
+      plateau_patience=5,
+      plateau_rtol=1e-4,
+      freeze=(),
+    )
+  )
+  config.train = ml_collections.ConfigDict(
+    dict(
+      num_steps=100_000,
+      eval_every=1_000,
+      log_every=50,
+      seed=0,
+      best_metric="val/loss",
+      keep_best=1,
+      eval_tables=("pressure_only",),
+    )
+  )
+  config.distributed = ml_collections.ConfigDict(
+    dict(
+      coordinator_address=ml_collections.config_dict.placeholder(str),
+      num_processes=ml_collections.config_dict.placeholder(int),
+      process_id=ml_collections.config_dict.placeholder(int),
+    )
+  )
   return config

@@ -16,15 +16,22 @@ def get_config(arg: str = "pressure,default"):
   kind, _, size = arg.partition(",")
   size = size or "default"
   if kind not in ("pressure", "frappe") or size not in STEPS:
-    raise ValueError(f"quickstart config wants 'KIND,SIZE' with KIND pressure|frappe and SIZE "
-                     f"{'|'.join(STEPS)}, got {arg!r}")  # fmt: skip
+    raise ValueError(
+      f"quickstart config wants 'KIND,SIZE' with KIND pressure|frappe and SIZE "
+      f"{'|'.join(STEPS)}, got {arg!r}"
+    )
   if size == "smoke":
     config = smoke.get_config(kind)
   else:
     config = base_config(kind, "small")
     config.data.update(window=20, stride=5, batch_size=16, eval_stride=10, eval_batch_size=32)
-    config.optim.update(learning_rate=1e-3, schedule="warmup_cosine", warmup_steps=20,
-                        final_lr_factor=0.05, clip_norm=1.0)  # fmt: skip
+    config.optim.update(
+      learning_rate=1e-3,
+      schedule="warmup_cosine",
+      warmup_steps=20,
+      final_lr_factor=0.05,
+      clip_norm=1.0,
+    )
   steps = STEPS[size]
   config.train.update(num_steps=steps, eval_every=max(steps // 2, 1), log_every=max(steps // 40, 1))
   return config

@@ -5,8 +5,9 @@ Point ``data.path`` at a (synthetic) dataset, e.g. ``frappe-jax train --config s
 
 from frappe_jax.configs._base import base_config
 
-TINY = dict(encoder_width=4, feature_dim=16, gru_hidden=8, num_heads=2, regressor_hidden=32,
-            fcam_ff_dim=16)  # fmt: skip
+TINY = dict(
+  encoder_width=4, feature_dim=16, gru_hidden=8, num_heads=2, regressor_hidden=32, fcam_ff_dim=16
+)
 
 
 def get_config(kind: str = "frappe"):

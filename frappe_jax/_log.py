@@ -24,8 +24,11 @@ def check_record(rec, where):
     raise ValueError(f"{where}: 'step' must be an int, got {step!r}")
   for key, value in rec.items():
     numeric = key in NUMERIC_KEYS or key.startswith(("loss/", "val/"))
-    if numeric and value is not None and (isinstance(value, bool)
-                                          or not isinstance(value, (int, float))):  # fmt: skip
+    if (
+      numeric
+      and value is not None
+      and (isinstance(value, bool) or not isinstance(value, (int, float)))
+    ):
       raise ValueError(f"{where}: {key!r} must be a number or null, got {value!r}")
   return dict(rec)
 

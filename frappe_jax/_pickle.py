@@ -207,8 +207,20 @@ def _numpy_globals() -> dict[tuple[str, str], object]:
 
 
 _BUILTINS = (
-  bool, bytearray, bytes, complex, dict, float, frozenset, int, list, object, set, str, tuple,
-)  # fmt: skip
+  bool,
+  bytearray,
+  bytes,
+  complex,
+  dict,
+  float,
+  frozenset,
+  int,
+  list,
+  object,
+  set,
+  str,
+  tuple,
+)
 _ALLOWED: dict[tuple[str, str], object] = {
   **_numpy_globals(),
   **{("builtins", t.__name__): t for t in _BUILTINS},
@@ -381,11 +393,17 @@ class _TorchStorageType:
 _TORCH_STORAGES = {
   name: _TorchStorageType(name, dtype)
   for name, dtype in (
-    ("DoubleStorage", "<f8"), ("FloatStorage", "<f4"), ("HalfStorage", "<f2"),
-    ("LongStorage", "<i8"), ("IntStorage", "<i4"), ("ShortStorage", "<i2"),
-    ("CharStorage", "i1"), ("ByteStorage", "u1"), ("BoolStorage", "?"),
+    ("DoubleStorage", "<f8"),
+    ("FloatStorage", "<f4"),
+    ("HalfStorage", "<f2"),
+    ("LongStorage", "<i8"),
+    ("IntStorage", "<i4"),
+    ("ShortStorage", "<i2"),
+    ("CharStorage", "i1"),
+    ("ByteStorage", "u1"),
+    ("BoolStorage", "?"),
   )
-}  # fmt: skip
+}
 
 
 def _int_tuple(source: str, what: str, value) -> tuple[int, ...]:
@@ -420,9 +438,11 @@ def _tensor_rebuilder(source: str):
         f"{last} of a storage holding {storage.size}"
       )
     view = np.lib.stride_tricks.as_strided(
-      storage[offset:], shape=size, strides=tuple(s * storage.itemsize for s in stride),
+      storage[offset:],
+      shape=size,
+      strides=tuple(s * storage.itemsize for s in stride),
       writeable=False,
-    )  # fmt: skip
+    )
     return np.array(view, order="C")
 
   return rebuild

@@ -51,14 +51,21 @@ def _standing_pose():
 def _walking_pose():
   pose = _standing_pose()
   names = body.SMPL_JOINT_NAMES
-  for joint, aa in (("left_hip", [-0.4, 0, 0]), ("right_hip", [0.3, 0, 0]), ("left_knee", [0.5, 0, 0]),
-                    ("left_shoulder", [0, 0, -1.2]), ("right_shoulder", [0, 0, 1.2]),
-                    ("right_elbow", [0, -0.5, 0])):  # fmt: skip
+  for joint, aa in (
+    ("left_hip", [-0.4, 0, 0]),
+    ("right_hip", [0.3, 0, 0]),
+    ("left_knee", [0.5, 0, 0]),
+    ("left_shoulder", [0, 0, -1.2]),
+    ("right_shoulder", [0, 0, 1.2]),
+    ("right_elbow", [0, -0.5, 0]),
+  ):
     pose[names.index(joint)] = aa
   return pose
 
 
-def body_report(model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int = 5, out=print) -> dict:
+def body_report(
+  model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int = 5, out=print
+) -> dict:
   """Print and return a report on ``model``: geometry, mass, centre of mass and speed."""
   t0 = time.perf_counter()
   zero = jnp.zeros(model.num_betas)
@@ -66,14 +73,23 @@ def body_report(model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int =
   stature = float(np.ptp(v[:, 1]))
   volume = float(body.mesh_volume(model, zero))
   mass = volume * BODY_DENSITY
-  out(f"body model {model.name!r}: {model.num_vertices} vertices, {model.faces.shape[0]} faces, "
-      f"{model.num_betas} betas, pose blend shapes: {'yes' if model.has_posedirs else 'no'}")  # fmt: skip
-  out(f"  rest stature {stature:.3f} m, mesh volume {volume * 1000:.1f} L -> {mass:.1f} kg at "
-      f"{BODY_DENSITY:.0f} kg/m^3")  # fmt: skip
+  out(
+    f"body model {model.name!r}: {model.num_vertices} vertices, {model.faces.shape[0]} faces, "
+    f"{model.num_betas} betas, pose blend shapes: {'yes' if model.has_posedirs else 'no'}"
+  )
+  out(
+    f"  rest stature {stature:.3f} m, mesh volume {volume * 1000:.1f} L -> {mass:.1f} kg at "
+    f"{BODY_DENSITY:.0f} kg/m^3"
+  )
   com_fn = jax.jit(body.center_of_mass)
   joints_fn = jax.jit(body.joints_only)
-  report = {"model": model.name, "vertices": model.num_vertices, "stature_m": stature,
-            "volume_m3": volume, "mass_kg": mass}  # fmt: skip
+  report = {
+    "model": model.name,
+    "vertices": model.num_vertices,
+    "stature_m": stature,
+    "volume_m3": volume,
+    "mass_kg": mass,
+  }
   for label, pose in (("standing", _standing_pose()), ("walking step", _walking_pose())):
     pose = jnp.asarray(pose)
     # Put the lowest vertex on the floor (z = 0), as a supported body stands.
@@ -81,13 +97,19 @@ def body_report(model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int =
     transl = jnp.array([0.0, 0.0, -lowest])
     com = np.asarray(com_fn(model, zero, pose, transl))
     pelvis = np.asarray(joints_fn(model, zero, pose, transl))[0]
-    out(f"  {label:>12}: centre of mass ({com[0]:+.3f}, {com[1]:+.3f}, {com[2]:.3f}) m "
-        f"({100 * com[2] / stature:.1f} % of stature), pelvis at {pelvis[2]:.3f} m")  # fmt: skip
+    out(
+      f"  {label:>12}: centre of mass ({com[0]:+.3f}, {com[1]:+.3f}, {com[2]:.3f}) m "
+      f"({100 * com[2] / stature:.1f} % of stature), pelvis at {pelvis[2]:.3f} m"
+    )
     report[f"com_{label.replace(' ', '_')}_m"] = com.tolist()
   masses = np.asarray(body.segment_masses(model, zero, mass))
-  out("  segment masses (de Leva 1996): " + ", ".join(
-    f"{n} {m_:.1f}" for n, m_ in zip(body.SEGMENT_NAMES, masses) if not n.startswith("right_")
-  ) + " kg (right side equal)")  # fmt: skip
+  out(
+    "  segment masses (de Leva 1996): "
+    + ", ".join(
+      f"{n} {m_:.1f}" for n, m_ in zip(body.SEGMENT_NAMES, masses) if not n.startswith("right_")
+    )
+    + " kg (right side equal)"
+  )
   t_setup = time.perf_counter() - t0
 
   key = jax.random.split(jax.random.key(0), 2)
@@ -105,10 +127,12 @@ def body_report(model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int =
   timings = {
     name: _median_seconds(jax.jit(fn), poses, model, betas, runs=runs)
     for name, fn in (
-      ("joints_only", joints_loss), ("joints_only fwd+bwd", jax.value_and_grad(joints_loss)),
-      ("forward", vertices_loss), ("forward fwd+bwd", jax.value_and_grad(vertices_loss)),
+      ("joints_only", joints_loss),
+      ("joints_only fwd+bwd", jax.value_and_grad(joints_loss)),
+      ("forward", vertices_loss),
+      ("forward fwd+bwd", jax.value_and_grad(vertices_loss)),
     )
-  }  # fmt: skip
+  }
   out(f"  speed at batch {batch} on {jax.devices()[0].platform} (median of {runs}):")
   for name, sec in timings.items():
     out(f"    {name:>20}: {sec * 1000:8.2f} ms  {batch / sec:12,.0f} frames/s")
@@ -132,14 +156,17 @@ def cmd_train(args):
   summary = train.train(config, args.workdir, data=args.data, resume=args.resume)
   final = summary["final"] or {}
   shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
-  print(f"trained {summary['steps']} steps in {summary['seconds']:.1f} s -> {summary['workdir']}"
-        f" (best step {summary['best_step']})")  # fmt: skip
+  print(
+    f"trained {summary['steps']} steps in {summary['seconds']:.1f} s -> {summary['workdir']}"
+    f" (best step {summary['best_step']})"
+  )
   print("  " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
 
 
 def cmd_eval(args):
-  train.evaluate_workdir(args.workdir, data=args.data, checkpoint=args.checkpoint,
-                         figures=not args.no_figures)  # fmt: skip
+  train.evaluate_workdir(
+    args.workdir, data=args.data, checkpoint=args.checkpoint, figures=not args.no_figures
+  )
 
 
 def cmd_body(args):
@@ -149,7 +176,9 @@ def cmd_body(args):
 def cmd_convert_smpl(args):
   model = body.load_body_model(args.input, num_betas=args.num_betas)
   body.save_body_model(model, args.output)
-  print(f"wrote {args.output}: {model.num_vertices} vertices, {model.num_betas} betas (from {args.input})")
+  print(
+    f"wrote {args.output}: {model.num_vertices} vertices, {model.num_betas} betas (from {args.input})"
+  )
 
 
 def parse_geometry(text):
@@ -168,31 +197,51 @@ def parse_geometry(text):
 
 def cmd_synth(args):
   t0 = time.perf_counter()
-  motions = None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
+  motions = (
+    None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
+  )
   summary = synthetic.generate_dataset(
-    args.out, num_subjects=args.subjects, seconds=args.seconds, motions=motions, seed=args.seed,
-    geometry=parse_geometry(args.geometry) or mat.DEFAULT_GEOMETRY, body_model=train.load_body(args.model),
-    frames=not args.no_frames, features=not args.no_features,
-  )  # fmt: skip
+    args.out,
+    num_subjects=args.subjects,
+    seconds=args.seconds,
+    motions=motions,
+    seed=args.seed,
+    geometry=parse_geometry(args.geometry) or mat.DEFAULT_GEOMETRY,
+    body_model=train.load_body(args.model),
+    frames=not args.no_frames,
+    features=not args.no_features,
+  )
   n_seq = len(summary.get("sequences", []))
-  print(f"wrote a SYNTHETIC dataset to {args.out}: {args.subjects} subjects, {n_seq} sequences of "
-        f"{args.seconds:g} s ({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+  print(
+    f"wrote a SYNTHETIC dataset to {args.out}: {args.subjects} subjects, {n_seq} sequences of "
+    f"{args.seconds:g} s ({time.perf_counter() - t0:.1f} s)"
+  )
 
 
 def cmd_prepare(args):
   model = train.load_body(args.model)
   summary = data.prepare(
-    args.data, args.out, body_model=model, geometry=parse_geometry(args.geometry), repair=args.repair,
+    args.data,
+    args.out,
+    body_model=model,
+    geometry=parse_geometry(args.geometry),
+    repair=args.repair,
     allow_model_mismatch=args.allow_model_mismatch,
-  )  # fmt: skip
+  )
   label = " (SYNTHETIC)" if summary["synthetic"] else ""
-  print(f"prepared {summary['frames']} frames in {summary['sequences']} sequences{label} -> {args.out}")
-  print(f"  split: {summary['train_sequences']} train ({summary['train_frames']} frames), "
-        f"{summary['val_sequences']} val ({summary['val_frames']} frames)")  # fmt: skip
+  print(
+    f"prepared {summary['frames']} frames in {summary['sequences']} sequences{label} -> {args.out}"
+  )
+  print(
+    f"  split: {summary['train_sequences']} train ({summary['train_frames']} frames), "
+    f"{summary['val_sequences']} val ({summary['val_frames']} frames)"
+  )
   dev = summary["max_keypoint_deviation_m"]
   if dev is not None:
-    print(f"  ground-truth joints recomputed with {model.name!r}: largest deviation from "
-          f"keypoints.npy {dev * 1000:.2f} mm ({summary['worst_sequence']})")  # fmt: skip
+    print(
+      f"  ground-truth joints recomputed with {model.name!r}: largest deviation from "
+      f"keypoints.npy {dev * 1000:.2f} mm ({summary['worst_sequence']})"
+    )
   if summary["model_mismatch"]:
     print(f"  WARNING: the data were not made with {model.name!r}; every table will say so")
   print(f"  {summary['seconds']:.1f} s")
@@ -202,23 +251,44 @@ def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
   p = sub.add_parser("quickstart", help="the main job on the built-in defaults")
-  p.add_argument("--size", choices=list(train.QUICKSTART_DATA), default="default",
-                 help="default: the README's run (<= 10 min on 2 cores); notebook: shorter; "
-                      "smoke: tiny models, a check that everything runs")  # fmt: skip
-  p.add_argument("--workdir", default=None, help="where data, runs and reports go "
-                 "(default: a new temporary directory)")  # fmt: skip
+  p.add_argument(
+    "--size",
+    choices=list(train.QUICKSTART_DATA),
+    default="default",
+    help="default: the README's run (<= 10 min on 2 cores); notebook: shorter; "
+    "smoke: tiny models, a check that everything runs",
+  )
+  p.add_argument(
+    "--workdir",
+    default=None,
+    help="where data, runs and reports go (default: a new temporary directory)",
+  )
   p.set_defaults(fn=cmd_quickstart)
   p = sub.add_parser("train", help="train a config in a work directory")
-  p.add_argument("--config", default=None,
-                 help=f"a config name ({', '.join(train.config_names())}) or a .py file with "
-                      "get_config(); NAME:ARG passes ARG to get_config")  # fmt: skip
+  p.add_argument(
+    "--config",
+    default=None,
+    help=f"a config name ({', '.join(train.config_names())}) or a .py file with "
+    "get_config(); NAME:ARG passes ARG to get_config",
+  )
   p.add_argument("--workdir", required=True, help="checkpoints, logs and config.json go here")
-  p.add_argument("--data", default=None,
-                 help="a prepared dataset or a raw MotionPRO-layout root (default: the config's)")
-  p.add_argument("--resume", action="store_true",
-                 help="continue from the latest complete checkpoint in --workdir")
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="override a config field, e.g. --set train.num_steps=1000 (repeatable)")
+  p.add_argument(
+    "--data",
+    default=None,
+    help="a prepared dataset or a raw MotionPRO-layout root (default: the config's)",
+  )
+  p.add_argument(
+    "--resume",
+    action="store_true",
+    help="continue from the latest complete checkpoint in --workdir",
+  )
+  p.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="override a config field, e.g. --set train.num_steps=1000 (repeatable)",
+  )
   p.set_defaults(fn=cmd_train)
   p = sub.add_parser("eval", help="evaluate a trained work directory and the baselines B1-B3")
   p.add_argument("--workdir", required=True)
@@ -240,9 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", required=True, help="the dataset root to write")
   p.add_argument("--subjects", type=int, default=6)
   p.add_argument("--seconds", type=float, default=60.0, help="length of each sequence")
-  p.add_argument("--motions", default=None, help=f"comma-separated subset of: {', '.join(synthetic.MOTIONS)}")
+  p.add_argument(
+    "--motions", default=None, help=f"comma-separated subset of: {', '.join(synthetic.MOTIONS)}"
+  )
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--geometry", default=None, help="mat preset or ROWSxCOLS@CELL (default motionpro_paper)")
+  p.add_argument(
+    "--geometry", default=None, help="mat preset or ROWSxCOLS@CELL (default motionpro_paper)"
+  )
   p.add_argument("--model", default=None, help="body model file (default: the built-in model)")
   p.add_argument("--no-frames", action="store_true", help="skip frames.npy")
   p.add_argument("--no-features", action="store_true", help="skip feature_hrnet.npy")
@@ -251,11 +325,20 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--data", required=True, help="the raw dataset root (sequence folders below it)")
   p.add_argument("--out", required=True, help="the prepared dataset directory")
   p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
-  p.add_argument("--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)")
-  p.add_argument("--repair", choices=[r for r in data.REPAIRS if r], default=None,
-                 help="duplicate-first: reproduce the published fix for a one-frame-short smpl.npy")  # fmt: skip
-  p.add_argument("--allow-model-mismatch", action="store_true",
-                 help="prepare even when the data were made with another body model (labelled)")  # fmt: skip
+  p.add_argument(
+    "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
+  )
+  p.add_argument(
+    "--repair",
+    choices=[r for r in data.REPAIRS if r],
+    default=None,
+    help="duplicate-first: reproduce the published fix for a one-frame-short smpl.npy",
+  )
+  p.add_argument(
+    "--allow-model-mismatch",
+    action="store_true",
+    help="prepare even when the data were made with another body model (labelled)",
+  )
   p.set_defaults(fn=cmd_prepare)
   return parser
 

@@ -76,16 +76,19 @@ class MatGeometry:
     except (TypeError, ValueError):
       cell = math.nan
     if not (math.isfinite(cell) and cell > 0):
-      raise ValueError(f"MatGeometry {self.name!r}: cell must be a positive size in metres, "
-                       f"got {self.cell!r}")
+      raise ValueError(
+        f"MatGeometry {self.name!r}: cell must be a positive size in metres, got {self.cell!r}"
+      )
     object.__setattr__(self, "cell", cell)
     try:
       origin = tuple(float(v) for v in self.origin)
     except (TypeError, ValueError):
       origin = ()
     if len(origin) != 2 or not all(math.isfinite(v) for v in origin):
-      raise ValueError(f"MatGeometry {self.name!r}: origin must be two finite world coordinates "
-                       f"(x, y) in metres, got {self.origin!r}")
+      raise ValueError(
+        f"MatGeometry {self.name!r}: origin must be two finite world coordinates "
+        f"(x, y) in metres, got {self.origin!r}"
+      )
     object.__setattr__(self, "origin", origin)
     for field in ("flip_h", "flip_v"):
       value = getattr(self, field)
@@ -111,8 +114,9 @@ class MatGeometry:
     return out
 
 
-def centered_geometry(rows, cols, cell, *, center=(0.0, 0.0), flip_h=False, flip_v=False,
-                      name=None) -> MatGeometry:
+def centered_geometry(
+  rows, cols, cell, *, center=(0.0, 0.0), flip_h=False, flip_v=False, name=None
+) -> MatGeometry:
   """A mat of ``rows x cols`` cells of ``cell`` metres whose centre is the world xy ``center``.
 
   E.g. ``centered_geometry(40, 30, 0.05)`` is a coarse 2.0 m x 1.5 m mat over the world origin.
@@ -133,8 +137,13 @@ _CODE_HEAD_CELL = (0.494 / 37 + 1.422 / 110) / 2
 PRESETS = {
   "motionpro_paper": centered_geometry(160, 120, 0.0125, name="motionpro_paper"),
   "motionpro_code_head": MatGeometry(
-    "motionpro_code_head", 110, 37, _CODE_HEAD_CELL, origin=(-0.241, 1.099 - 110 * _CODE_HEAD_CELL),
-    flip_h=True, flip_v=True,
+    "motionpro_code_head",
+    110,
+    37,
+    _CODE_HEAD_CELL,
+    origin=(-0.241, 1.099 - 110 * _CODE_HEAD_CELL),
+    flip_h=True,
+    flip_v=True,
   ),
 }
 DEFAULT_GEOMETRY = "motionpro_paper"
@@ -163,8 +172,9 @@ def get_geometry(spec=DEFAULT_GEOMETRY) -> MatGeometry:
       return MatGeometry(**spec)
     except TypeError as e:  # a missing required field
       raise ValueError(f"mat geometry {dict(spec)!r}: {e}") from None
-  raise TypeError(f"mat geometry must be a preset name, a MatGeometry or a mapping, got "
-                  f"{type(spec).__name__}")
+  raise TypeError(
+    f"mat geometry must be a preset name, a MatGeometry or a mapping, got {type(spec).__name__}"
+  )
 
 
 def validate_frames(geometry, shape, source="pressure") -> None:
@@ -200,7 +210,7 @@ def window_cells(geometry, window=0.075) -> int:
 # --- mat <-> world -------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _axis_centers(geometry: MatGeometry, oriented=False) -> tuple[np.ndarray, np.ndarray]:
   """World y of each row ``(H,)`` and world x of each column ``(W,)``, float64.
 
@@ -318,8 +328,10 @@ def window_sum(pressure, xy, geometry, *, window=0.075):
   try:
     lead = jnp.broadcast_shapes(frames.shape[:-2], xy.shape[:-2])
   except ValueError:
-    raise ValueError(f"pressure leading dims {frames.shape[:-2]} and point leading dims "
-                     f"{xy.shape[:-2]} do not broadcast") from None
+    raise ValueError(
+      f"pressure leading dims {frames.shape[:-2]} and point leading dims "
+      f"{xy.shape[:-2]} do not broadcast"
+    ) from None
   frames = jnp.broadcast_to(frames, lead + frames.shape[-2:])
   xy = jnp.broadcast_to(xy, lead + xy.shape[-2:])
   n = window_cells(geometry, window)
@@ -409,7 +421,7 @@ def load(pressure, geometry, calibration=0.25):
 # --- support polygon -----------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def max_hull_vertices(rows: int, cols: int) -> int:
   """An upper bound on the vertex count of the convex hull of any set of cells of the grid.
 
@@ -612,15 +624,23 @@ def point_polygon_distance(xy, points, valid, *, return_valid=False):
   xy = jnp.asarray(xy)
   points = jnp.asarray(points)
   valid = jnp.asarray(valid, bool)
-  if (xy.shape[-1:] != (2,) or points.ndim < 2 or points.shape[-1] != 2
-      or valid.shape[-1:] != points.shape[-2:-1]):
-    raise ValueError(f"expected xy (..., 2), points (..., K, 2) and valid (..., K); got "
-                     f"{xy.shape}, {points.shape} and {valid.shape}")
+  if (
+    xy.shape[-1:] != (2,)
+    or points.ndim < 2
+    or points.shape[-1] != 2
+    or valid.shape[-1:] != points.shape[-2:-1]
+  ):
+    raise ValueError(
+      f"expected xy (..., 2), points (..., K, 2) and valid (..., K); got "
+      f"{xy.shape}, {points.shape} and {valid.shape}"
+    )
   try:
     lead = jnp.broadcast_shapes(xy.shape[:-1], points.shape[:-2], valid.shape[:-1])
   except ValueError:
-    raise ValueError(f"leading dims of xy {xy.shape}, points {points.shape} and valid "
-                     f"{valid.shape} do not broadcast") from None
+    raise ValueError(
+      f"leading dims of xy {xy.shape}, points {points.shape} and valid "
+      f"{valid.shape} do not broadcast"
+    ) from None
   xy = jnp.broadcast_to(xy, lead + (2,))
   points = jnp.broadcast_to(points, lead + points.shape[-2:])
   valid = jnp.broadcast_to(valid, lead + valid.shape[-1:])

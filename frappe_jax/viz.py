@@ -88,8 +88,9 @@ def _array(name, x, shapes):
   for shape in shapes:
     if a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape)):
       return a.astype(np.float64)
-  want = " or ".join("(" + ", ".join("*" if s is None else str(s) for s in sh) + ")"
-                     for sh in shapes)  # fmt: skip
+  want = " or ".join(
+    "(" + ", ".join("*" if s is None else str(s) for s in sh) + ")" for sh in shapes
+  )
   raise ValueError(f"{name} must have shape {want}, got {a.shape}")
 
 
@@ -119,8 +120,18 @@ def _masked(values, mask):
 # --------------------------------------------------------------------------- pressure
 
 
-def plot_pressure(frame, geometry, *, cop=None, contact_points=None, contact=None, ax=None,
-                  path=None, title=None, vmax=None) -> Figure:  # fmt: skip
+def plot_pressure(
+  frame,
+  geometry,
+  *,
+  cop=None,
+  contact_points=None,
+  contact=None,
+  ax=None,
+  path=None,
+  title=None,
+  vmax=None,
+) -> Figure:
   """A raw pressure frame as a heatmap on the mat's world extent, with CoP and contact joints.
 
   Each cell's colour covers the cell's world rectangle (``mat.cell_centers``, so the geometry's
@@ -165,8 +176,15 @@ def plot_pressure(frame, geometry, *, cop=None, contact_points=None, contact=Non
   cmap = cmap.with_extremes(bad=ZERO_COLOR)
 
   fig, ax = _figure(ax, (5.0, 5.6))
-  image = ax.imshow(np.ma.masked_equal(frame, 0.0), cmap=cmap, vmin=0.0, vmax=top, origin="lower",
-                    extent=extent, interpolation="nearest")  # fmt: skip
+  image = ax.imshow(
+    np.ma.masked_equal(frame, 0.0),
+    cmap=cmap,
+    vmin=0.0,
+    vmax=top,
+    origin="lower",
+    extent=extent,
+    interpolation="nearest",
+  )
   x0, y0, x1, y1 = geometry.bounds
   ax.set_xlim(x0, x1)
   ax.set_ylim(y0, y1)
@@ -174,8 +192,11 @@ def plot_pressure(frame, geometry, *, cop=None, contact_points=None, contact=Non
   fig.colorbar(image, ax=ax, label="reading (raw units; black: 0)", shrink=0.85)
 
   if contact_points is not None:
-    pts = _array("contact_points", contact_points, [(len(body.CONTACT_JOINTS), 3),
-                                                    (len(body.CONTACT_JOINTS), 2)])  # fmt: skip
+    pts = _array(
+      "contact_points",
+      contact_points,
+      [(len(body.CONTACT_JOINTS), 3), (len(body.CONTACT_JOINTS), 2)],
+    )
     if contact is None:
       on = np.zeros(len(pts), bool)
       off_label = "contact joints"
@@ -186,18 +207,42 @@ def plot_pressure(frame, geometry, *, cop=None, contact_points=None, contact=Non
       on = labels == 1
       off_label = "no contact"
     if np.any(on):
-      ax.plot(pts[on, 0], pts[on, 1], linestyle="none", marker="o", markersize=7,
-              color=CONTACT_COLOR, markeredgecolor="black", label="in contact")  # fmt: skip
+      ax.plot(
+        pts[on, 0],
+        pts[on, 1],
+        linestyle="none",
+        marker="o",
+        markersize=7,
+        color=CONTACT_COLOR,
+        markeredgecolor="black",
+        label="in contact",
+      )
     if np.any(~on):
-      ax.plot(pts[~on, 0], pts[~on, 1], linestyle="none", marker="o", markersize=7,
-              markerfacecolor="none", markeredgecolor=NO_CONTACT_COLOR, markeredgewidth=1.5,
-              label=off_label)  # fmt: skip
+      ax.plot(
+        pts[~on, 0],
+        pts[~on, 1],
+        linestyle="none",
+        marker="o",
+        markersize=7,
+        markerfacecolor="none",
+        markeredgecolor=NO_CONTACT_COLOR,
+        markeredgewidth=1.5,
+        label=off_label,
+      )
   if cop is None:
     cop = mat.center_of_pressure(frame, geometry)
   cop = _array("cop", cop, [(2,)])
   if np.all(np.isfinite(cop)):
-    ax.plot([cop[0]], [cop[1]], linestyle="none", marker="o", markersize=9, color=COP_COLOR,
-            markeredgecolor="black", label="centre of pressure")  # fmt: skip
+    ax.plot(
+      [cop[0]],
+      [cop[1]],
+      linestyle="none",
+      marker="o",
+      markersize=9,
+      color=COP_COLOR,
+      markeredgecolor="black",
+      label="centre of pressure",
+    )
   ax.set_xlabel("world x (m)")
   ax.set_ylabel("world y (m)")
   ax.set_title("pressure (raw units)" if title is None else title)
@@ -205,17 +250,36 @@ def plot_pressure(frame, geometry, *, cop=None, contact_points=None, contact=Non
     # Below the axes, so no legend swatch covers the mat; dark, like the unloaded mat, so the
     # white rings show.
     # The pad (in font sizes) clears the tick labels and the x label at any axes size.
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), borderaxespad=4.0, ncol=3,
-              fontsize="small", facecolor="0.2", labelcolor="white", framealpha=1.0)  # fmt: skip
+    ax.legend(
+      loc="upper center",
+      bbox_to_anchor=(0.5, 0.0),
+      borderaxespad=4.0,
+      ncol=3,
+      fontsize="small",
+      facecolor="0.2",
+      labelcolor="white",
+      framealpha=1.0,
+    )
   return _finish(fig, path)
 
 
 # --------------------------------------------------------------------------- skeleton
 
 
-def plot_skeleton(pred_joints, gt_joints=None, *, parents=body.SMPL_PARENTS, vertices=None,
-                  faces=None, ax=None, path=None, elev=12.0, azim=-70.0, title=None,
-                  labels=("prediction", "ground truth")) -> Figure:  # fmt: skip
+def plot_skeleton(
+  pred_joints,
+  gt_joints=None,
+  *,
+  parents=body.SMPL_PARENTS,
+  vertices=None,
+  faces=None,
+  ax=None,
+  path=None,
+  elev=12.0,
+  azim=-70.0,
+  title=None,
+  labels=("prediction", "ground truth"),
+) -> Figure:
   """A 3D snapshot of one frame: predicted (``PRED_COLOR``) against ground-truth (``GT_COLOR``)
   joints and bones, an optional mesh drawn lightly, the floor z = 0; equal aspect.
 
@@ -269,8 +333,9 @@ def plot_skeleton(pred_joints, gt_joints=None, *, parents=body.SMPL_PARENTS, ver
   floor = [[(xl[0], yl[0], 0.0), (xl[1], yl[0], 0.0), (xl[1], yl[1], 0.0), (xl[0], yl[1], 0.0)]]
   ax.add_collection3d(Poly3DCollection(floor, facecolor=_FLOOR_COLOR, alpha=0.5, zorder=0))
   if vertices is not None:
-    ax.add_collection3d(Poly3DCollection(verts[tris], facecolor=_MESH_COLOR, edgecolor="none",
-                                         alpha=0.12, zorder=1))  # fmt: skip
+    ax.add_collection3d(
+      Poly3DCollection(verts[tris], facecolor=_MESH_COLOR, edgecolor="none", alpha=0.12, zorder=1)
+    )
   labels = _labels(labels)
   for joints, color, label in ((gt, GT_COLOR, labels[1]), (pred, PRED_COLOR, labels[0])):
     if joints is None:
@@ -280,8 +345,17 @@ def plot_skeleton(pred_joints, gt_joints=None, *, parents=body.SMPL_PARENTS, ver
         if p >= 0:
           seg = joints[[p, j]]
           ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=color, linewidth=1.5, zorder=2)
-    ax.plot(joints[:, 0], joints[:, 1], joints[:, 2], linestyle="none", marker="o", markersize=4,
-            color=color, label=label, zorder=3)  # fmt: skip
+    ax.plot(
+      joints[:, 0],
+      joints[:, 1],
+      joints[:, 2],
+      linestyle="none",
+      marker="o",
+      markersize=4,
+      color=color,
+      label=label,
+      zorder=3,
+    )
   ax.set_xlim(*xl)
   ax.set_ylim(*yl)
   ax.set_zlim(z_lo, z_lo + side)
@@ -303,8 +377,11 @@ def _pair(pred, gt, convert):
   """``[(index, series)]`` of the given ones of ``pred`` and ``gt``, same frame count."""
   if pred is None and gt is None:
     raise ValueError("pred and gt are both None; give at least one")
-  series = [(i, convert(name, x)) for i, (name, x) in enumerate((("pred", pred), ("gt", gt)))
-            if x is not None]  # fmt: skip
+  series = [
+    (i, convert(name, x))
+    for i, (name, x) in enumerate((("pred", pred), ("gt", gt)))
+    if x is not None
+  ]
   if len({len(x) for _, x in series}) > 1:
     raise ValueError(f"pred has {len(series[0][1])} frames, gt {len(series[1][1])}")
   return series
@@ -317,8 +394,17 @@ def _labels(labels):
   return labels
 
 
-def plot_root_height(pred, gt, *, fps=30, mask=None, ax=None, path=None, title=None,
-                     labels=("prediction", "ground truth")) -> Figure:  # fmt: skip
+def plot_root_height(
+  pred,
+  gt,
+  *,
+  fps=30,
+  mask=None,
+  ax=None,
+  path=None,
+  title=None,
+  labels=("prediction", "ground truth"),
+) -> Figure:
   """Root (pelvis) height over time, prediction against ground truth (paper Fig. 9).
 
   Args:
@@ -349,8 +435,9 @@ def plot_root_height(pred, gt, *, fps=30, mask=None, ax=None, path=None, title=N
   t = np.arange(len(m)) / fps
   fig, ax = _figure(ax, (6.0, 3.2))
   for i, h in series:
-    ax.plot(t, _masked(h, m), color=(PRED_COLOR, GT_COLOR)[i], linestyle=("-", "--")[i],
-            label=labels[i])  # fmt: skip
+    ax.plot(
+      t, _masked(h, m), color=(PRED_COLOR, GT_COLOR)[i], linestyle=("-", "--")[i], label=labels[i]
+    )
   ax.set_xlabel("time (s)")
   ax.set_ylabel("pelvis height (m)")
   ax.set_title("root height" if title is None else title)
@@ -359,8 +446,17 @@ def plot_root_height(pred, gt, *, fps=30, mask=None, ax=None, path=None, title=N
   return _finish(fig, path)
 
 
-def plot_trajectory(pred, gt, *, geometry=None, mask=None, ax=None, path=None, title=None,
-                    labels=("prediction", "ground truth")) -> Figure:  # fmt: skip
+def plot_trajectory(
+  pred,
+  gt,
+  *,
+  geometry=None,
+  mask=None,
+  ax=None,
+  path=None,
+  title=None,
+  labels=("prediction", "ground truth"),
+) -> Figure:
   """Top view of the root (pelvis) xy trajectory, prediction against ground truth; equal aspect.
 
   Args:
@@ -389,12 +485,16 @@ def plot_trajectory(pred, gt, *, geometry=None, mask=None, ax=None, path=None, t
   fig, ax = _figure(ax, (5.0, 5.0))
   if geometry is not None:
     x0, y0, x1, y1 = mat.get_geometry(geometry).bounds
-    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="0.4",
-                           linestyle="--", label="mat"))  # fmt: skip
+    ax.add_patch(
+      Rectangle(
+        (x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="0.4", linestyle="--", label="mat"
+      )
+    )
   for i, xy in series:
     b = _masked(xy, m)
-    ax.plot(b[:, 0], b[:, 1], color=(PRED_COLOR, GT_COLOR)[i], linestyle=("-", "--")[i],
-            label=labels[i])  # fmt: skip
+    ax.plot(
+      b[:, 0], b[:, 1], color=(PRED_COLOR, GT_COLOR)[i], linestyle=("-", "--")[i], label=labels[i]
+    )
   for i, xy in series:
     ax.scatter(*xy[first], marker="o", color=(PRED_COLOR, GT_COLOR)[i], zorder=3)
     ax.scatter(*xy[last], marker="s", color=(PRED_COLOR, GT_COLOR)[i], zorder=3)
@@ -413,8 +513,9 @@ def plot_trajectory(pred, gt, *, geometry=None, mask=None, ax=None, path=None, t
 
 def _series(records, kind, key):
   """``(steps, values)`` of ``key`` over the records of ``kind`` where it is not null."""
-  pts = [(r["step"], float(r[key])) for r in records
-         if r["kind"] == kind and r.get(key) is not None]  # fmt: skip
+  pts = [
+    (r["step"], float(r[key])) for r in records if r["kind"] == kind and r.get(key) is not None
+  ]
   if not pts:
     return None
   steps, values = zip(*pts)
@@ -444,16 +545,22 @@ def plot_training_curves(log, *, keys=None, path=None, title=None) -> Figure:
   records = read_log(log)
   present = sorted({k for r in records for k, v in r.items() if v is not None})
   wanted = set(present) if keys is None else set(keys)
-  terms = sorted(set(_LOSS_TERMS) | {k[len("loss/"):] for k in present if k.startswith("loss/")})
+  terms = sorted(set(_LOSS_TERMS) | {k[len("loss/") :] for k in present if k.startswith("loss/")})
   val_terms = {f"val/{t}" for t in terms} | {_VAL_LOSS}
   panels = [
     ("loss", [("train", _TRAIN_LOSS), ("eval", _VAL_LOSS)], True),
-    ("loss terms (train, val dashed)",
-     [("train", f"loss/{t}") for t in terms] + [("eval", f"val/{t}") for t in terms], True),
-    ("validation metrics", [("eval", k) for k in present
-                            if k.startswith("val/") and k not in val_terms], False),
+    (
+      "loss terms (train, val dashed)",
+      [("train", f"loss/{t}") for t in terms] + [("eval", f"val/{t}") for t in terms],
+      True,
+    ),
+    (
+      "validation metrics",
+      [("eval", k) for k in present if k.startswith("val/") and k not in val_terms],
+      False,
+    ),
     ("learning rate", [("train", _LR)], True),
-  ]  # fmt: skip
+  ]
   fig = Figure(figsize=(10.0, 7.0), dpi=DPI, layout="constrained")
   FigureCanvasAgg(fig)
   drawn = 0
@@ -466,7 +573,7 @@ def plot_training_curves(log, *, keys=None, path=None, title=None) -> Figure:
       # Evaluations are sparse: markers; a val loss term shares its train term's colour, dashed.
       style = {"marker": "o", "markersize": 3} if kind == "eval" else {}
       if kind == "eval" and name.startswith("loss terms"):
-        partner = [ln for ln in ax.lines if ln.get_label() == "loss/" + key[len("val/"):]]
+        partner = [ln for ln in ax.lines if ln.get_label() == "loss/" + key[len("val/") :]]
         if partner:
           style.update(color=partner[0].get_color(), linestyle="--")
       ax.plot(*data, label=key, **style)
@@ -490,9 +597,21 @@ def plot_training_curves(log, *, keys=None, path=None, title=None) -> Figure:
 # --------------------------------------------------------------------------- evaluation
 
 
-def save_eval_figures(out_dir, *, pressure, geometry, pred_joints, gt_joints, contact,
-                      parents=body.SMPL_PARENTS, vertices=None, faces=None, fps=30, log=None,
-                      name="sequence") -> list[str]:  # fmt: skip
+def save_eval_figures(
+  out_dir,
+  *,
+  pressure,
+  geometry,
+  pred_joints,
+  gt_joints,
+  contact,
+  parents=body.SMPL_PARENTS,
+  vertices=None,
+  faces=None,
+  fps=30,
+  log=None,
+  name="sequence",
+) -> list[str]:
   """The standard figures of one evaluated sequence, as PNGs in ``out_dir``.
 
   ``<name>_pressure.png`` (the frame with the most load, with its CoP and the ground-truth
@@ -528,8 +647,9 @@ def save_eval_figures(out_dir, *, pressure, geometry, pred_joints, gt_joints, co
   gt = _array("gt_joints", gt_joints, [(t, pred.shape[1], 3)])
   labels = _array("contact", contact, [(t, len(body.CONTACT_JOINTS))])
   if pred.shape[1] <= max(body.CONTACT_JOINTS):
-    raise ValueError(f"joints must include the contact joints {body.CONTACT_JOINTS}, got "
-                     f"{pred.shape[1]} joints")  # fmt: skip
+    raise ValueError(
+      f"joints must include the contact joints {body.CONTACT_JOINTS}, got {pred.shape[1]} joints"
+    )
   verts = None if vertices is None else _array("vertices", vertices, [(t, None, 3)])
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
@@ -537,15 +657,30 @@ def save_eval_figures(out_dir, *, pressure, geometry, pred_joints, gt_joints, co
   k = int(np.argmax(np.asarray(mat.load(press, geometry))))
   when = f"frame {k} ({k / fps:.2f} s)"
   paths = [
-    save_png(plot_pressure(press[k], geometry, contact_points=gt[k, list(body.CONTACT_JOINTS)],
-                           contact=labels[k], title=f"pressure, {when}"),
-             out / f"{stem}_pressure.png"),
-    save_png(plot_skeleton(pred[k], gt[k], parents=parents,
-                           vertices=None if verts is None else verts[k], faces=faces,
-                           title=when), out / f"{stem}_skeleton.png"),
+    save_png(
+      plot_pressure(
+        press[k],
+        geometry,
+        contact_points=gt[k, list(body.CONTACT_JOINTS)],
+        contact=labels[k],
+        title=f"pressure, {when}",
+      ),
+      out / f"{stem}_pressure.png",
+    ),
+    save_png(
+      plot_skeleton(
+        pred[k],
+        gt[k],
+        parents=parents,
+        vertices=None if verts is None else verts[k],
+        faces=faces,
+        title=when,
+      ),
+      out / f"{stem}_skeleton.png",
+    ),
     save_png(plot_root_height(pred, gt, fps=fps), out / f"{stem}_root_height.png"),
     save_png(plot_trajectory(pred, gt, geometry=geometry), out / f"{stem}_trajectory.png"),
-  ]  # fmt: skip
+  ]
   if log is not None:
     paths.append(save_png(plot_training_curves(log), out / f"{stem}_training.png"))
   return paths

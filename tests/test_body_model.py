@@ -73,8 +73,12 @@ def test_forward_matches_smplx_reference(arrays, random_model):
   betas, aa, transl = _inputs(4, 1)
   aa[0] = 0.0  # the zero pose
   aa[1, 0] = [np.pi, 0, 0]  # a root rotation by pi
-  out = jax.jit(body.forward)(random_model, jnp.asarray(betas, jnp.float32), jnp.asarray(aa, jnp.float32),
-                              jnp.asarray(transl, jnp.float32))  # fmt: skip
+  out = jax.jit(body.forward)(
+    random_model,
+    jnp.asarray(betas, jnp.float32),
+    jnp.asarray(aa, jnp.float32),
+    jnp.asarray(transl, jnp.float32),
+  )
   for i in range(4):
     rv, rj = _lbs_reference(arrays, betas[i], aa[i], transl[i])
     np.testing.assert_allclose(np.asarray(out.vertices[i]), rv, atol=2e-5)
@@ -103,11 +107,17 @@ def test_root_rotates_about_rest_pelvis(arrays, random_model):
   pose = np.zeros((24, 3, 3)) + np.eye(3)
   pose[0] = r
   transl = np.array([0.1, -0.2, 0.3])
-  out = body.forward(random_model, jnp.asarray(betas, jnp.float32), jnp.asarray(pose, jnp.float32),
-                     jnp.asarray(transl, jnp.float32))  # fmt: skip
+  out = body.forward(
+    random_model,
+    jnp.asarray(betas, jnp.float32),
+    jnp.asarray(pose, jnp.float32),
+    jnp.asarray(transl, jnp.float32),
+  )
   v_shaped = arrays["v_template"] + arrays["shapedirs"] @ betas
   j0 = (arrays["J_regressor"] @ v_shaped)[0]
-  np.testing.assert_allclose(np.asarray(out.vertices), (v_shaped - j0) @ r.T + j0 + transl, atol=2e-6)
+  np.testing.assert_allclose(
+    np.asarray(out.vertices), (v_shaped - j0) @ r.T + j0 + transl, atol=2e-6
+  )
   # the world pelvis is J_0 + transl, not transl
   np.testing.assert_allclose(np.asarray(out.joints[0]), j0 + transl, atol=1e-6)
 
@@ -124,7 +134,9 @@ def test_45_joints_append_landmark_vertices(random_model):
   betas, aa, transl = (jnp.asarray(x, jnp.float32) for x in _inputs(2, 6))
   out = body.forward(random_model, betas, aa, transl, num_joints=45)
   assert out.joints.shape == (2, 45, 3)
-  np.testing.assert_allclose(np.asarray(out.joints[:, 24:]), np.asarray(out.vertices[:, 5:26]), atol=1e-7)
+  np.testing.assert_allclose(
+    np.asarray(out.joints[:, 24:]), np.asarray(out.vertices[:, 5:26]), atol=1e-7
+  )
   no_landmarks = random_model.replace(landmark_ids=None)
   with pytest.raises(ValueError, match="landmark_ids"):
     body.forward(no_landmarks, betas, aa, num_joints=45)
@@ -142,7 +154,9 @@ def test_jit_equals_eager_and_batched_equals_unbatched(random_model):
   for s in range(2):
     for t in range(3):
       one = body.forward(random_model, betas[s, 0], aa[s, t], transl[s, t])
-      np.testing.assert_allclose(np.asarray(eager.vertices[s, t]), np.asarray(one.vertices), atol=1e-6)
+      np.testing.assert_allclose(
+        np.asarray(eager.vertices[s, t]), np.asarray(one.vertices), atol=1e-6
+      )
       np.testing.assert_allclose(np.asarray(eager.joints[s, t]), np.asarray(one.joints), atol=1e-6)
 
 
@@ -211,7 +225,12 @@ def test_forward_kinematics_public_api_matches_loop():
     ("betas", dict(betas=np.zeros(8)), ValueError, r"betas must have shape \(\.\.\., 10\)"),
     ("betas", dict(betas=np.zeros(10, np.int64)), TypeError, r"betas must be a floating"),
     ("transl", dict(transl=np.zeros(2)), ValueError, r"transl must have shape \(\.\.\., 3\)"),
-    ("lead", dict(pose=np.zeros((4, 24, 3)), betas=np.zeros((3, 10))), ValueError, r"do not broadcast"),
+    (
+      "lead",
+      dict(pose=np.zeros((4, 24, 3)), betas=np.zeros((3, 10))),
+      ValueError,
+      r"do not broadcast",
+    ),
   ],
 )
 def test_bad_inputs_name_the_argument(random_model, kind, kwargs, error, match):
@@ -224,13 +243,21 @@ def test_bad_inputs_name_the_argument(random_model, kind, kwargs, error, match):
 
 def test_make_body_model_validates_and_precomputes(arrays):
   m = body.make_body_model(**arrays)
-  np.testing.assert_allclose(np.asarray(m.J_template), arrays["J_regressor"] @ arrays["v_template"], atol=1e-6)
   np.testing.assert_allclose(
-    np.asarray(m.J_shapedirs), np.einsum("jv,vcl->jcl", arrays["J_regressor"], arrays["shapedirs"]), atol=1e-6
+    np.asarray(m.J_template), arrays["J_regressor"] @ arrays["v_template"], atol=1e-6
+  )
+  np.testing.assert_allclose(
+    np.asarray(m.J_shapedirs),
+    np.einsum("jv,vcl->jcl", arrays["J_regressor"], arrays["shapedirs"]),
+    atol=1e-6,
   )
   assert m.has_posedirs and m.parents == M.SMPL_PARENTS and m.faces.dtype == jnp.int32
-  flat = dict(arrays, posedirs=arrays["posedirs"].reshape(V * 3, 207).T)  # smplx's (207, V*3) layout
-  np.testing.assert_allclose(np.asarray(body.make_body_model(**flat).posedirs), arrays["posedirs"], atol=1e-7)
+  flat = dict(
+    arrays, posedirs=arrays["posedirs"].reshape(V * 3, 207).T
+  )  # smplx's (207, V*3) layout
+  np.testing.assert_allclose(
+    np.asarray(body.make_body_model(**flat).posedirs), arrays["posedirs"], atol=1e-7
+  )
   with pytest.raises(ValueError, match=r"model\.pkl: key 'weights' has shape \(40, 23\)"):
     body.make_body_model(**dict(arrays, weights=arrays["weights"][:, :23]), source="model.pkl")
   with pytest.raises(ValueError, match=r"only SMPL's 24-joint"):

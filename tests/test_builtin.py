@@ -20,7 +20,10 @@ def m(builtin_model):
 
 @pytest.fixture(scope="module")
 def arrays(m):
-  return {k: np.asarray(getattr(m, k), np.float64) for k in ("v_template", "shapedirs", "J_regressor", "weights")}
+  return {
+    k: np.asarray(getattr(m, k), np.float64)
+    for k in ("v_template", "shapedirs", "J_regressor", "weights")
+  }
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +60,9 @@ def test_layout_and_size(m):
   v = m.num_vertices
   assert 3000 <= v <= 7000
   assert m.v_template.shape == (v, 3) and m.shapedirs.shape == (v, 3, 10)
-  assert m.posedirs.shape == (v, 3, 207) and not np.any(np.asarray(m.posedirs)) and not m.has_posedirs
+  assert (
+    m.posedirs.shape == (v, 3, 207) and not np.any(np.asarray(m.posedirs)) and not m.has_posedirs
+  )
   assert m.J_regressor.shape == (24, v) and m.weights.shape == (v, 24) and m.faces.shape[1] == 3
   assert m.parents == body.SMPL_PARENTS and m.name == builtin.NAME
   assert len(m.landmark_ids) == 21 and len(m.foot_ids) == 4
@@ -76,7 +81,9 @@ def test_deterministic():
 
 def test_every_component_is_closed_oriented_and_positive(arrays, faces):
   v = arrays["v_template"]
-  directed = collections.Counter(map(tuple, np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])))
+  directed = collections.Counter(
+    map(tuple, np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]))
+  )
   assert all(n == 1 for n in directed.values()), "a directed edge repeats: inconsistent orientation"
   assert all((b, a) in directed for a, b in directed), "an edge with one face: not watertight"
   comps = _components(len(v), faces)
@@ -84,7 +91,12 @@ def test_every_component_is_closed_oriented_and_positive(arrays, faces):
   for ids in comps:
     sel = np.isin(faces, ids).all(1)
     assert _volume(v, faces[sel]) > 1e-5  # > 10 cm^3, outward normals
-  assert np.all(np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1) > 0)
+  assert np.all(
+    np.linalg.norm(
+      np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1
+    )
+    > 0
+  )
 
 
 def test_stature_and_anthropometric_joints(arrays):
@@ -128,7 +140,8 @@ def _measures(j):
 
 
 @pytest.mark.parametrize(
-  "index, measure", [(2, "leg"), (3, "torso"), (4, "arm"), (5, "shoulders"), (6, "hips"), (7, "thigh")]
+  "index, measure",
+  [(2, "leg"), (3, "torso"), (4, "arm"), (5, "shoulders"), (6, "hips"), (7, "thigh")],
 )
 def test_proportion_directions(arrays, index, measure):
   reg = arrays["J_regressor"]
@@ -144,7 +157,9 @@ def test_proportion_directions(arrays, index, measure):
 def test_stature_direction(arrays):
   v0 = arrays["v_template"]
   for sign in (1, -1):
-    assert _stature(v0 + sign * arrays["shapedirs"][..., 0]) - H == pytest.approx(sign * 0.07, abs=1e-3)
+    assert _stature(v0 + sign * arrays["shapedirs"][..., 0]) - H == pytest.approx(
+      sign * 0.07, abs=1e-3
+    )
 
 
 def test_girth_direction(arrays, faces):
@@ -212,7 +227,12 @@ def test_floor_contact_surfaces(m):
   touch, dom = _touching(m, _pose(left_hip=[-half, 0, 0], right_hip=[-half, 0, 0]), down=[0, -1, 0])
   assert _touches(touch, dom, [0]) and _touches(touch, dom, [1, 2, 4, 5, 7, 8])
   # Kneeling (knees flexed 90 deg, feet stretched back along the shanks): knees.
-  kneel = dict(left_knee=[half, 0, 0], right_knee=[half, 0, 0], left_ankle=[half, 0, 0], right_ankle=[half, 0, 0])
+  kneel = dict(
+    left_knee=[half, 0, 0],
+    right_knee=[half, 0, 0],
+    left_ankle=[half, 0, 0],
+    right_ankle=[half, 0, 0],
+  )
   touch, dom = _touching(m, _pose(**kneel), down=[0, -1, 0], tol=0.02)
   assert _touches(touch, dom, [1, 2, 4, 5])
   # Prone plank on straight arms (arms pointing at the floor in front, +z): hands.
@@ -234,7 +254,11 @@ def test_landmarks_sit_on_their_body_parts(m, arrays):
       assert lm[i, 0] > 0, name
     elif name.startswith("right"):
       assert lm[i, 0] < 0, name
-  nose, heel, toe = lm[names.index("nose")], lm[names.index("left_heel")], lm[names.index("left_big_toe")]
+  nose, heel, toe = (
+    lm[names.index("nose")],
+    lm[names.index("left_heel")],
+    lm[names.index("left_big_toe")],
+  )
   assert nose[2] > 0.07 and nose[1] > v[:, 1].max() - 0.2
   assert toe[2] > heel[2] + 0.2 and heel[1] < v[:, 1].min() + 0.02
   ft = v[list(m.foot_ids)]  # left toe, left heel, right toe, right heel

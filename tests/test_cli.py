@@ -13,8 +13,14 @@ from frappe_jax import body
 
 def _run(*args, cwd):
   env = dict(os.environ)
-  return subprocess.run([sys.executable, "-m", "frappe_jax.cli", *args], capture_output=True, text=True,
-                        cwd=cwd, env=env, timeout=600)  # fmt: skip
+  return subprocess.run(
+    [sys.executable, "-m", "frappe_jax.cli", *args],
+    capture_output=True,
+    text=True,
+    cwd=cwd,
+    env=env,
+    timeout=600,
+  )
 
 
 def test_body_report_small_batch(tmp_path):
@@ -53,15 +59,34 @@ def test_report_function_returns_figures(builtin_model):
 
 
 def test_configs_package_resolves_from_any_directory(tmp_path):
-  r = subprocess.run([sys.executable, "-c", "import frappe_jax.configs as c; print(c.__name__)"],
-                     capture_output=True, text=True, cwd=tmp_path, timeout=60)  # fmt: skip
+  r = subprocess.run(
+    [sys.executable, "-c", "import frappe_jax.configs as c; print(c.__name__)"],
+    capture_output=True,
+    text=True,
+    cwd=tmp_path,
+    timeout=60,
+  )
   assert r.returncode == 0 and r.stdout.strip() == "frappe_jax.configs", r.stderr
 
 
 def test_synth_then_prepare_end_to_end(tmp_path):
   raw, prepared = tmp_path / "raw", tmp_path / "prepared"
-  r = _run("synth", "--out", str(raw), "--subjects", "2", "--seconds", "0.5", "--motions", "stand,jump",
-           "--geometry", "40x30@0.05", "--no-frames", "--no-features", cwd=tmp_path)  # fmt: skip
+  r = _run(
+    "synth",
+    "--out",
+    str(raw),
+    "--subjects",
+    "2",
+    "--seconds",
+    "0.5",
+    "--motions",
+    "stand,jump",
+    "--geometry",
+    "40x30@0.05",
+    "--no-frames",
+    "--no-features",
+    cwd=tmp_path,
+  )
   assert r.returncode == 0, r.stderr
   assert "SYNTHETIC" in r.stdout
   meta = json.loads((raw / "frappe_synthetic.json").read_text())
@@ -79,8 +104,21 @@ def test_synth_then_prepare_end_to_end(tmp_path):
 def _tiny_raw(tmp_path, motions):
   """A SYNTHETIC raw dataset: 6 subjects of 0.5 s on a 16 x 12 mat, features but no frames."""
   raw = tmp_path / "raw"
-  r = _run("synth", "--out", str(raw), "--subjects", "6", "--seconds", "0.5", "--motions", motions,
-           "--geometry", "16x12@0.125", "--no-frames", cwd=tmp_path)  # fmt: skip
+  r = _run(
+    "synth",
+    "--out",
+    str(raw),
+    "--subjects",
+    "6",
+    "--seconds",
+    "0.5",
+    "--motions",
+    motions,
+    "--geometry",
+    "16x12@0.125",
+    "--no-frames",
+    cwd=tmp_path,
+  )
   assert r.returncode == 0, r.stderr
   return raw
 
@@ -110,7 +148,9 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   pngs = sorted(p.name for p in (work / "eval").glob("*.png"))
   assert len(pngs) == 5 and any("training" in p for p in pngs), pngs
   r = _run("eval", "--workdir", str(work), "--checkpoint", "4", cwd=tmp_path)
-  assert r.returncode == 2 and "step 4" in r.stderr  # checkpoints are kept at evaluations (3, 6, 9) only
+  assert (
+    r.returncode == 2 and "step 4" in r.stderr
+  )  # checkpoints are kept at evaluations (3, 6, 9) only
   r = _run("train", "--config", "nope", "--workdir", str(tmp_path / "x"), cwd=tmp_path)
   assert r.returncode == 2 and "unknown config" in r.stderr
 
@@ -121,8 +161,13 @@ def test_quickstart_at_smoke_size(tmp_path):
   assert r.returncode == 0, r.stderr
   out = r.stdout
   assert "SYNTHETIC" in out and "40 x 30 cells of 5 cm" in out
-  for row in ("pressure-only (small)", "FRAPPE (small)", "B1 mean pose", "B2 untrained FRAPPE",
-              "B3 mean pose at CoP"):
+  for row in (
+    "pressure-only (small)",
+    "FRAPPE (small)",
+    "B1 mean pose",
+    "B2 untrained FRAPPE",
+    "B3 mean pose at CoP",
+  ):
     assert row in out, row
   assert "the pressure-only model on MPJPE" in out and "phases:" in out
   result = json.loads((work / "quickstart_report.json").read_text())
@@ -142,10 +187,25 @@ def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(tmp
   import time
 
   raw, work = _tiny_raw(tmp_path, "stand"), tmp_path / "run"
-  args = ["train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), "--set",
-          "train.num_steps=16", "--set", "train.eval_every=1"]
-  proc = subprocess.Popen([sys.executable, "-m", "frappe_jax.cli", *args], cwd=tmp_path,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  args = [
+    "train",
+    "--config",
+    "smoke",
+    "--workdir",
+    str(work),
+    "--data",
+    str(raw),
+    "--set",
+    "train.num_steps=16",
+    "--set",
+    "train.eval_every=1",
+  ]
+  proc = subprocess.Popen(
+    [sys.executable, "-m", "frappe_jax.cli", *args],
+    cwd=tmp_path,
+    stdout=subprocess.DEVNULL,
+    stderr=subprocess.DEVNULL,
+  )
   deadline = time.monotonic() + 300
   try:
     while time.monotonic() < deadline and proc.poll() is None:

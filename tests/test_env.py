@@ -11,7 +11,9 @@ from frappe_jax import _env
 
 def test_settings_reach_this_process_and_subprocesses():
   assert os.environ["JAX_THREEFRY_PARTITIONABLE"] == "0"
-  assert os.environ["JAX_COMPILATION_CACHE_DIR"]  # ours (_env.cache_dir()) unless the user chose one
+  assert os.environ[
+    "JAX_COMPILATION_CACHE_DIR"
+  ]  # ours (_env.cache_dir()) unless the user chose one
   assert _env.XLA_WORKAROUND in os.environ["XLA_FLAGS"]
   assert not jax.config.jax_threefry_partitionable
   assert _env.apply_speed_settings() is False  # jax is imported: only subprocesses are affected
@@ -23,5 +25,7 @@ def test_long_sum_of_products_reduction_is_correct():
   rng = np.random.default_rng(0)
   x, y = (rng.normal(size=(20000, 3)).astype(np.float32) for _ in range(2))
   r = np.eye(3, dtype=np.float32)
-  got = jax.jit(lambda r, x, y: jnp.sum(jnp.square(jnp.sum(r[None] * x[:, None, :], -1) - y), -1))(r, x, y)
+  got = jax.jit(lambda r, x, y: jnp.sum(jnp.square(jnp.sum(r[None] * x[:, None, :], -1) - y), -1))(
+    r, x, y
+  )
   np.testing.assert_allclose(np.asarray(got), np.sum((x - y) ** 2, -1), rtol=1e-5, atol=1e-5)

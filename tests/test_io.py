@@ -463,8 +463,16 @@ def test_save_load_round_trip_is_exact(ids, tmp_path):
   save_body_model(model, path)
   assert sorted(os.listdir(tmp_path)) == ["model.npz"]  # no temporary file left behind
   back = load_body_model(path, num_betas=None)
-  for field in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "faces",
-                "J_template", "J_shapedirs"):  # fmt: skip
+  for field in (
+    "v_template",
+    "shapedirs",
+    "posedirs",
+    "J_regressor",
+    "weights",
+    "faces",
+    "J_template",
+    "J_shapedirs",
+  ):
     a, b = np.asarray(getattr(model, field)), np.asarray(getattr(back, field))
     assert a.dtype == b.dtype
     np.testing.assert_array_equal(a, b, err_msg=field)

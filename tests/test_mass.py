@@ -27,8 +27,12 @@ def _box(lo, hi, n=3):
           verts.append(p)
       for i in range(n):
         for j in range(n):
-          q = [base + i * (n + 1) + j, base + (i + 1) * (n + 1) + j,
-               base + (i + 1) * (n + 1) + j + 1, base + i * (n + 1) + j + 1]  # fmt: skip
+          q = [
+            base + i * (n + 1) + j,
+            base + (i + 1) * (n + 1) + j,
+            base + (i + 1) * (n + 1) + j + 1,
+            base + i * (n + 1) + j + 1,
+          ]
           faces += [(q[0], q[1], q[2]), (q[0], q[2], q[3])]
       v, f = np.array(verts), np.array(faces)
       a_, b_, c_ = v[f[-1, 0]], v[f[-1, 1]], v[f[-1, 2]]

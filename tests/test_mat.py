@@ -56,8 +56,9 @@ def test_code_head_preset_matches_the_authors_mapping():
   assert HEAD.cell == pytest.approx(0.013139, abs=1e-6)
 
 
-@pytest.mark.parametrize("geometry", [PAPER, HEAD, mat.centered_geometry(5, 7, 0.1, flip_v=True)],
-                         ids=lambda g: g.name)
+@pytest.mark.parametrize(
+  "geometry", [PAPER, HEAD, mat.centered_geometry(5, 7, 0.1, flip_v=True)], ids=lambda g: g.name
+)
 def test_world_to_cell_inverts_cell_centers(geometry):
   centres = mat.cell_centers(geometry)[..., :2]
   r, c = np.meshgrid(np.arange(geometry.rows), np.arange(geometry.cols), indexing="ij")
@@ -204,8 +205,12 @@ def test_contact_rule_hand_cases():
   c = paper_center(80, 60)
   # One loaded cell 37 mm away (inside the 37.5 mm half-window) and 38 mm away (outside).
   for axis, sign, dist, expected in [
-    (0, 1, 0.037, True), (0, 1, 0.038, False), (0, -1, 0.037, True), (0, -1, 0.038, False),
-    (1, 1, 0.037, True), (1, -1, 0.038, False),
+    (0, 1, 0.037, True),
+    (0, 1, 0.038, False),
+    (0, -1, 0.037, True),
+    (0, -1, 0.038, False),
+    (1, 1, 0.037, True),
+    (1, -1, 0.038, False),
   ]:
     f = np.zeros((160, 120), np.uint8)
     f[80, 60] = 5
@@ -244,13 +249,15 @@ def test_contact_threshold_tau1():
 
 def test_contact_window_clipped_at_the_border_and_off_the_mat():
   ones = np.ones((160, 120), np.uint8)
-  joints = np.array([
-    [*paper_center(0, 0), 0.0],  # corner cell: rows and cols [-3, 3) -> 3 x 3
-    [*paper_center(159, 119), 0.0],  # far corner: [156, 162) -> 4 x 4
-    [*paper_center(0, 60), 0.0],  # bottom edge: 3 x 6
-    [-0.75, 0.0, 0.0],  # on the mat's edge (closed): 3 x 6
-    [0.76, 0.0, 0.0],  # 1 cm off the mat: clipped window still holds 2 x 6 cells
-  ])
+  joints = np.array(
+    [
+      [*paper_center(0, 0), 0.0],  # corner cell: rows and cols [-3, 3) -> 3 x 3
+      [*paper_center(159, 119), 0.0],  # far corner: [156, 162) -> 4 x 4
+      [*paper_center(0, 60), 0.0],  # bottom edge: 3 x 6
+      [-0.75, 0.0, 0.0],  # on the mat's edge (closed): 3 x 6
+      [0.76, 0.0, 0.0],  # 1 cm off the mat: clipped window still holds 2 x 6 cells
+    ]
+  )
   labels, sums = _labels_and_sums(PAPER, ones, joints)
   np.testing.assert_array_equal(sums, [9, 16, 18, 18, 12])
   np.testing.assert_array_equal(labels, [True, True, True, True, False])
@@ -265,16 +272,21 @@ def _reference_contact(frames, joints, centres, geometry, tau1=1.0, tau2=0.15):
   out = np.zeros(joints.shape[:-1], bool)
   for b, j in itertools.product(range(joints.shape[0]), range(joints.shape[1])):
     x, y, z = joints[b, j] - [shift, shift, 0]
-    inside = ((centres[..., 0] >= x - half) & (centres[..., 0] < x + half)
-              & (centres[..., 1] >= y - half) & (centres[..., 1] < y + half))
+    inside = (
+      (centres[..., 0] >= x - half)
+      & (centres[..., 0] < x + half)
+      & (centres[..., 1] >= y - half)
+      & (centres[..., 1] < y + half)
+    )
     p = frames[b][inside].sum()
     on = x0 <= joints[b, j, 0] <= x1 and y0 <= joints[b, j, 1] <= y1
     out[b, j] = on and p >= tau1 and z <= tau2
   return out
 
 
-@pytest.mark.parametrize("geometry, centre_fn", [(PAPER, paper_center), (HEAD, head_center)],
-                         ids=["paper", "code_head"])
+@pytest.mark.parametrize(
+  "geometry, centre_fn", [(PAPER, paper_center), (HEAD, head_center)], ids=["paper", "code_head"]
+)
 def test_contact_matches_reference_on_random_frames(geometry, centre_fn):
   rng = np.random.default_rng(3)
   h, w = geometry.shape
@@ -333,10 +345,12 @@ def test_center_of_pressure_hand_frames():
   f[2, 50, 30], f[2, 50, 40], f[2, 60, 30] = 2, 2, 4
   cop, valid = mat.center_of_pressure(f, PAPER, return_valid=True)
   np.testing.assert_allclose(cop[0], paper_center(10, 20), atol=1e-6)
-  np.testing.assert_allclose(cop[1], (paper_center(0, 0) + 3 * paper_center(159, 119)) / 4,
-                             atol=1e-6)
   np.testing.assert_allclose(
-    cop[2], (2 * paper_center(50, 30) + 2 * paper_center(50, 40) + 4 * paper_center(60, 30)) / 8,
+    cop[1], (paper_center(0, 0) + 3 * paper_center(159, 119)) / 4, atol=1e-6
+  )
+  np.testing.assert_allclose(
+    cop[2],
+    (2 * paper_center(50, 30) + 2 * paper_center(50, 40) + 4 * paper_center(60, 30)) / 8,
     atol=1e-6,
   )
   assert np.all(np.isnan(np.asarray(cop[3])))
@@ -426,13 +440,15 @@ def _check_polygons(points, valid, refs):
 def test_support_polygon_matches_references_on_random_frames():
   rng = np.random.default_rng(6)
   density = rng.uniform(0.0003, 0.03, (24, 1, 1))
-  frames = ((rng.random((24, 160, 120)) < density) * rng.integers(1, 256, (24, 160, 120)))
+  frames = (rng.random((24, 160, 120)) < density) * rng.integers(1, 256, (24, 160, 120))
   frames = frames.astype(np.uint8)
   # A digital disc (many hull vertices) and a blob made of two feet.
   r, c = np.meshgrid(np.arange(160), np.arange(120), indexing="ij")
   frames[0] = ((r - 80) ** 2 + (c - 60) ** 2 <= 59**2) * 9
-  frames[1] = (((r - 40) ** 2 / 100 + (c - 40) ** 2 / 16 <= 1)
-               | ((r - 70) ** 2 / 100 + (c - 70) ** 2 / 16 <= 1)) * 50
+  frames[1] = (
+    ((r - 40) ** 2 / 100 + (c - 40) ** 2 / 16 <= 1)
+    | ((r - 70) ** 2 / 100 + (c - 70) ** 2 / 16 <= 1)
+  ) * 50
   points, valid = mat.support_polygon(frames, PAPER)
   assert points.shape == (24, mat.max_hull_vertices(160, 120), 2) == (24, 95, 2)
   refs = _reference_polygons(frames, PAPER)
@@ -480,8 +496,8 @@ def test_support_polygon_exhaustive_small_grids():
     points, valid = mat.support_polygon(frames, g)
     assert mat.max_hull_vertices(n, n) == expected_max == points.shape[1]
     assert int(np.asarray(valid).sum(-1).max()) == expected_max
-    sample = frames if n < 4 else frames[:: 7]
-    p_s, v_s = (points, valid) if n < 4 else (points[:: 7], valid[:: 7])
+    sample = frames if n < 4 else frames[::7]
+    p_s, v_s = (points, valid) if n < 4 else (points[::7], valid[::7])
     _check_polygons(p_s, v_s, _reference_polygons(sample, g))
 
 
@@ -516,8 +532,9 @@ SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 
 
 def test_point_polygon_distance_hand_cases():
-  xy = np.array([[0.5, 0.5], [1.0, 0.3], [0.0, 0.0], [2.0, 0.5], [2.0, 2.0], [-0.3, -0.4],
-                 [0.5, -0.25]])
+  xy = np.array(
+    [[0.5, 0.5], [1.0, 0.3], [0.0, 0.0], [2.0, 0.5], [2.0, 2.0], [-0.3, -0.4], [0.5, -0.25]]
+  )
   expected = [0.0, 0.0, 0.0, 1.0, np.sqrt(2.0), 0.5, 0.25]
   valid = np.ones(4, bool)
   np.testing.assert_allclose(mat.point_polygon_distance(xy, SQUARE, valid), expected, atol=1e-6)
@@ -530,9 +547,13 @@ def test_point_polygon_distance_hand_cases():
 
 
 def test_point_polygon_distance_degenerate_and_empty():
-  pts = np.array([[[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]],  # one vertex
-                  [[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]],  # a segment
-                  [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])  # empty
+  pts = np.array(
+    [
+      [[1.0, 1.0], [0.0, 0.0], [0.0, 0.0]],  # one vertex
+      [[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]],  # a segment
+      [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+    ]
+  )  # empty
   valid = np.array([[True, False, False], [True, True, False], [False, False, False]])
   xy = np.array([[[1.0, 4.0]], [[1.0, 0.0]], [[0.0, 0.0]]])
   xy = np.broadcast_to(xy, (3, 4, 2)).copy()
@@ -548,7 +569,7 @@ def test_point_polygon_distance_gradient_and_support_polygon_round_trip():
   valid = np.ones(4, bool)
   g = jax.grad(lambda p: mat.point_polygon_distance(p, SQUARE, valid))
   np.testing.assert_allclose(g(jnp.array([2.0, 0.5])), [1.0, 0.0], atol=1e-6)
-  np.testing.assert_allclose(g(jnp.array([-1.0, -1.0])), [-0.5**0.5, -0.5**0.5], atol=1e-6)
+  np.testing.assert_allclose(g(jnp.array([-1.0, -1.0])), [-(0.5**0.5), -(0.5**0.5)], atol=1e-6)
   np.testing.assert_array_equal(g(jnp.array([0.5, 0.5])), 0.0)
   np.testing.assert_array_equal(g(jnp.array([1.0, 0.5])), 0.0)  # on the boundary
   empty = jax.grad(lambda p: jnp.nan_to_num(mat.point_polygon_distance(p, SQUARE, ~valid)))
@@ -580,8 +601,14 @@ def test_nearest_point_on_polygon():
   square = jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [9.0, 9.0]])
   valid = jnp.array([True, True, True, True, False])  # the last slot is padding
   xy = jnp.array([[0.3, 0.6], [2.0, 0.5], [2.0, 2.0], [-1.0, 0.25]])
-  got = mat.nearest_point_on_polygon(xy, jnp.broadcast_to(square, (4, 5, 2)), jnp.broadcast_to(valid, (4, 5)))
-  np.testing.assert_allclose(np.asarray(got), [[0.3, 0.6], [1.0, 0.5], [1.0, 1.0], [0.0, 0.25]], atol=1e-6)
+  got = mat.nearest_point_on_polygon(
+    xy, jnp.broadcast_to(square, (4, 5, 2)), jnp.broadcast_to(valid, (4, 5))
+  )
+  np.testing.assert_allclose(
+    np.asarray(got), [[0.3, 0.6], [1.0, 0.5], [1.0, 1.0], [0.0, 0.25]], atol=1e-6
+  )
   # consistent with the distance
   d = mat.point_polygon_distance(xy, square, valid)
-  np.testing.assert_allclose(np.asarray(d), np.linalg.norm(np.asarray(xy - got), axis=-1), atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(d), np.linalg.norm(np.asarray(xy - got), axis=-1), atol=1e-6
+  )

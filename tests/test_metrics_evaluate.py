@@ -27,19 +27,31 @@ def _model(rng, n=15):
   w[np.arange(4 * n), owner] += 1.0
   jr = rng.random((24, 4 * n))
   return body.make_body_model(
-    verts, rng.normal(size=(4 * n, 3, 10)) * 0.01, np.zeros((4 * n, 3, 207)),
-    jr / jr.sum(1, keepdims=True), w / w.sum(1, keepdims=True), faces.reshape(-1, 3),
-    name="random-test", foot_ids=(0, 1, 2, 3), landmark_ids=tuple(range(4, 25)),
-  )  # fmt: skip
+    verts,
+    rng.normal(size=(4 * n, 3, 10)) * 0.01,
+    np.zeros((4 * n, 3, 207)),
+    jr / jr.sum(1, keepdims=True),
+    w / w.sum(1, keepdims=True),
+    faces.reshape(-1, 3),
+    name="random-test",
+    foot_ids=(0, 1, 2, 3),
+    landmark_ids=tuple(range(4, 25)),
+  )
 
 
 def _seq(rng, t, base=None):
   if base is None:
-    return {"betas": rng.normal(size=10) * 0.5, "pose": rng.normal(size=(t, 24, 3)) * 0.3,
-            "transl": np.cumsum(rng.normal(size=(t, 3)) * 0.01, 0)}  # fmt: skip
+    return {
+      "betas": rng.normal(size=10) * 0.5,
+      "pose": rng.normal(size=(t, 24, 3)) * 0.3,
+      "transl": np.cumsum(rng.normal(size=(t, 3)) * 0.01, 0),
+    }
   # A prediction near the ground truth whose feet slide little.
-  return {"betas": base["betas"] + 0.1, "pose": base["pose"] + rng.normal(size=(t, 24, 3)) * 0.02,
-          "transl": base["transl"] + rng.normal(size=(t, 3)) * 0.002}  # fmt: skip
+  return {
+    "betas": base["betas"] + 0.1,
+    "pose": base["pose"] + rng.normal(size=(t, 24, 3)) * 0.02,
+    "transl": base["transl"] + rng.normal(size=(t, 3)) * 0.002,
+  }
 
 
 @pytest.fixture(scope="module")
@@ -92,12 +104,21 @@ def test_evaluate_equals_pooled_metrics(data):
   (pj, pv, pcom), masks = _direct(model, pred)
   (gj, gv, _), _ = _direct(model, gt)
   ids = [0, 1, 2, 4, 7]
-  robot = [np.asarray(p)[: len(s["pose"]), ids] + np.array([0.0, 0.03, 0.04])
-           for p, s in zip(pj, pred)]  # fmt: skip
+  robot = [
+    np.asarray(p)[: len(s["pose"]), ids] + np.array([0.0, 0.03, 0.04]) for p, s in zip(pj, pred)
+  ]
   sizes = ev._sequence_pass._cache_size(), ev._body_chunk._cache_size()
-  rep = M.evaluate(model, pred, gt, contact=contact, pressure=pressure, geometry=GEOM,
-                   humanoid={"robot_joints": robot, "robot_joint_ids": ids, "completed": done},
-                   chunk=CHUNK, synthetic=True)  # fmt: skip
+  rep = M.evaluate(
+    model,
+    pred,
+    gt,
+    contact=contact,
+    pressure=pressure,
+    geometry=GEOM,
+    humanoid={"robot_joints": robot, "robot_joint_ids": ids, "completed": done},
+    chunk=CHUNK,
+    synthetic=True,
+  )
   # Two lengths in one bucket and four chunks of one size: one compile each (at most).
   assert ev._sequence_pass._cache_size() - sizes[0] <= 1
   assert ev._body_chunk._cache_size() - sizes[1] <= 1
@@ -113,12 +134,21 @@ def test_evaluate_equals_pooled_metrics(data):
   check("pressure_only", "MPJPE", _pooled([M.mpjpe(p, g, m, **kw) for p, g, m in runs]))
   check("pressure_only", "LMPJPE", _pooled([M.lower_body_mpjpe(p, g, m, **kw) for p, g, m in runs]))
   check("pressure_only", "PMPJPE", _pooled([M.pa_mpjpe(p, g, m, **kw) for p, g, m in runs]))
-  check("pressure_only", "LPMPJPE",
-        _pooled([M.lower_body_pa_mpjpe(p, g, m, **kw) for p, g, m in runs]))  # fmt: skip
+  check(
+    "pressure_only", "LPMPJPE", _pooled([M.lower_body_pa_mpjpe(p, g, m, **kw) for p, g, m in runs])
+  )
   check("pressure_only", "GTraj", _pooled([M.gtraj(p, g, m, **kw) for p, g, m in runs]))
   check("ablation", "GMPJPE", _pooled([M.gmpjpe(p, g, m, **kw) for p, g, m in runs]))
-  check("fusion", "PVE", _pooled([M.pve(a, b, m, pred_joints=p, target_joints=g, **kw)
-                                  for (p, g, m), a, b in zip(runs, pv, gv)]))  # fmt: skip
+  check(
+    "fusion",
+    "PVE",
+    _pooled(
+      [
+        M.pve(a, b, m, pred_joints=p, target_joints=g, **kw)
+        for (p, g, m), a, b in zip(runs, pv, gv)
+      ]
+    ),
+  )
   check("fusion", "Accel", _pooled([M.accel_error(p, g, m, **kw) for p, g, m in runs]))
   check("trajectory", "WMPJPE", _pooled([M.wmpjpe(p, g, m, **kw) for p, g, m in runs]))
   check("trajectory", "WAMPJPE", _pooled([M.wampjpe(p, g, m, **kw) for p, g, m in runs]))
@@ -129,8 +159,9 @@ def test_evaluate_equals_pooled_metrics(data):
   assert _pooled(fs)[1] > 0
   check("ablation", "FS", _pooled(fs))
   # Pooling is frame-weighted: not the mean of the two sequence means.
-  per_seq = [np.asarray(v)[np.asarray(ok)].mean() for v, ok in
-             (M.mpjpe(p, g, m, **kw) for p, g, m in runs)]  # fmt: skip
+  per_seq = [
+    np.asarray(v)[np.asarray(ok)].mean() for v, ok in (M.mpjpe(p, g, m, **kw) for p, g, m in runs)
+  ]
   assert abs(rep.tables["fusion"]["MPJPE"].mean - np.mean(per_seq)) > 1e-3
   # Humanoid: the robot is the predicted human's mapped joints plus a constant 5 cm offset.
   hum = rep.tables["humanoid"]
@@ -163,19 +194,30 @@ def test_joint_subset_drops_the_hands(data):
   want = _pooled([M.jitter(p, m, **kw) for p, _, m in runs])
   np.testing.assert_allclose(rep.tables["trajectory"]["Jitter"].mean, want[0], rtol=2e-5)
   full = M.evaluate(model, pred, gt, tables=("pressure_only",), chunk=CHUNK)
-  assert abs(full.tables["pressure_only"]["MPJPE"].mean
-             - rep.tables["pressure_only"]["MPJPE"].mean) > 1e-3  # the hands did count
+  assert (
+    abs(full.tables["pressure_only"]["MPJPE"].mean - rep.tables["pressure_only"]["MPJPE"].mean)
+    > 1e-3
+  )  # the hands did count
   # GTraj is the root's: the same either way.
-  np.testing.assert_allclose(full.tables["pressure_only"]["GTraj"].mean,
-                             rep.tables["pressure_only"]["GTraj"].mean, rtol=1e-6)
+  np.testing.assert_allclose(
+    full.tables["pressure_only"]["GTraj"].mean, rep.tables["pressure_only"]["GTraj"].mean, rtol=1e-6
+  )
   with pytest.raises(ValueError, match="joints"):
     M.evaluate(model, pred, gt, joints=30, tables=("pressure_only",), chunk=CHUNK)
 
 
 def test_report_dict_markdown_and_na(data):
   model, pred, gt, contact, _ = data
-  rep = M.evaluate(model, pred, gt, contact=contact, chunk=CHUNK, synthetic=True,
-                   rte_normalize="path_length", label="FRAPPE")  # fmt: skip
+  rep = M.evaluate(
+    model,
+    pred,
+    gt,
+    contact=contact,
+    chunk=CHUNK,
+    synthetic=True,
+    rte_normalize="path_length",
+    label="FRAPPE",
+  )
   d = rep.as_dict()
   json.dumps(d)  # plain JSON
   assert d["synthetic"] and set(d["tables"]) == set(M.TABLES)
@@ -205,13 +247,21 @@ def test_fs_on_builtin_foot_vertices(builtin_model):
   pred = dict(gt, transl=drift)
   for points in ("vertices", "joints"):
     # (Contact labels given only so that the sequence pass reuses the other tests' compile.)
-    rep = M.evaluate(builtin_model, [pred], [gt], contact=[np.zeros((t, 10))], tables=("ablation",),
-                     fs_points=points, chunk=16)  # fmt: skip
+    rep = M.evaluate(
+      builtin_model,
+      [pred],
+      [gt],
+      contact=[np.zeros((t, 10))],
+      tables=("ablation",),
+      fs_points=points,
+      chunk=16,
+    )
     res = rep.tables["ablation"]["FS"]
     assert res.count == (t - 1) * 4
     np.testing.assert_allclose(res.mean, 3.0, rtol=1e-4)
-    np.testing.assert_allclose(rep.tables["ablation"]["GMPJPE"].mean, np.mean(drift[:, 0]) * 1000,
-                               rtol=1e-4)  # fmt: skip
+    np.testing.assert_allclose(
+      rep.tables["ablation"]["GMPJPE"].mean, np.mean(drift[:, 0]) * 1000, rtol=1e-4
+    )
 
 
 def test_bad_inputs(data):
@@ -227,10 +277,15 @@ def test_bad_inputs(data):
   with pytest.raises(ValueError, match="one entry per sequence"):
     M.evaluate(model, pred, gt, contact=contact[:1])
   with pytest.raises(ValueError, match="robot_joint_ids"):
-    M.evaluate(model, pred, gt, humanoid={"robot_joints": [np.zeros((40, 2, 3)), None],
-                                          "robot_joint_ids": [3, 4]})  # fmt: skip
-  no_feet = body.make_body_model(model.v_template, model.shapedirs, model.posedirs,
-                                 model.J_regressor, model.weights, model.faces)  # fmt: skip
+    M.evaluate(
+      model,
+      pred,
+      gt,
+      humanoid={"robot_joints": [np.zeros((40, 2, 3)), None], "robot_joint_ids": [3, 4]},
+    )
+  no_feet = body.make_body_model(
+    model.v_template, model.shapedirs, model.posedirs, model.J_regressor, model.weights, model.faces
+  )
   with pytest.raises(ValueError, match="foot_ids"):
     M.evaluate(no_feet, pred, gt, tables=("ablation",))
 

@@ -140,8 +140,14 @@ def _motion(rng, t=T, j=J):
   body = rng.normal(size=(j, 3)) * 0.3
   yaw = np.cumsum(rng.normal(size=t) * 0.05)
   c, s = np.cos(yaw), np.sin(yaw)
-  rot = np.stack([np.stack([c, -s, 0 * c], -1), np.stack([s, c, 0 * c], -1),
-                  np.stack([0 * c, 0 * c, 1 + 0 * c], -1)], -2)  # fmt: skip
+  rot = np.stack(
+    [
+      np.stack([c, -s, 0 * c], -1),
+      np.stack([s, c, 0 * c], -1),
+      np.stack([0 * c, 0 * c, 1 + 0 * c], -1),
+    ],
+    -2,
+  )
   wobble = rng.normal(size=(t, j, 3)) * 0.02
   path = np.cumsum(rng.normal(size=(t, 3)) * [0.03, 0.03, 0.005], axis=0) + [1.0, -0.5, 0.9]
   return np.einsum("tij,tkj->tki", rot, body + wobble) + path[:, None]
@@ -249,8 +255,11 @@ def test_contact_metrics_match_reference(seqs):
   lab = rng.random((T, 10)) > 0.6
   vals, valid = M.wbce(pred, lab, return_valid=True)
   z = pred[:, list(M.CONTACT_JOINTS), 2]
-  np.testing.assert_allclose(np.asarray(vals)[np.asarray(valid)].mean(),
-                             np.sum(lab * np.abs(z)) / lab.sum() * 1000, rtol=1e-12)  # fmt: skip
+  np.testing.assert_allclose(
+    np.asarray(vals)[np.asarray(valid)].mean(),
+    np.sum(lab * np.abs(z)) / lab.sum() * 1000,
+    rtol=1e-12,
+  )
 
 
 def test_frechet_matches_reference_and_pads():
@@ -277,22 +286,35 @@ def test_float32_agrees_to_1e5(seqs):
   p64, g64 = np.float64(p32), np.float64(g32)
   with jax.enable_x64(False):
     got = {
-      "mpjpe": M.mpjpe(p32, g32), "pa": M.pa_mpjpe(p32, g32), "gmpjpe": M.gmpjpe(p32, g32),
-      "w": M.wmpjpe(p32, g32), "wa": M.wampjpe(p32, g32),
-      "rte": M.rte(p32[:, 0], g32[:, 0], normalize="path_length"), "jitter": M.jitter(p32),
-    }  # fmt: skip
+      "mpjpe": M.mpjpe(p32, g32),
+      "pa": M.pa_mpjpe(p32, g32),
+      "gmpjpe": M.gmpjpe(p32, g32),
+      "w": M.wmpjpe(p32, g32),
+      "wa": M.wampjpe(p32, g32),
+      "rte": M.rte(p32[:, 0], g32[:, 0], normalize="path_length"),
+      "jitter": M.jitter(p32),
+    }
   want = {
-    "mpjpe": np_mpjpe(p64, g64), "pa": np_pa_mpjpe(p64, g64), "gmpjpe": np_jpe(p64, g64) * 1000,
-    "w": np_w_wa(g64, p64, True)[0], "wa": np_w_wa(g64, p64, False)[0],
-    "rte": np_rte(g64[:, 0], p64[:, 0]), "jitter": np_jitter(p64),
-  }  # fmt: skip
+    "mpjpe": np_mpjpe(p64, g64),
+    "pa": np_pa_mpjpe(p64, g64),
+    "gmpjpe": np_jpe(p64, g64) * 1000,
+    "w": np_w_wa(g64, p64, True)[0],
+    "wa": np_w_wa(g64, p64, False)[0],
+    "rte": np_rte(g64[:, 0], p64[:, 0]),
+    "jitter": np_jitter(p64),
+  }
   resolution = 4 * np.finfo(np.float32).eps * np.abs(g64).max()  # metres
   disp = np.sum(np.linalg.norm(g64[1:, 0] - g64[:-1, 0], axis=-1))
   atol = {"rte": resolution / disp * 100, "jitter": 0.0}
   for key, value in got.items():
     assert value.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(value, np.float64), want[key], rtol=1e-5,
-                               atol=atol.get(key, resolution * 1000), err_msg=key)  # fmt: skip
+    np.testing.assert_allclose(
+      np.asarray(value, np.float64),
+      want[key],
+      rtol=1e-5,
+      atol=atol.get(key, resolution * 1000),
+      err_msg=key,
+    )
 
 
 def test_long_float32_sequences():
@@ -359,15 +381,20 @@ def test_padding_mask_reproduces_the_unpadded_sequence(seqs):
   disp = np.sum(np.linalg.norm(gt[1:, 0] - gt[:-1, 0], axis=-1))
   still = np.linalg.norm(gt[1:, :4] - gt[:-1, :4], axis=-1) < 0.01
   want = {
-    "mpjpe": np_mpjpe(pred, gt), "lower_mpjpe": np_jpe(pc[:, lb], gc[:, lb]) * 1000,
-    "pa_mpjpe": np_pa_mpjpe(pred, gt), "lower_pa_mpjpe": np_pa_mpjpe(pred[:, lb], gt[:, lb]),
+    "mpjpe": np_mpjpe(pred, gt),
+    "lower_mpjpe": np_jpe(pc[:, lb], gc[:, lb]) * 1000,
+    "pa_mpjpe": np_pa_mpjpe(pred, gt),
+    "lower_pa_mpjpe": np_pa_mpjpe(pred[:, lb], gt[:, lb]),
     "gtraj": np.linalg.norm(pred[:, 0] - gt[:, 0], axis=-1) * 1000,
-    "gmpjpe": np_jpe(pred, gt) * 1000, "accel": np_accel_wham(gc, pc),
-    "wmpjpe": np_w_wa(gt, pred, True)[0], "wampjpe": np_w_wa(gt, pred, False)[0],
-    "rte": np_rte(gt[:, 0], pred[:, 0]) * disp * 10, "jitter": np_jitter(pred),
+    "gmpjpe": np_jpe(pred, gt) * 1000,
+    "accel": np_accel_wham(gc, pc),
+    "wmpjpe": np_w_wa(gt, pred, True)[0],
+    "wampjpe": np_w_wa(gt, pred, False)[0],
+    "rte": np_rte(gt[:, 0], pred[:, 0]) * disp * 10,
+    "jitter": np_jitter(pred),
     "wbce": np.abs(pred[:, cj, 2])[lab[:T]] * 1000,
     "fs": (np.linalg.norm(pred[1:, :4] - pred[:-1, :4], axis=-1) * 1000)[still],
-  }  # fmt: skip
+  }
   sizes = {"accel": T - 4, "jitter": T - 3, "fs": T - 1}
   assert set(got) == set(want)
   for key, ref in want.items():
@@ -387,9 +414,12 @@ def test_jacobi_path_matches_reference():
   _close(M.pa_mpjpe(pred, gt), np_pa_mpjpe(pred, gt))
   with jax.enable_x64(False):
     got = M.pa_mpjpe(np.float32(pred), np.float32(gt))
-  np.testing.assert_allclose(np.asarray(got, np.float64),
-                             np_pa_mpjpe(np.float64(np.float32(pred)), np.float64(np.float32(gt))),
-                             rtol=1e-5, atol=1e-3)  # fmt: skip
+  np.testing.assert_allclose(
+    np.asarray(got, np.float64),
+    np_pa_mpjpe(np.float64(np.float32(pred)), np.float64(np.float32(gt))),
+    rtol=1e-5,
+    atol=1e-3,
+  )
 
 
 def test_mask_holes(seqs):

@@ -87,8 +87,9 @@ def test_tv5_foot_sliding():
   assert not np.any(np.asarray(valid))
   # The default 1 cm per frame: no contact, so the pooled mean is NaN with no entry.
   acc = M.MetricAccumulator()
-  acc.add("fs", *M.foot_sliding(pred, gt * 0 + np.arange(5)[:, None, None] * 0.0101,
-                                return_valid=True))  # fmt: skip
+  acc.add(
+    "fs", *M.foot_sliding(pred, gt * 0 + np.arange(5)[:, None, None] * 0.0101, return_valid=True)
+  )
   res = acc.result("fs")
   assert np.isnan(res.mean) and res.count == 0 and res.invalid == 0
 
@@ -101,8 +102,9 @@ def test_tv6_accel_units_and_trimming():
   np.testing.assert_allclose(np.flatnonzero(raw > 1e-12), [8, 9, 10])
   np.testing.assert_allclose(raw[8:11], 0.01 / 14 * np.array([1, 2, 1]), rtol=1e-9)
   np.testing.assert_allclose(M.accel_error(pred, gt, root=None).mean(), 0.160714, atol=1e-6)
-  np.testing.assert_allclose(M.accel_error(pred, gt, root=None, trim_ends=False).mean(), 0.142857,
-                             atol=1e-6)  # fmt: skip
+  np.testing.assert_allclose(
+    M.accel_error(pred, gt, root=None, trim_ends=False).mean(), 0.142857, atol=1e-6
+  )
   vibe = M.accel_error(pred, gt, root=None, trim_ends=False, unit="mm/frame^2")
   np.testing.assert_allclose(vibe.mean(), 0.158730, atol=1e-6)
   # With the default root (joint 0) the spike on joint 5 is unchanged; on the root it is not.
@@ -195,12 +197,14 @@ def test_support_errors_by_hand():
   np.testing.assert_allclose(cen[:3], [0.0, 50.0, 100.0], atol=1e-9)
   # Centroid of a triangle given in shuffled valid slots, and of a 2-point segment.
   tri = np.array([[[0.0, 0.0], [9.0, 9.0], [0.3, 0.0], [0.0, 0.3]]])
-  d = M.cop_support_error(np.array([[0.1, 0.1]]), tri, np.array([[True, False, True, True]]),
-                          mode="centroid")  # fmt: skip
+  d = M.cop_support_error(
+    np.array([[0.1, 0.1]]), tri, np.array([[True, False, True, True]]), mode="centroid"
+  )
   np.testing.assert_allclose(d, [0.0], atol=1e-9)
   seg = np.array([[[0.0, 0.0], [0.2, 0.0], [0.0, 0.0]]])
-  d = M.com_support_error(np.array([[0.1, 0.0]]), seg, np.array([[True, True, False]]),
-                          mode="centroid")  # fmt: skip
+  d = M.com_support_error(
+    np.array([[0.1, 0.0]]), seg, np.array([[True, True, False]]), mode="centroid"
+  )
   np.testing.assert_allclose(d, [0.0], atol=1e-9)
 
 

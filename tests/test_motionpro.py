@@ -53,8 +53,18 @@ def fk_joints(model, betas, theta, transl) -> np.ndarray:
   return np.array(out[:n])
 
 
-def write_sequence(folder, model, *, frames=8, seed=0, features="npy", subject_mass=None,
-                   camera=None, betas_len=10, contact_k=10):
+def write_sequence(
+  folder,
+  model,
+  *,
+  frames=8,
+  seed=0,
+  features="npy",
+  subject_mass=None,
+  camera=None,
+  betas_len=10,
+  contact_k=10,
+):
   """Write one raw sequence; returns the arrays written (theta assembled as the reader will)."""
   folder = pathlib.Path(folder)
   folder.mkdir(parents=True, exist_ok=True)
@@ -66,8 +76,12 @@ def write_sequence(folder, model, *, frames=8, seed=0, features="npy", subject_m
   theta = (rng.normal(size=(t, 24, 3)) * 0.3).astype(np.float32)
   theta[:, 0] += np.array([np.pi / 2, 0.0, 0.0], np.float32)
   transl = (rng.normal(size=(t, 3)) * 0.2).astype(np.float32)
-  smpl = {"betas": betas, "body_pose": theta[:, 1:].reshape(t, 69), "global_orient": theta[:, 0],
-          "transl": transl}  # fmt: skip
+  smpl = {
+    "betas": betas,
+    "body_pose": theta[:, 1:].reshape(t, 69),
+    "global_orient": theta[:, 0],
+    "transl": transl,
+  }
   np.save(folder / "smpl.npy", smpl, allow_pickle=True)  # a 0-d object array, as released
   keypoints = fk_joints(model, betas[:10], theta, transl)
   np.save(folder / "keypoints.npy", keypoints)
@@ -85,8 +99,15 @@ def write_sequence(folder, model, *, frames=8, seed=0, features="npy", subject_m
     (folder / "subject.json").write_text(json.dumps({"mass": subject_mass, "stature": 1.7}))
   if camera is not None:
     (folder / "camera.json").write_text(json.dumps(camera_to_json(camera)))
-  return {"pressure": pressure, "betas": betas[:10], "theta": theta, "transl": transl,
-          "keypoints": keypoints, "contact": contact, "features": feats}  # fmt: skip
+  return {
+    "pressure": pressure,
+    "betas": betas[:10],
+    "theta": theta,
+    "transl": transl,
+    "keypoints": keypoints,
+    "contact": contact,
+    "features": feats,
+  }
 
 
 class _RunsCommand:
@@ -156,8 +177,13 @@ def _tensor_pickle(size, stride, offset=0, numel=4, storage="FloatStorage"):
   ints = lambda xs: b"(" + b"".join(b"I%d\n" % x for x in xs) + b"t"  # noqa: E731
   return (
     b"ctorch._utils\n_rebuild_tensor_v2\n("
-    + b"(S'storage'\nctorch\n" + storage.encode() + b"\nS'0'\nS'cpu'\nI%d\ntQ" % numel
-    + b"I%d\n" % offset + ints(size) + ints(stride) + b"I00\ntR."
+    + b"(S'storage'\nctorch\n"
+    + storage.encode()
+    + b"\nS'0'\nS'cpu'\nI%d\ntQ" % numel
+    + b"I%d\n" % offset
+    + ints(size)
+    + ints(stride)
+    + b"I00\ntR."
   )
 
 
@@ -230,8 +256,9 @@ def test_read_sequence_round_trip(seq_dir, no_torch):
 def test_optional_files_and_contact_layouts(tmp_path, builtin_model):
   cam = look_at((1.0, -3.0, 1.2), (0.0, 0.0, 1.0), width=64, height=48)
   folder = tmp_path / "S02" / "d" / "jump"
-  w = write_sequence(folder, builtin_model, frames=6, seed=3, subject_mass=71.5, camera=cam,
-                     contact_k=24)  # fmt: skip
+  w = write_sequence(
+    folder, builtin_model, frames=6, seed=3, subject_mass=71.5, camera=cam, contact_k=24
+  )
   frames = np.arange(6 * 5 * 4, dtype=np.uint8).reshape(6, 5, 4)
   np.save(folder / "frames.npy", frames)
   s = read_sequence(folder, geometry=GEOMETRY)
@@ -257,12 +284,19 @@ def test_long_betas_are_truncated_with_a_warning(tmp_path, builtin_model):
 
 def test_off_by_one_smpl_needs_repair(seq_dir):
   folder, w = seq_dir
-  smpl = {"betas": w["betas"], "body_pose": w["theta"][1:, 1:].reshape(7, 69),
-          "global_orient": w["theta"][1:, 0], "transl": w["transl"][1:]}  # fmt: skip
+  smpl = {
+    "betas": w["betas"],
+    "body_pose": w["theta"][1:, 1:].reshape(7, 69),
+    "global_orient": w["theta"][1:, 0],
+    "transl": w["transl"][1:],
+  }
   np.save(folder / "smpl.npy", smpl, allow_pickle=True)
   np.save(folder / "keypoints.npy", w["keypoints"][1:])
-  with pytest.raises(ValueError, match=r"smpl\.npy has 7 frames but .*pressure\.npz has 8: .*"
-                                       r"duplicate-first"):  # fmt: skip
+  with pytest.raises(
+    ValueError,
+    match=r"smpl\.npy has 7 frames but .*pressure\.npz has 8: .*"
+    r"duplicate-first",
+  ):
     read_sequence(folder, geometry=GEOMETRY)
   s = read_sequence(folder, geometry=GEOMETRY, repair="duplicate-first")
   assert s.repaired and s.theta.shape == (8, 24, 3)
@@ -277,37 +311,76 @@ def _bad(folder, w):
   """(description, mutate(folder), error pattern) for each bad input; each names file and field."""
   nan_pose = w["theta"][:, 1:].reshape(8, 69).copy()
   nan_pose[3, 5] = np.nan
-  smpl = {"betas": w["betas"], "body_pose": w["theta"][:, 1:].reshape(8, 69),
-          "global_orient": w["theta"][:, 0], "transl": w["transl"]}  # fmt: skip
+  smpl = {
+    "betas": w["betas"],
+    "body_pose": w["theta"][:, 1:].reshape(8, 69),
+    "global_orient": w["theta"][:, 0],
+    "transl": w["transl"],
+  }
   raw = (folder / "pressure.npz").read_bytes()
   return [
-    ("truncated npz", lambda: (folder / "pressure.npz").write_bytes(raw[: len(raw) // 2]),
-     r"pressure\.npz: not a readable \.npz archive"),
-    ("npz key", lambda: np.savez(folder / "pressure.npz", pressur=w["pressure"]),
-     r"pressure\.npz: missing key 'pressure' \(found pressur\)"),
-    ("smpl key", lambda: np.save(folder / "smpl.npy", {k: v for k, v in smpl.items()
-                                                       if k != "transl"}),
-     r"smpl\.npy: missing key 'transl'"),
-    ("NaN", lambda: np.save(folder / "smpl.npy", {**smpl, "body_pose": nan_pose}),
-     r"smpl\.npy: field 'body_pose' contains NaN or inf \(first at index 3\)"),
-    ("keypoint frames", lambda: np.save(folder / "keypoints.npy", w["keypoints"][:5]),
-     r"keypoints\.npy has 5 frames but .*pressure\.npz has 8"),
-    ("contact frames", lambda: np.save(folder / "contact.npy", w["contact"][:7]),
-     r"contact\.npy has 7 frames but .*pressure\.npz has 8: the release's known off-by-one"),
-    ("feature frames", lambda: np.save(folder / "feature_hrnet.npy", np.zeros((9, 4), np.float32)),
-     r"feature_hrnet\.npy has 9 frames but .*pressure\.npz has 8; every stream"),
-    ("mat shape", lambda: np.savez(folder / "pressure.npz", pressure=np.zeros((8, 6, 8), np.uint8)),
-     r"pressure\.npz: field 'pressure': pressure frames are 6x8 \(rows x cols\) \(transposed\?\) "
-     r"but mat geometry 'test_8x6' has 8x6"),
-    ("contact K", lambda: np.save(folder / "contact.npy", np.zeros((8, 7), np.int8)),
-     r"contact\.npy: field 'contact' has shape \(8, 7\), expected \(T, 10\)"),
-    ("contact value", lambda: np.save(folder / "contact.npy", np.full((8, 10), 0.5)),
-     r"contact\.npy: field 'contact' must hold only 0 and 1, found 0\.5 at frame 0, column 0"),
-    ("keypoint shape", lambda: np.save(folder / "keypoints.npy", np.zeros((8, 17, 3))),
-     r"keypoints\.npy: field 'keypoints' has shape \(8, 17, 3\), expected \(T, J, 3\) with J >= "
-     r"22"),
-    ("pose shape", lambda: np.save(folder / "smpl.npy", {**smpl, "body_pose": np.zeros((8, 63))}),
-     r"smpl\.npy: field 'body_pose' has shape \(8, 63\)"),
+    (
+      "truncated npz",
+      lambda: (folder / "pressure.npz").write_bytes(raw[: len(raw) // 2]),
+      r"pressure\.npz: not a readable \.npz archive",
+    ),
+    (
+      "npz key",
+      lambda: np.savez(folder / "pressure.npz", pressur=w["pressure"]),
+      r"pressure\.npz: missing key 'pressure' \(found pressur\)",
+    ),
+    (
+      "smpl key",
+      lambda: np.save(folder / "smpl.npy", {k: v for k, v in smpl.items() if k != "transl"}),
+      r"smpl\.npy: missing key 'transl'",
+    ),
+    (
+      "NaN",
+      lambda: np.save(folder / "smpl.npy", {**smpl, "body_pose": nan_pose}),
+      r"smpl\.npy: field 'body_pose' contains NaN or inf \(first at index 3\)",
+    ),
+    (
+      "keypoint frames",
+      lambda: np.save(folder / "keypoints.npy", w["keypoints"][:5]),
+      r"keypoints\.npy has 5 frames but .*pressure\.npz has 8",
+    ),
+    (
+      "contact frames",
+      lambda: np.save(folder / "contact.npy", w["contact"][:7]),
+      r"contact\.npy has 7 frames but .*pressure\.npz has 8: the release's known off-by-one",
+    ),
+    (
+      "feature frames",
+      lambda: np.save(folder / "feature_hrnet.npy", np.zeros((9, 4), np.float32)),
+      r"feature_hrnet\.npy has 9 frames but .*pressure\.npz has 8; every stream",
+    ),
+    (
+      "mat shape",
+      lambda: np.savez(folder / "pressure.npz", pressure=np.zeros((8, 6, 8), np.uint8)),
+      r"pressure\.npz: field 'pressure': pressure frames are 6x8 \(rows x cols\) \(transposed\?\) "
+      r"but mat geometry 'test_8x6' has 8x6",
+    ),
+    (
+      "contact K",
+      lambda: np.save(folder / "contact.npy", np.zeros((8, 7), np.int8)),
+      r"contact\.npy: field 'contact' has shape \(8, 7\), expected \(T, 10\)",
+    ),
+    (
+      "contact value",
+      lambda: np.save(folder / "contact.npy", np.full((8, 10), 0.5)),
+      r"contact\.npy: field 'contact' must hold only 0 and 1, found 0\.5 at frame 0, column 0",
+    ),
+    (
+      "keypoint shape",
+      lambda: np.save(folder / "keypoints.npy", np.zeros((8, 17, 3))),
+      r"keypoints\.npy: field 'keypoints' has shape \(8, 17, 3\), expected \(T, J, 3\) with J >= "
+      r"22",
+    ),
+    (
+      "pose shape",
+      lambda: np.save(folder / "smpl.npy", {**smpl, "body_pose": np.zeros((8, 63))}),
+      r"smpl\.npy: field 'body_pose' has shape \(8, 63\)",
+    ),
     ("missing file", lambda: (folder / "contact.npy").unlink(), r"contact\.npy: missing"),
   ]
 

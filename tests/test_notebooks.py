@@ -83,7 +83,8 @@ def test_notebooks_are_saved_without_outputs():
     first = next(c for c in nb.cells if c.cell_type == "code").source
     # The speed settings (and the jaxlib workaround) must precede any JAX import.
     assert first.index("_env.apply_speed_settings()") < first.find("import jax") or (
-      "import jax" not in first)
+      "import jax" not in first
+    )
     assert 'SMOKE = os.environ.get("FRAPPE_NB_SMOKE") == "1"' in first
 
 
@@ -92,8 +93,9 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
   monkeypatch.setenv("FRAPPE_NB_SMOKE", "1")
   monkeypatch.setenv("MPLBACKEND", "Agg")
   nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
-  client = NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
-                          resources={"metadata": {"path": str(tmp_path)}})  # fmt: skip
+  client = NotebookClient(
+    nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+  )
   client.execute()
   text, images = [], 0
   for cell in nb.cells:

@@ -14,6 +14,8 @@ def test_every_package_folder_is_listed_in_pyproject():
   }
   found.add("frappe_jax.configs")
   assert found <= listed, f"packages missing from pyproject.toml: {sorted(found - listed)}"
-  assert listed <= found, f"pyproject.toml lists packages that do not exist: {sorted(listed - found)}"
+  assert listed <= found, (
+    f"pyproject.toml lists packages that do not exist: {sorted(listed - found)}"
+  )
   assert config["package-dir"]["frappe_jax.configs"] == "configs"
   assert (ROOT / "configs" / "__init__.py").exists()

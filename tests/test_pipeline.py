@@ -42,17 +42,33 @@ def write_prepared(root, sequences=SEQUENCES, features=True, frames=True, seed=0
   os.makedirs(root, exist_ok=True)
   for name, value in arrays.items():
     np.save(os.path.join(root, f"{name}.npy"), value)
-  np.savez(os.path.join(root, "mean_pose.npz"), pose6d=np.zeros((24, 6), np.float32),
-           transl=np.zeros(3, np.float32))
+  np.savez(
+    os.path.join(root, "mean_pose.npz"),
+    pose6d=np.zeros((24, 6), np.float32),
+    transl=np.zeros(3, np.float32),
+  )
   index = {
-    "format": "frappe_prepared", "version": 1, "num_frames": int(n),
-    "sequences": [{"name": f"subj/day/{name}", "subject": "subj", "motion": name, "split": split,
-                   "offset": int(o), "length": int(length)}
-                  for (name, split, length), o in zip(sequences, offsets)],
+    "format": "frappe_prepared",
+    "version": 1,
+    "num_frames": int(n),
+    "sequences": [
+      {
+        "name": f"subj/day/{name}",
+        "subject": "subj",
+        "motion": name,
+        "split": split,
+        "offset": int(o),
+        "length": int(length),
+      }
+      for (name, split, length), o in zip(sequences, offsets)
+    ],
     "geometry": centered_geometry(ROWS, COLS, 0.05).to_dict(),
-    "body_model": {"name": "builtin", "sha256": "0" * 64}, "synthetic": True,
-    "model_mismatch": False, "feature_dim": FEATURES if features else None,
-    "frame_shape": list(FRAME_HW) if frames else None, "max_keypoint_deviation_m": None,
+    "body_model": {"name": "builtin", "sha256": "0" * 64},
+    "synthetic": True,
+    "model_mismatch": False,
+    "feature_dim": FEATURES if features else None,
+    "frame_shape": list(FRAME_HW) if frames else None,
+    "max_keypoint_deviation_m": None,
     "source": "generated",
   }
   with open(os.path.join(root, "index.json"), "w") as f:
@@ -75,7 +91,7 @@ def expected_window(arrays, seq_id, start):
   out = {}
   for name in ("pressure", "image_features", "frames", "theta", "transl", "joints", "contact"):
     value = np.zeros((T, *arrays[name].shape[1:]), arrays[name].dtype)
-    value[:valid] = arrays[name][first:first + valid]
+    value[:valid] = arrays[name][first : first + valid]
     out[name] = value.astype(np.float32) if name == "contact" else value
   for name in ("betas", "mass", "cam_R", "cam_T"):
     out[name] = arrays[name][seq_id]
@@ -123,15 +139,20 @@ def test_dataset_fields_and_pickle(prepared):
   np.testing.assert_array_equal(again.array("joints"), ds.array("joints"))
 
 
-@pytest.mark.parametrize("edit, match", [
-  (lambda ix, r: ix.update(format="other"), "index.json: format"),
-  (lambda ix, r: ix["sequences"][1].update(split="test"), r"sequences\[1\].split"),
-  (lambda ix, r: ix["sequences"][2].update(length=8), r"sequences\[2\].*runs past num_frames"),
-  (lambda ix, r: ix.update(feature_dim=6), r"image_features.npy: expected float32 \(72, 6\)"),
-  (lambda ix, r: np.save(os.path.join(r, "contact.npy"), np.zeros((72, 10), np.float32)),
-   r"contact.npy: expected uint8 \(72, 10\), got float32"),
-  (lambda ix, r: os.remove(os.path.join(r, "cam_T.npy")), "missing cam_T.npy"),
-])
+@pytest.mark.parametrize(
+  "edit, match",
+  [
+    (lambda ix, r: ix.update(format="other"), "index.json: format"),
+    (lambda ix, r: ix["sequences"][1].update(split="test"), r"sequences\[1\].split"),
+    (lambda ix, r: ix["sequences"][2].update(length=8), r"sequences\[2\].*runs past num_frames"),
+    (lambda ix, r: ix.update(feature_dim=6), r"image_features.npy: expected float32 \(72, 6\)"),
+    (
+      lambda ix, r: np.save(os.path.join(r, "contact.npy"), np.zeros((72, 10), np.float32)),
+      r"contact.npy: expected uint8 \(72, 10\), got float32",
+    ),
+    (lambda ix, r: os.remove(os.path.join(r, "cam_T.npy")), "missing cam_T.npy"),
+  ],
+)
 def test_bad_dataset_errors(tmp_path, edit, match):
   root = str(tmp_path)
   write_prepared(root)
@@ -168,12 +189,20 @@ def test_batch_shapes_and_dtypes(prepared):
   b = next(pipeline.make_train_iterator(root, batch_size=3, stride=5))
   B = 3
   expect = {
-    "pressure": (np.uint8, (B, T, ROWS, COLS)), "image_features": (np.float32, (B, T, FEATURES)),
-    "frames": (np.uint8, (B, T, *FRAME_HW)), "theta": (np.float32, (B, T, 24, 3)),
-    "transl": (np.float32, (B, T, 3)), "joints": (np.float32, (B, T, 24, 3)),
-    "contact": (np.float32, (B, T, 10)), "betas": (np.float32, (B, 10)),
-    "mass": (np.float32, (B,)), "cam_R": (np.float32, (B, 3, 3)), "cam_T": (np.float32, (B, 3)),
-    "mask": (np.bool_, (B, T)), "seq_id": (np.int32, (B,)), "start": (np.int32, (B,)),
+    "pressure": (np.uint8, (B, T, ROWS, COLS)),
+    "image_features": (np.float32, (B, T, FEATURES)),
+    "frames": (np.uint8, (B, T, *FRAME_HW)),
+    "theta": (np.float32, (B, T, 24, 3)),
+    "transl": (np.float32, (B, T, 3)),
+    "joints": (np.float32, (B, T, 24, 3)),
+    "contact": (np.float32, (B, T, 10)),
+    "betas": (np.float32, (B, 10)),
+    "mass": (np.float32, (B,)),
+    "cam_R": (np.float32, (B, 3, 3)),
+    "cam_T": (np.float32, (B, 3)),
+    "mask": (np.bool_, (B, T)),
+    "seq_id": (np.int32, (B,)),
+    "start": (np.int32, (B,)),
   }
   assert sorted(b) == sorted(expect)
   for k, (dtype, shape) in expect.items():
@@ -259,7 +288,8 @@ def test_exact_resume_through_orbax(prepared, tmp_path):
   ahead = take(it, 3)
   fresh = pipeline.make_train_iterator(root, **kw)
   restored = ocp.CheckpointManager(str(tmp_path / "ckpt"), item_names=("data",)).restore(
-    3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh)))["data"]
+    3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh))
+  )["data"]
   for x, y in zip(ahead, take(restored, 3)):
     assert_trees_equal(x, y)
 
@@ -302,8 +332,14 @@ def test_one_worker_process_gives_the_same_batches_and_resumes(prepared):
 def test_neighbouring_seeds_do_not_share_epochs(prepared):
   root = prepared[0]
   kw = dict(batch_size=1, stride=1, num_epochs=2, drop_remainder=False)
-  a = [int(b["seq_id"][0]) * 1000 + int(b["start"][0]) for b in pipeline.make_train_iterator(root, seed=0, **kw)]
-  b = [int(b["seq_id"][0]) * 1000 + int(b["start"][0]) for b in pipeline.make_train_iterator(root, seed=1, **kw)]
+  a = [
+    int(b["seq_id"][0]) * 1000 + int(b["start"][0])
+    for b in pipeline.make_train_iterator(root, seed=0, **kw)
+  ]
+  b = [
+    int(b["seq_id"][0]) * 1000 + int(b["start"][0])
+    for b in pipeline.make_train_iterator(root, seed=1, **kw)
+  ]
   half = len(a) // 2
   assert sorted(a[:half]) == sorted(a[half:])  # each epoch covers every window once
   assert a[half:] != b[:half]  # epoch 2 of seed 0 is not epoch 1 of seed 1
@@ -314,9 +350,18 @@ def test_random_batch_layout_and_padding():
 
   b = random_batch(3, 5, (4, 6), feature_dim=7, lengths=[5, 2, 0], seed=1)
   shapes = {k: v.shape for k, v in b.items()}
-  assert shapes == {"pressure": (3, 5, 4, 6), "theta": (3, 5, 24, 3), "transl": (3, 5, 3),
-                    "contact": (3, 5, 10), "betas": (3, 10), "cam_R": (3, 3, 3), "mask": (3, 5),
-                    "seq_id": (3,), "start": (3,), "image_features": (3, 5, 7)}  # fmt: skip
+  assert shapes == {
+    "pressure": (3, 5, 4, 6),
+    "theta": (3, 5, 24, 3),
+    "transl": (3, 5, 3),
+    "contact": (3, 5, 10),
+    "betas": (3, 10),
+    "cam_R": (3, 3, 3),
+    "mask": (3, 5),
+    "seq_id": (3,),
+    "start": (3,),
+    "image_features": (3, 5, 7),
+  }
   assert b["pressure"].dtype == np.uint8 and b["mask"].dtype == bool
   np.testing.assert_array_equal(b["mask"].sum(1), [5, 2, 0])
   for k in ("pressure", "theta", "transl", "contact", "image_features"):

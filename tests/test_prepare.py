@@ -6,23 +6,32 @@ import pathlib
 
 import numpy as np
 import pytest
+from test_motionpro import GEOMETRY, write_sequence  # the raw-layout writer (tests/ is on sys.path)
 
 from frappe_jax.body import matrix_to_axis_angle, mesh_volume
 from frappe_jax.data import BODY_DENSITY, body_model_sha256, prepare
-from test_motionpro import GEOMETRY, write_sequence  # the raw-layout writer (tests/ is on sys.path)
 
 # (subject, motion, frames, feature file): 7 participants, so the 5 : 1 rule makes P6 validation.
 LAYOUT = [
-  ("P1", "walk", 8, "pth"), ("P1", "squat", 11, "npy"), ("P2", "walk", 9, "npy"),
-  ("P3", "lie", 8, "pth"), ("P4", "walk", 10, "npy"), ("P5", "jump", 8, "npy"),
-  ("P6", "walk", 12, "npy"), ("P6", "lie", 8, "pth"), ("P7", "sit", 9, "npy"),
-]  # fmt: skip
+  ("P1", "walk", 8, "pth"),
+  ("P1", "squat", 11, "npy"),
+  ("P2", "walk", 9, "npy"),
+  ("P3", "lie", 8, "pth"),
+  ("P4", "walk", 10, "npy"),
+  ("P5", "jump", 8, "npy"),
+  ("P6", "walk", 12, "npy"),
+  ("P6", "lie", 8, "pth"),
+  ("P7", "sit", 9, "npy"),
+]
 OFFSET = 0.02  # metres added to one keypoint of P4/walk: the deviation prepare must report
 
 
 def _synthetic_json(root, model, **override):
-  meta = {"body_model": {"name": model.name, "sha256": body_model_sha256(model)},
-          "geometry": GEOMETRY.to_dict(), **override}  # fmt: skip
+  meta = {
+    "body_model": {"name": model.name, "sha256": body_model_sha256(model)},
+    "geometry": GEOMETRY.to_dict(),
+    **override,
+  }
   (root / "frappe_synthetic.json").write_text(json.dumps(meta))
 
 
@@ -33,8 +42,9 @@ def raw(tmp_path_factory, builtin_model):
   for i, (subject, motion, frames, feats) in enumerate(LAYOUT):
     folder = root / subject / "d1" / motion
     mass = None if subject == "P2" else 60.0 + i
-    w = write_sequence(folder, builtin_model, frames=frames, seed=10 + i, features=feats,
-                       subject_mass=mass)  # fmt: skip
+    w = write_sequence(
+      folder, builtin_model, frames=frames, seed=10 + i, features=feats, subject_mass=mass
+    )
     if (subject, motion) == ("P4", "walk"):
       w["keypoints"][4, 7, 2] += OFFSET
       np.save(folder / "keypoints.npy", w["keypoints"])
@@ -73,8 +83,10 @@ def test_round_trip_and_index(prepared, raw):
   assert index["feature_dim"] == 16 and index["frame_shape"] is None
   assert index["geometry"] == GEOMETRY.to_dict()
   assert [s["name"] for s in index["sequences"]] == sorted(written)
-  arrays = {k: np.load(out / f"{k}.npy", mmap_mode="r") for k in
-            ("pressure", "theta", "transl", "joints", "contact", "image_features")}  # fmt: skip
+  arrays = {
+    k: np.load(out / f"{k}.npy", mmap_mode="r")
+    for k in ("pressure", "theta", "transl", "joints", "contact", "image_features")
+  }
   assert all(isinstance(a, np.memmap) for a in arrays.values())
   assert arrays["pressure"].dtype == np.uint8 and arrays["pressure"].shape[1:] == (8, 6)
   assert arrays["contact"].dtype == np.uint8 and arrays["joints"].dtype == np.float32
@@ -117,8 +129,9 @@ def test_per_sequence_arrays(prepared, raw, builtin_model):
       assert 40 < mass[i] < 120
     else:
       assert mass[i] == 60.0 + [f"{s}/d1/{m}" for s, m, _, _ in LAYOUT].index(rec["name"])
-  np.testing.assert_allclose(cam_r, np.broadcast_to(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]),
-                                                    (9, 3, 3)), atol=1e-6)  # fmt: skip
+  np.testing.assert_allclose(
+    cam_r, np.broadcast_to(np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), (9, 3, 3)), atol=1e-6
+  )
   np.testing.assert_allclose(cam_t[0], [0.0, 1.0, 3.5], atol=1e-6)
 
 
@@ -128,8 +141,10 @@ def test_split_by_participant(prepared):
   val = {s["subject"] for s in seqs if s["split"] == "val"}
   train = {s["subject"] for s in seqs if s["split"] == "train"}
   assert val == {"P6"} and not (val & train)
-  pairs = {split: {(s["subject"], s["motion"]) for s in seqs if s["split"] == split}
-           for split in ("train", "val")}  # fmt: skip
+  pairs = {
+    split: {(s["subject"], s["motion"]) for s in seqs if s["split"] == split}
+    for split in ("train", "val")
+  }
   assert not pairs["train"] & pairs["val"]
   assert (summary["train_sequences"], summary["val_sequences"]) == (7, 2)
   assert summary["val_frames"] == 20 and summary["train_frames"] == summary["frames"] - 20
@@ -167,8 +182,12 @@ def test_hand_checkable_mean_pose(tmp_path, builtin_model):
   theta[0, :, 2], theta[1, :, 2] = 0.4, -0.4
   rx = _rodrigues([0.3, 0.0, 0.0])
   theta[:, 0] = np.asarray(matrix_to_axis_angle(rx @ _rodrigues(theta[:, 0])))
-  smpl = {"betas": w["betas"], "body_pose": theta[:, 1:].reshape(2, 69),
-          "global_orient": theta[:, 0], "transl": w["transl"]}
+  smpl = {
+    "betas": w["betas"],
+    "body_pose": theta[:, 1:].reshape(2, 69),
+    "global_orient": theta[:, 0],
+    "transl": w["transl"],
+  }
   np.save(root / "A" / "d" / "m" / "smpl.npy", smpl)
   _synthetic_json(root, builtin_model)
   summary = prepare(root, tmp_path / "out", body_model=builtin_model)
@@ -198,12 +217,16 @@ def small_raw(tmp_path, builtin_model):
 
 def test_builtin_model_on_unmarked_data_is_refused(small_raw, tmp_path, builtin_model):
   out = tmp_path / "out"
-  with pytest.raises(ValueError, match=r"body-model mismatch: the built-in body model "
-                                       r"'builtin-v1' .*allow_model_mismatch=True"):  # fmt: skip
+  with pytest.raises(
+    ValueError,
+    match=r"body-model mismatch: the built-in body model "
+    r"'builtin-v1' .*allow_model_mismatch=True",
+  ):
     prepare(small_raw, out, body_model=builtin_model, geometry=GEOMETRY)
   assert not (out / "index.json").exists()
-  summary = prepare(small_raw, out, body_model=builtin_model, geometry=GEOMETRY,
-                    allow_model_mismatch=True)  # fmt: skip
+  summary = prepare(
+    small_raw, out, body_model=builtin_model, geometry=GEOMETRY, allow_model_mismatch=True
+  )
   index = json.loads((out / "index.json").read_text())
   assert summary["model_mismatch"] and index["model_mismatch"] and not index["synthetic"]
 

@@ -175,8 +175,11 @@ def test_silhouette_matches_reference_rasterisation(standing):
 
 def test_bent_body_silhouette_matches_reference(builtin_model):
   """Strongly bent joints stretch some faces over 3-4 pixel centres: the second pass covers them."""
-  pose = _standing_pose() + np.random.default_rng(5).normal(0, 0.5, (24, 3)).astype(np.float32) * (
-    np.arange(24) > 0)[:, None]  # fmt: skip
+  pose = (
+    _standing_pose()
+    + np.random.default_rng(5).normal(0, 0.5, (24, 3)).astype(np.float32)
+    * (np.arange(24) > 0)[:, None]
+  )
   vertices = _on_floor(body.forward(builtin_model, jnp.zeros(10), jnp.asarray(pose)).vertices)
   faces = builtin_model.faces
   assert required_window(vertices, faces, CAM) > 2
@@ -211,7 +214,8 @@ def test_zbuffer_near_surface_wins_in_either_order():
     overlap = (near_only > 0) & (far_only > 0)
     assert overlap.sum() > 50
     assert len(np.unique(near_only[near_only > 0])) <= 2 and not np.any(
-      near_only[overlap] == far_only[overlap])  # fmt: skip
+      near_only[overlap] == far_only[overlap]
+    )
     np.testing.assert_array_equal(frame[overlap], near_only[overlap])
     np.testing.assert_array_equal(frame[near_only > 0], near_only[near_only > 0])
     far_visible = (far_only > 0) & (near_only == 0)
@@ -279,7 +283,8 @@ def test_encoder_shape_determinism_and_frozen():
   params = encoder_params(seed=0, features=32)
   # Fixed weights on every machine: a few hard-coded values of the seeded draw.
   np.testing.assert_allclose(
-    np.asarray(params["conv0"]).reshape(-1)[:3], FIRST_CONV0_VALUES, rtol=1e-6)  # fmt: skip
+    np.asarray(params["conv0"]).reshape(-1)[:3], FIRST_CONV0_VALUES, rtol=1e-6
+  )
   again = encoder_params(seed=0, features=32)
   assert all(np.array_equal(params[k], again[k]) for k in params)
   other = encoder_params(seed=1, features=32)
@@ -338,4 +343,6 @@ def test_encoder_params_inside_a_trace_are_concrete_and_cached():
   inside = jax.jit(lambda: encoder_params(7, 8)["proj"].sum())()
   outside = encoder_params(7, 8)["proj"]
   assert isinstance(outside, jax.Array) and not isinstance(outside, jax.core.Tracer)
-  np.testing.assert_allclose(float(inside), float(np.asarray(outside).sum()), rtol=1e-5)  # sum order
+  np.testing.assert_allclose(
+    float(inside), float(np.asarray(outside).sum()), rtol=1e-5
+  )  # sum order

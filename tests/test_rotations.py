@@ -38,7 +38,9 @@ def test_axis_angle_to_matrix_matches_series_reference():
   aa[:4] = [[0, 0, 0], [1e-5, 0, 0], [0, -2e-4, 1e-4], [np.pi, 0, 0]]
   got = np.asarray(_jit_aa2m(jnp.asarray(aa, jnp.float32)))
   np.testing.assert_allclose(got, _rodrigues_np(aa), atol=2e-6)
-  np.testing.assert_allclose(got @ np.swapaxes(got, -1, -2), np.broadcast_to(np.eye(3), got.shape), atol=2e-6)
+  np.testing.assert_allclose(
+    got @ np.swapaxes(got, -1, -2), np.broadcast_to(np.eye(3), got.shape), atol=2e-6
+  )
   np.testing.assert_allclose(np.linalg.det(got), 1.0, atol=2e-6)
 
 
@@ -89,16 +91,26 @@ def test_diag_1_m1_m1_is_pi_about_x():
 
 @pytest.mark.parametrize("point", ["identity", "pi", "generic"])
 def test_gradients_finite_at_singular_points(point):
-  aa = {"identity": np.zeros(3), "pi": np.array([np.pi, 0, 0]), "generic": np.array([0.3, -0.2, 0.5])}[point]
+  aa = {
+    "identity": np.zeros(3),
+    "pi": np.array([np.pi, 0, 0]),
+    "generic": np.array([0.3, -0.2, 0.5]),
+  }[point]
 
   def round_trip(v):
-    return jnp.sum(rot.matrix_to_axis_angle(rot.axis_angle_to_matrix(v)) * jnp.array([1.0, 2.0, 3.0]))
+    return jnp.sum(
+      rot.matrix_to_axis_angle(rot.axis_angle_to_matrix(v)) * jnp.array([1.0, 2.0, 3.0])
+    )
 
   g = jax.grad(round_trip)(jnp.asarray(aa, jnp.float32))
   assert np.all(np.isfinite(np.asarray(g)))
-  if point != "pi":  # away from pi the round trip is the identity map, so the gradient is the weights
+  if (
+    point != "pi"
+  ):  # away from pi the round trip is the identity map, so the gradient is the weights
     np.testing.assert_allclose(np.asarray(g), [1.0, 2.0, 3.0], atol=1e-4)
-  gm = jax.grad(lambda m: jnp.sum(rot.matrix_to_axis_angle(m)))(jnp.asarray(_rodrigues_np(aa), jnp.float32))
+  gm = jax.grad(lambda m: jnp.sum(rot.matrix_to_axis_angle(m)))(
+    jnp.asarray(_rodrigues_np(aa), jnp.float32)
+  )
   assert np.all(np.isfinite(np.asarray(gm)))
 
 
@@ -107,11 +119,16 @@ def test_rodrigues_gradient_matches_finite_differences():
   for v in ([0.3, -0.2, 0.5], [1e-4, 2e-4, -1e-4], [0.0, 0.0, 0.0]):
     v = np.array(v)
     g = np.asarray(jax.grad(f)(jnp.asarray(v, jnp.float32)))
-    ref = np.array([
-      (np.sum(_rodrigues_np(v + e) * np.arange(9.0).reshape(3, 3))
-       - np.sum(_rodrigues_np(v - e) * np.arange(9.0).reshape(3, 3))) / 2e-4
-      for e in np.eye(3) * 1e-4
-    ])  # fmt: skip
+    ref = np.array(
+      [
+        (
+          np.sum(_rodrigues_np(v + e) * np.arange(9.0).reshape(3, 3))
+          - np.sum(_rodrigues_np(v - e) * np.arange(9.0).reshape(3, 3))
+        )
+        / 2e-4
+        for e in np.eye(3) * 1e-4
+      ]
+    )
     np.testing.assert_allclose(g, ref, atol=2e-3)
 
 
@@ -161,7 +178,9 @@ def test_rotation_about_axis_conventions():
   np.testing.assert_allclose(rx @ [0, 0, 1], [0, -1, 0], atol=1e-7)  # facing +z -> facing -y
   for axis, vec in (("y", [0, 1.0, 0]), ("z", [0, 0, 1.0])):
     aa = np.asarray(vec) * 0.7
-    np.testing.assert_allclose(np.asarray(rot.rotation_about_axis(axis, 0.7)), _rodrigues_np(aa), atol=1e-6)
+    np.testing.assert_allclose(
+      np.asarray(rot.rotation_about_axis(axis, 0.7)), _rodrigues_np(aa), atol=1e-6
+    )
   assert rot.rotation_about_axis("z", jnp.zeros((2, 5))).shape == (2, 5, 3, 3)
   with pytest.raises(ValueError, match="axis"):
     rot.rotation_about_axis("w", 0.1)

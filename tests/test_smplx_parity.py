@@ -84,10 +84,16 @@ def _axis_angle_poses(rng):
   """``(6, 24, 3)``: zero pose, small random, moderate, large (2.5-3.1 rad, incl. near pi)."""
   dirs = rng.normal(size=(6, 24, 3))
   dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-  angles = np.stack([
-    np.zeros(24), rng.uniform(0, 0.3, 24), rng.uniform(0, 1.5, 24), rng.uniform(0.5, 2.0, 24),
-    rng.uniform(2.5, 3.1, 24), np.full(24, np.pi - 1e-3),
-  ])  # fmt: skip
+  angles = np.stack(
+    [
+      np.zeros(24),
+      rng.uniform(0, 0.3, 24),
+      rng.uniform(0, 1.5, 24),
+      rng.uniform(0.5, 2.0, 24),
+      rng.uniform(2.5, 3.1, 24),
+      np.full(24, np.pi - 1e-3),
+    ]
+  )
   return (dirs * angles[..., None]).astype(np.float32)
 
 
@@ -103,9 +109,12 @@ def _smplx_run(body, betas, pose, transl):
     orient, rest = pose[:, :1], pose[:, 1:]
   with torch.no_grad():
     out = body(
-      betas=torch.from_numpy(betas), global_orient=orient, body_pose=rest,
-      transl=torch.from_numpy(transl), pose2rot=pose.ndim == 3,
-    )  # fmt: skip
+      betas=torch.from_numpy(betas),
+      global_orient=orient,
+      body_pose=rest,
+      transl=torch.from_numpy(transl),
+      pose2rot=pose.ndim == 3,
+    )
   return out.vertices.numpy(), out.joints.numpy()
 
 

@@ -31,10 +31,21 @@ def adversarial(rng):
   """Matrices on which a naive or branchy 3 x 3 SVD breaks, float64 ``(N, 3, 3)``."""
   u, v = _rotations(rng, 64), _rotations(rng, 64)
   spectra = [
-    (3.0, 2.0, 1.0), (1.0, 1.0, 1.0), (2.0, 2.0, 1.0), (2.0, 1.0, 1.0), (1.0, 1.0, -1.0),
-    (1.0, 0.5, 0.0), (1.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.5, -1e-7),
-    (1.0, 1e-4, 1e-8), (1.0, 1.0 - 1e-7, 1e-3), (5.0, -4.0, 3.0), (1e-3, 1e-3, -1e-3),
-  ]  # fmt: skip
+    (3.0, 2.0, 1.0),
+    (1.0, 1.0, 1.0),
+    (2.0, 2.0, 1.0),
+    (2.0, 1.0, 1.0),
+    (1.0, 1.0, -1.0),
+    (1.0, 0.5, 0.0),
+    (1.0, 1.0, 0.0),
+    (1.0, 0.0, 0.0),
+    (0.0, 0.0, 0.0),
+    (1.0, 0.5, -1e-7),
+    (1.0, 1e-4, 1e-8),
+    (1.0, 1.0 - 1e-7, 1e-3),
+    (5.0, -4.0, 3.0),
+    (1e-3, 1e-3, -1e-3),
+  ]
   out = [u[i % 64] @ np.diag(sv) @ v[i % 64].T for i, sv in enumerate(spectra * 4)]
   out += [np.eye(3), -np.eye(3), np.diag([1.0, -1.0, 1.0]), np.diag([0.0, 3.0, -2.0])]
   out += [np.diag([1.0, 2.0, 3.0])[list(p)] for p in ((0, 1, 2), (2, 0, 1), (1, 2, 0), (2, 1, 0))]
@@ -98,8 +109,9 @@ def test_kabsch_random_float32_accuracy():
 
 
 def test_float64_reaches_float64_rounding():
-  a = np.concatenate([np.random.default_rng(2).normal(size=(2000, 3, 3)),
-                      adversarial(np.random.default_rng(3))])  # fmt: skip
+  a = np.concatenate(
+    [np.random.default_rng(2).normal(size=(2000, 3, 3)), adversarial(np.random.default_rng(3))]
+  )
   with jax.enable_x64(True):
     u, s, vh = _svd(jnp.asarray(a))
     r = _kabsch(jnp.asarray(a))
@@ -107,8 +119,9 @@ def test_float64_reaches_float64_rounding():
   _check_svd(a, u, s, vh, 1e-12)
   _check_kabsch(a, r, 1e-12)
   well = np.abs(np.linalg.det(a)) > 1e-2 * np.abs(a).max((-2, -1)) ** 3
-  np.testing.assert_allclose(np.asarray(r)[:2000][well[:2000]], np_kabsch(a[:2000][well[:2000]]),
-                             atol=1e-10)  # fmt: skip
+  np.testing.assert_allclose(
+    np.asarray(r)[:2000][well[:2000]], np_kabsch(a[:2000][well[:2000]]), atol=1e-10
+  )
 
 
 def test_adversarial_float32_proper_and_optimal():
@@ -138,8 +151,9 @@ def test_degenerate_cases_by_hand():
 
 
 def test_allow_reflection_is_orthogonal_procrustes():
-  a = np.concatenate([np.random.default_rng(5).normal(size=(500, 3, 3)),
-                      adversarial(np.random.default_rng(6))[:56]])  # fmt: skip
+  a = np.concatenate(
+    [np.random.default_rng(5).normal(size=(500, 3, 3)), adversarial(np.random.default_rng(6))[:56]]
+  )
   r = np.asarray(_kabsch_refl(jnp.asarray(a, jnp.float32)), np.float64)
   u, _, vh = np.linalg.svd(a)
   well = np.abs(np.linalg.det(a)) > 1e-3 * np.abs(a).max((-2, -1)) ** 3
@@ -156,8 +170,9 @@ def test_scale_invariance_extreme_magnitudes():
     rk = np.asarray(_kabsch(jnp.asarray(a * k, jnp.float32)))
     np.testing.assert_allclose(rk, r1, atol=1e-5)
     _, s, _ = _svd(jnp.asarray(a * k, jnp.float32))
-    np.testing.assert_allclose(np.asarray(s, np.float64) / k, np.linalg.svd(a, compute_uv=False),
-                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+      np.asarray(s, np.float64) / k, np.linalg.svd(a, compute_uv=False), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_procrustes_recovers_rotation_and_leading_dims():

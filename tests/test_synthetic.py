@@ -321,8 +321,11 @@ def test_dataset_layout_dtypes_and_determinism(tmp_path, builtin_model):
   assert p.dtype == np.uint8 and p.shape == (30, GEOM.rows, GEOM.cols)
   smpl = load_pickled_npy(folder / "smpl.npy")
   assert {k: (v.dtype, v.shape) for k, v in smpl.items()} == {
-    "betas": (np.float32, (10,)), "body_pose": (np.float32, (30, 69)),
-    "global_orient": (np.float32, (30, 3)), "transl": (np.float32, (30, 3))}  # fmt: skip
+    "betas": (np.float32, (10,)),
+    "body_pose": (np.float32, (30, 69)),
+    "global_orient": (np.float32, (30, 3)),
+    "transl": (np.float32, (30, 3)),
+  }
   kp = np.load(folder / "keypoints.npy")
   assert kp.dtype == np.float32 and kp.shape == (30, 24, 3)
   theta = np.concatenate([smpl["global_orient"][:, None], smpl["body_pose"].reshape(30, 23, 3)], 1)

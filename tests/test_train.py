@@ -24,8 +24,16 @@ GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, builtin_model):
   root = tmp_path_factory.mktemp("train_data")
-  generate_dataset(root / "raw", num_subjects=6, seconds=0.5, motions=["stand", "walk"],
-                   geometry=GEOMETRY, body_model=builtin_model, frames=False, features=True)
+  generate_dataset(
+    root / "raw",
+    num_subjects=6,
+    seconds=0.5,
+    motions=["stand", "walk"],
+    geometry=GEOMETRY,
+    body_model=builtin_model,
+    frames=False,
+    features=True,
+  )
   prepare(root / "raw", root / "prepared", body_model=builtin_model)
   return pipeline.PreparedDataset(root / "prepared")
 
@@ -66,8 +74,9 @@ def test_owner_starts_matches_brute_force():
   # Window 20, stride 10, 45 frames: windows start at 0, 10, 20, 30 (the last runs past the end);
   # window 0 owns frames 0..14, window 10 owns 15..24, window 20 owns 25..34, window 30 the rest.
   frames = np.array([0, 14, 15, 24, 25, 34, 35, 44])
-  np.testing.assert_array_equal(train.owner_starts(frames, 45, 20, 10),
-                                [0, 0, 10, 10, 20, 20, 30, 30])
+  np.testing.assert_array_equal(
+    train.owner_starts(frames, 45, 20, 10), [0, 0, 10, 10, 20, 20, 30, 30]
+  )
 
 
 def test_steps_on_a_fixed_batch_lower_the_loss(run):
@@ -80,8 +89,17 @@ def test_steps_on_a_fixed_batch_lower_the_loss(run):
     losses.append(float(m["loss"]))
   assert losses[-1] < 0.7 * losses[0], losses
   assert int(state.step) == 8 and int(state.nonfinite) == 0
-  assert set(m) >= {"loss", "loss/pose", "loss/joints3d", "loss/proj2d", "loss/trans",
-                    "loss/contact", "grad_norm", "lr", "finite"}  # fmt: skip
+  assert set(m) >= {
+    "loss",
+    "loss/pose",
+    "loss/joints3d",
+    "loss/proj2d",
+    "loss/trans",
+    "loss/contact",
+    "grad_norm",
+    "lr",
+    "finite",
+  }
   # The reported total is the weighted sum of the terms (smoke: the FRAPPE weights).
   weights = run.config.loss.weights
   total = sum(weights[t] * float(m[f"loss/{t}"]) for t in weights)
@@ -145,8 +163,14 @@ def test_frozen_blocks_get_no_update(run):
 
 def test_schedules_and_plateau(run):
   config = _config()
-  config.optim.update(schedule="warmup_cosine", warmup_steps=4, learning_rate=1e-2,
-                      final_lr_factor=0.1, plateau_patience=2, plateau_factor=0.5)
+  config.optim.update(
+    schedule="warmup_cosine",
+    warmup_steps=4,
+    learning_rate=1e-2,
+    final_lr_factor=0.1,
+    plateau_patience=2,
+    plateau_factor=0.5,
+  )
   opt = train.make_optimizer(config.optim, 20, run.initial["params"])
   sched = [float(opt.schedule(s)) for s in (0, 2, 4, 20)]
   np.testing.assert_allclose(sched, [0.0, 5e-3, 1e-2, 1e-3], rtol=1e-6, atol=1e-9)
@@ -188,8 +212,17 @@ def test_stitching_gives_each_frame_its_most_central_window(run, dataset):
     rot = jnp.broadcast_to(jnp.eye(3), (b, t, 24, 3, 3))
     return rot, transl, jnp.float32(2.0), {"pose": jnp.float32(1.0)}, jnp.sum(batch["mask"])
 
-  preds = train.predict_split(fake_step, None, dataset, None, window=8, stride=3, batch_size=5,
-                              mesh=run.mesh, keys=("mask", "start", "seq_id"))  # fmt: skip
+  preds = train.predict_split(
+    fake_step,
+    None,
+    dataset,
+    None,
+    window=8,
+    stride=3,
+    batch_size=5,
+    mesh=run.mesh,
+    keys=("mask", "start", "seq_id"),
+  )
   assert preds.seq_ids == dataset.split("val") and preds.loss == pytest.approx(2.0)
   assert preds.terms == {"pose": pytest.approx(1.0)}
   for sid, tr in zip(preds.seq_ids, preds.transl):
@@ -203,9 +236,14 @@ def test_stitching_gives_each_frame_its_most_central_window(run, dataset):
 def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_model):
   seq_ids = dataset.split("val")
   joints = dataset.array("joints")
-  train_rows = np.concatenate([np.arange(dataset.sequences[i].offset,
-                                         dataset.sequences[i].offset + dataset.sequences[i].length)
-                               for i in dataset.split("train")])  # fmt: skip
+  train_rows = np.concatenate(
+    [
+      np.arange(
+        dataset.sequences[i].offset, dataset.sequences[i].offset + dataset.sequences[i].length
+      )
+      for i in dataset.split("train")
+    ]
+  )
   height = joints[train_rows, 0, 2].mean()
   b1 = train.baseline_predictions(dataset, builtin_model, seq_ids, "B1")
   b3 = train.baseline_predictions(dataset, builtin_model, seq_ids, "B3")
@@ -214,22 +252,28 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
     info = dataset.sequences[sid]
     betas = jnp.asarray(dataset.array("betas")[sid])
     for preds, name in ((b1, "B1"), (b3, "B3")):
-      np.testing.assert_allclose(preds.rotmat[k], np.broadcast_to(mean_rot, preds.rotmat[k].shape),
-                                 atol=1e-6)  # fmt: skip
-      pelvis = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(preds.rotmat[k]),
-                                           jnp.asarray(preds.transl[k])))[:, 0]  # fmt: skip
+      np.testing.assert_allclose(
+        preds.rotmat[k], np.broadcast_to(mean_rot, preds.rotmat[k].shape), atol=1e-6
+      )
+      pelvis = np.asarray(
+        body.joints_only(
+          builtin_model, betas, jnp.asarray(preds.rotmat[k]), jnp.asarray(preds.transl[k])
+        )
+      )[:, 0]
       np.testing.assert_allclose(pelvis[:, 2], height, atol=1e-5, err_msg=name)
-    p1 = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(b1.rotmat[k]),
-                                     jnp.asarray(b1.transl[k])))[:, 0]  # fmt: skip
+    p1 = np.asarray(
+      body.joints_only(builtin_model, betas, jnp.asarray(b1.rotmat[k]), jnp.asarray(b1.transl[k]))
+    )[:, 0]
     centre = np.broadcast_to(train.mat_center(GEOMETRY), (info.length, 2))
-    np.testing.assert_allclose(p1[:, :2], centre, atol=1e-5)  # fmt: skip
-    press = dataset.array("pressure")[info.offset:info.offset + info.length].astype(np.float64)
+    np.testing.assert_allclose(p1[:, :2], centre, atol=1e-5)
+    press = dataset.array("pressure")[info.offset : info.offset + info.length].astype(np.float64)
     centres = np.asarray(mat.cell_centers(GEOMETRY))[..., :2]  # (H, W, 2) world xy of each cell
     total = press.sum((1, 2))
     cop = np.einsum("thw,hwc->tc", press, centres) / np.maximum(total, 1e-12)[:, None]
     cop = np.where(total[:, None] > 0, cop, train.mat_center(GEOMETRY))
-    p3 = np.asarray(body.joints_only(builtin_model, betas, jnp.asarray(b3.rotmat[k]),
-                                     jnp.asarray(b3.transl[k])))[:, 0]  # fmt: skip
+    p3 = np.asarray(
+      body.joints_only(builtin_model, betas, jnp.asarray(b3.rotmat[k]), jnp.asarray(b3.transl[k]))
+    )[:, 0]
     np.testing.assert_allclose(p3[:, :2], cop, atol=1e-4)
   with pytest.raises(ValueError, match="B2"):
     train.baseline_predictions(dataset, builtin_model, seq_ids, "B2")
@@ -242,7 +286,8 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
 
 def _params_of(workdir, run, checkpoint="latest"):
   variables, step = train.restore_variables(
-    train.build_run(train.stored_config(workdir), workdir), checkpoint)
+    train.build_run(train.stored_config(workdir), workdir), checkpoint
+  )
   return jax.device_get(variables), step
 
 
@@ -280,14 +325,27 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
 
 
 def test_log_schema(dataset, tmp_path):
-  summary = train.train(_config(num_steps=2, eval_every=2), tmp_path, data=dataset.path,
-                        progress=False)  # fmt: skip
+  summary = train.train(
+    _config(num_steps=2, eval_every=2), tmp_path, data=dataset.path, progress=False
+  )
   records = train.read_log(tmp_path / "log.jsonl")
   kinds = [r["kind"] for r in records]
   assert kinds == ["train", "train", "eval"]
   tr, ev = records[1], records[2]
-  for key in ("step", "time", "loss", "loss/pose", "loss/joints3d", "loss/proj2d", "loss/trans",
-              "loss/contact", "grad_norm", "lr", "nonfinite", "steps_per_s"):
+  for key in (
+    "step",
+    "time",
+    "loss",
+    "loss/pose",
+    "loss/joints3d",
+    "loss/proj2d",
+    "loss/trans",
+    "loss/contact",
+    "grad_norm",
+    "lr",
+    "nonfinite",
+    "steps_per_s",
+  ):
     assert key in tr, key
   for key in ("val/loss", "val/mpjpe", "val/gtraj", "val/pa_mpjpe", "lr_scale"):
     assert key in ev, key
@@ -308,13 +366,26 @@ def test_evaluation_settings_are_checked_before_training(dataset, tmp_path):
 
 def test_configs_load_and_ablations_change_one_thing():
   names = train.config_names()
-  assert {"frappe", "pressure_only", "smoke", "quickstart", "frappe_no_lsam", "frappe_no_fcam",
-          "frappe_no_contact", "frappe_no_2d"} <= set(names)  # fmt: skip
+  assert {
+    "frappe",
+    "pressure_only",
+    "smoke",
+    "quickstart",
+    "frappe_no_lsam",
+    "frappe_no_fcam",
+    "frappe_no_contact",
+    "frappe_no_2d",
+  } <= set(names)
   full = train.load_config("frappe").to_dict()
   assert full["optim"]["learning_rate"] == 5e-5 and full["optim"]["weight_decay"] == 1e-3
   assert full["data"]["batch_size"] == 64 and full["data"]["window"] == 20
-  assert full["loss"]["weights"] == {"pose": 1.0, "joints3d": 10.0, "proj2d": 5.0, "trans": 1.0,
-                                     "contact": 5.0}  # fmt: skip
+  assert full["loss"]["weights"] == {
+    "pose": 1.0,
+    "joints3d": 10.0,
+    "proj2d": 5.0,
+    "trans": 1.0,
+    "contact": 5.0,
+  }
   assert full["model"]["size"] == "published" and full["optim"]["plateau_patience"] == 5
   pressure = train.load_config("pressure_only").to_dict()
   assert pressure["loss"]["weights"]["proj2d"] == 0.0 and pressure["model"]["kind"] == "pressure"
@@ -329,8 +400,10 @@ def test_configs_load_and_ablations_change_one_thing():
     return out
 
   expected = {
-    "frappe_no_lsam": ["model.use_lsam"], "frappe_no_fcam": ["model.fusion"],
-    "frappe_no_contact": ["loss.weights.contact"], "frappe_no_2d": ["loss.weights.proj2d"],
+    "frappe_no_lsam": ["model.use_lsam"],
+    "frappe_no_fcam": ["model.fusion"],
+    "frappe_no_contact": ["loss.weights.contact"],
+    "frappe_no_2d": ["loss.weights.proj2d"],
   }
   for name, fields in expected.items():
     assert diff(full, train.load_config(name).to_dict()) == fields, name
@@ -343,12 +416,21 @@ def test_configs_load_and_ablations_change_one_thing():
 
 def test_config_files_and_overrides(tmp_path):
   path = tmp_path / "mine.py"
-  path.write_text("from frappe_jax.configs import smoke\n\ndef get_config():\n"
-                  "  c = smoke.get_config()\n  c.train.num_steps = 3\n  return c\n")  # fmt: skip
+  path.write_text(
+    "from frappe_jax.configs import smoke\n\ndef get_config():\n"
+    "  c = smoke.get_config()\n  c.train.num_steps = 3\n  return c\n"
+  )
   config = train.load_config(str(path))
   assert config.train.num_steps == 3
-  config = train.apply_overrides(config, ["train.num_steps=7", "optim.learning_rate=2e-3",
-                                          "model.fusion=concat", "optim.freeze=('regressor',)"])
+  config = train.apply_overrides(
+    config,
+    [
+      "train.num_steps=7",
+      "optim.learning_rate=2e-3",
+      "model.fusion=concat",
+      "optim.freeze=('regressor',)",
+    ],
+  )
   assert config.train.num_steps == 7 and config.optim.learning_rate == 2e-3
   assert config.model.fusion == "concat" and tuple(config.optim.freeze) == ("regressor",)
   with pytest.raises(ValueError, match="train.nope"):

@@ -62,11 +62,12 @@ def test_eight_devices_match_one():
   env = dict(os.environ)
   flags = env.get("XLA_FLAGS", "")
   env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=8".strip()
-  r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
-                     timeout=600)  # fmt: skip
+  r = subprocess.run(
+    [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=600
+  )
   assert r.returncode == 0, r.stderr[-4000:]
   line = next(x for x in r.stdout.splitlines() if x.startswith("RESULT"))
-  out = json.loads(line[len("RESULT"):])
+  out = json.loads(line[len("RESULT") :])
   one, eight = out["1"], out["8"]
   assert one["devices"] == 1 and eight["devices"] == 8
   assert eight["specs"] == ["P()"]  # parameters stay replicated

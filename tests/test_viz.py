@@ -23,8 +23,9 @@ def oriented_center(geometry, r, c):
   """World xy of raw cell (r, c), from mat.py's stated convention (not from its code)."""
   i = geometry.rows - 1 - r if geometry.flip_v else r
   k = geometry.cols - 1 - c if geometry.flip_h else c
-  return np.array([geometry.origin[0] + (k + 0.5) * geometry.cell,
-                   geometry.origin[1] + (i + 0.5) * geometry.cell])  # fmt: skip
+  return np.array(
+    [geometry.origin[0] + (k + 0.5) * geometry.cell, geometry.origin[1] + (i + 0.5) * geometry.cell]
+  )
 
 
 def ramp_frame(geometry):
@@ -46,8 +47,10 @@ def render(fig):
   fig.canvas.draw()
   rgba = np.asarray(fig.canvas.buffer_rgba())
   height = rgba.shape[0]
-  return rgba[..., :3].astype(int), lambda xy: (height - np.asarray(xy)[..., 1],
-                                                np.asarray(xy)[..., 0])  # fmt: skip
+  return rgba[..., :3].astype(int), lambda xy: (
+    height - np.asarray(xy)[..., 1],
+    np.asarray(xy)[..., 0],
+  )
 
 
 def pixels_of(rgb, color, region=None, tol=3):
@@ -58,8 +61,9 @@ def pixels_of(rgb, color, region=None, tol=3):
     # Strictly inside the bbox: its border pixels hold the axes frame.
     h = rgb.shape[0]
     keep = np.zeros_like(hit)
-    keep[int(h - region.y1) + 1 : int(h - region.y0) - 1,
-         int(region.x0) + 1 : int(region.x1) - 1] = True  # fmt: skip
+    keep[
+      int(h - region.y1) + 1 : int(h - region.y0) - 1, int(region.x0) + 1 : int(region.x1) - 1
+    ] = True
     hit &= keep
   return np.nonzero(hit)
 
@@ -93,14 +97,17 @@ def test_heatmap_cells_and_cop_are_where_they_lie_in_the_world(geometry):
   assert sum(image.cmap(image.norm(1.0))[:3]) > 0.2  # a reading of 1 is visibly not black
 
   # At least 20 distinct colours on the mat.
-  inside = rgb[int(fig.bbox.height - ax.bbox.y1) + 2 : int(fig.bbox.height - ax.bbox.y0) - 2,
-               int(ax.bbox.x0) + 2 : int(ax.bbox.x1) - 2]  # fmt: skip
+  inside = rgb[
+    int(fig.bbox.height - ax.bbox.y1) + 2 : int(fig.bbox.height - ax.bbox.y0) - 2,
+    int(ax.bbox.x0) + 2 : int(ax.bbox.x1) - 2,
+  ]
   assert len(np.unique(inside.reshape(-1, 3), axis=0)) >= 20
 
   # The default CoP marker sits at the reading-weighted mean of the cell centres (NumPy here).
   r_idx, c_idx = np.meshgrid(np.arange(geometry.rows), np.arange(geometry.cols), indexing="ij")
-  centres = np.stack([oriented_center(geometry, a, b)
-                      for a, b in zip(r_idx.ravel(), c_idx.ravel())])  # fmt: skip
+  centres = np.stack(
+    [oriented_center(geometry, a, b) for a, b in zip(r_idx.ravel(), c_idx.ravel())]
+  )
   w = frame.ravel().astype(float)
   cop = (centres * w[:, None]).sum(0) / w.sum()
   want_r, want_c = to_pixel(ax.transData.transform(cop))
@@ -118,8 +125,9 @@ def test_contact_joints_drawn_by_label():
   labels = np.zeros(10)
   labels[[2, 7]] = 1
   ax = axes()
-  fig = viz.plot_pressure(frame, PLAIN, ax=ax, cop=np.array([0.0, -0.4]), contact_points=points,
-                          contact=labels)  # fmt: skip
+  fig = viz.plot_pressure(
+    frame, PLAIN, ax=ax, cop=np.array([0.0, -0.4]), contact_points=points, contact=labels
+  )
   rgb, to_pixel = render(fig)
   want_r, want_c = to_pixel(ax.transData.transform(points[:, :2]))
   gr, gc = pixels_of(rgb, viz.CONTACT_COLOR, ax.bbox)
@@ -161,8 +169,12 @@ def test_skeleton_joints_project_to_their_pixels():
   for joints, color, occluders in ((pred, viz.PRED_COLOR, None), (gt, viz.GT_COLOR, pred)):
     want_r, want_c = expected(joints)
     r, c = pixels_of(rgb, color, ax.bbox, tol=8)
-    in_legend = (c >= legend.x0 - 2) & (c <= legend.x1 + 2) & (
-      r >= fig.bbox.height - legend.y1 - 2) & (r <= fig.bbox.height - legend.y0 + 2)
+    in_legend = (
+      (c >= legend.x0 - 2)
+      & (c <= legend.x1 + 2)
+      & (r >= fig.bbox.height - legend.y1 - 2)
+      & (r <= fig.bbox.height - legend.y0 + 2)
+    )
     r, c = r[~in_legend], c[~in_legend]
     d = np.hypot(r[:, None] - want_r, c[:, None] - want_c)
     # Every marker pixel belongs to a joint, and every visible joint has its marker.
@@ -241,20 +253,75 @@ def test_trajectory_lines_markers_and_mat_outline():
 
 
 LOG = [
-  {"kind": "train", "step": 0, "time": 0.1, "loss": 4.0, "loss/pose": 1.0, "loss/joints3d": 2.0,
-   "loss/proj2d": 0.5, "loss/trans": 0.3, "loss/contact": 0.2, "grad_norm": 3.0, "lr": 5e-5,
-   "nonfinite": 0, "steps_per_s": 2.0},
-  {"kind": "train", "step": 10, "time": 1.1, "loss": 2.0, "loss/pose": 0.5, "loss/joints3d": 1.0,
-   "loss/proj2d": 0.25, "loss/trans": 0.1, "loss/contact": None, "grad_norm": 2.0, "lr": 5e-5,
-   "nonfinite": 1, "steps_per_s": 2.1, "future_key": "ignored"},
-  {"kind": "eval", "step": 10, "time": 1.5, "val/loss": 2.5, "val/pose": 0.6, "val/mpjpe": 120.0,
-   "val/gtraj": None, "val/pa_mpjpe": 80.0, "lr_scale": 1.0},
-  {"kind": "train", "step": 20, "time": 2.1, "loss": 1.0, "loss/pose": 0.25, "loss/joints3d": 0.5,
-   "loss/proj2d": 0.1, "loss/trans": 0.05, "loss/contact": 0.1, "grad_norm": 1.0, "lr": 2.5e-5,
-   "nonfinite": 1, "steps_per_s": 2.2},
-  {"kind": "eval", "step": 20, "time": 2.5, "val/loss": 1.5, "val/pose": 0.4, "val/mpjpe": 100.0,
-   "val/gtraj": None, "val/pa_mpjpe": 70.0, "lr_scale": 0.5},
-]  # fmt: skip
+  {
+    "kind": "train",
+    "step": 0,
+    "time": 0.1,
+    "loss": 4.0,
+    "loss/pose": 1.0,
+    "loss/joints3d": 2.0,
+    "loss/proj2d": 0.5,
+    "loss/trans": 0.3,
+    "loss/contact": 0.2,
+    "grad_norm": 3.0,
+    "lr": 5e-5,
+    "nonfinite": 0,
+    "steps_per_s": 2.0,
+  },
+  {
+    "kind": "train",
+    "step": 10,
+    "time": 1.1,
+    "loss": 2.0,
+    "loss/pose": 0.5,
+    "loss/joints3d": 1.0,
+    "loss/proj2d": 0.25,
+    "loss/trans": 0.1,
+    "loss/contact": None,
+    "grad_norm": 2.0,
+    "lr": 5e-5,
+    "nonfinite": 1,
+    "steps_per_s": 2.1,
+    "future_key": "ignored",
+  },
+  {
+    "kind": "eval",
+    "step": 10,
+    "time": 1.5,
+    "val/loss": 2.5,
+    "val/pose": 0.6,
+    "val/mpjpe": 120.0,
+    "val/gtraj": None,
+    "val/pa_mpjpe": 80.0,
+    "lr_scale": 1.0,
+  },
+  {
+    "kind": "train",
+    "step": 20,
+    "time": 2.1,
+    "loss": 1.0,
+    "loss/pose": 0.25,
+    "loss/joints3d": 0.5,
+    "loss/proj2d": 0.1,
+    "loss/trans": 0.05,
+    "loss/contact": 0.1,
+    "grad_norm": 1.0,
+    "lr": 2.5e-5,
+    "nonfinite": 1,
+    "steps_per_s": 2.2,
+  },
+  {
+    "kind": "eval",
+    "step": 20,
+    "time": 2.5,
+    "val/loss": 1.5,
+    "val/pose": 0.4,
+    "val/mpjpe": 100.0,
+    "val/gtraj": None,
+    "val/pa_mpjpe": 70.0,
+    "lr_scale": 0.5,
+  },
+]
 
 
 def lines_by_label(ax):
@@ -273,8 +340,14 @@ def test_training_curves_from_jsonl(tmp_path):
   np.testing.assert_allclose(got["val/loss"], [[10, 2.5], [20, 1.5]])
   assert loss.get_yscale() == "log"
   got = lines_by_label(terms)
-  assert set(got) == {"loss/pose", "loss/joints3d", "loss/proj2d", "loss/trans", "loss/contact",
-                      "val/pose"}  # fmt: skip
+  assert set(got) == {
+    "loss/pose",
+    "loss/joints3d",
+    "loss/proj2d",
+    "loss/trans",
+    "loss/contact",
+    "val/pose",
+  }
   np.testing.assert_allclose(got["loss/contact"], [[0, 0.2], [20, 0.1]])  # the null is skipped
   np.testing.assert_allclose(got["val/pose"], [[10, 0.6], [20, 0.4]])
   pose = {ln.get_label(): ln for ln in terms.lines}
@@ -298,12 +371,12 @@ def test_training_curves_key_selection():
     ("", r"train.jsonl: the training log holds no record"),
     ("\n  \n", r"holds no record"),
     (json.dumps(LOG[0]) + "\n{not json\n", r"train.jsonl:2: not valid JSON"),
-    ('[1, 2]\n', r"train.jsonl:1: a log record must be a JSON object"),
+    ("[1, 2]\n", r"train.jsonl:1: a log record must be a JSON object"),
     ('{"step": 1, "loss": 1.0}\n', r"train.jsonl:1: 'kind' must be one of"),
     ('{"kind": "train", "step": 1.5}\n', r"train.jsonl:1: 'step' must be an int"),
     ('{"kind": "train", "step": 1, "loss": "high"}\n', r"train.jsonl:1: 'loss' must be a number"),
   ],
-)  # fmt: skip
+)
 def test_bad_training_logs_name_file_and_line(tmp_path, text, match):
   path = tmp_path / "train.jsonl"
   path.write_text(text)
@@ -340,21 +413,40 @@ def test_save_eval_figures_picks_the_most_loaded_frame(tmp_path, monkeypatch):
     return original(frame, geometry, **kw)
 
   monkeypatch.setattr(viz, "plot_pressure", spy)
-  paths = viz.save_eval_figures(tmp_path / "figs", pressure=pressure, geometry=PLAIN,
-                                pred_joints=pred, gt_joints=gt, contact=contact, log=LOG,
-                                name="S06/synth/walk")  # fmt: skip
+  paths = viz.save_eval_figures(
+    tmp_path / "figs",
+    pressure=pressure,
+    geometry=PLAIN,
+    pred_joints=pred,
+    gt_joints=gt,
+    contact=contact,
+    log=LOG,
+    name="S06/synth/walk",
+  )
   names = ["pressure", "skeleton", "root_height", "trajectory", "training"]
   assert paths == [str(tmp_path / "figs" / f"S06_synth_walk_{n}.png") for n in names]
   assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == sorted(
-    f"S06_synth_walk_{n}.png" for n in names)  # no temporary file left behind
+    f"S06_synth_walk_{n}.png" for n in names
+  )  # no temporary file left behind
   for p in paths:
     with open(p, "rb") as f:
       assert f.read(8) == b"\x89PNG\r\n\x1a\n"
   np.testing.assert_array_equal(seen["frame"], pressure[4])
   np.testing.assert_allclose(seen["contact_points"], gt[4, list(body.CONTACT_JOINTS)])
   np.testing.assert_array_equal(seen["contact"], contact[4])
-  assert len(viz.save_eval_figures(tmp_path / "no_log", pressure=pressure, geometry=PLAIN,
-                                   pred_joints=pred, gt_joints=gt, contact=contact)) == 4
+  assert (
+    len(
+      viz.save_eval_figures(
+        tmp_path / "no_log",
+        pressure=pressure,
+        geometry=PLAIN,
+        pred_joints=pred,
+        gt_joints=gt,
+        contact=contact,
+      )
+    )
+    == 4
+  )
 
 
 def test_bad_inputs_raise():
@@ -392,6 +484,11 @@ def test_bad_inputs_raise():
   with pytest.raises(TypeError, match="numeric"):
     viz.plot_trajectory(np.array([["a", "b"]]), np.zeros((1, 2)))
   with pytest.raises(ValueError, match=r"gt_joints must have shape \(3, 24, 3\)"):
-    viz.save_eval_figures("unused", pressure=np.zeros((3,) + PLAIN.shape), geometry=PLAIN,
-                          pred_joints=np.zeros((3, 24, 3)), gt_joints=np.zeros((4, 24, 3)),
-                          contact=np.zeros((3, 10)))  # fmt: skip
+    viz.save_eval_figures(
+      "unused",
+      pressure=np.zeros((3,) + PLAIN.shape),
+      geometry=PLAIN,
+      pred_joints=np.zeros((3, 24, 3)),
+      gt_joints=np.zeros((4, 24, 3)),
+      contact=np.zeros((3, 10)),
+    )

@@ -19,8 +19,8 @@ from .mass import (
 )
 from .model import (
   CONTACT_JOINTS,
-  LOWER_BODY_JOINTS,
   EXTRA_JOINT_NAMES,
+  LOWER_BODY_JOINTS,
   SMPL_JOINT_NAMES,
   SMPL_PARENTS,
   BodyModel,

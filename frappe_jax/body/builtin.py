@@ -46,7 +46,12 @@ _H_KNEE, _H_ANKLE = 0.285, 0.039
 _H_SPINE = (0.610, 0.680, 0.745)  # spine1, spine2, spine3
 _H_NECK, _H_HEAD, _Z_HEAD = 0.850, 0.905, 0.008
 _H_SHOULDER, _X_SHOULDER = 0.818, 0.100
-_L_UPPER_ARM, _L_FOREARM, _L_HAND, _KNUCKLE = 0.172, 0.150, 0.100, 0.45  # knuckles: fraction of hand
+_L_UPPER_ARM, _L_FOREARM, _L_HAND, _KNUCKLE = (
+  0.172,
+  0.150,
+  0.100,
+  0.45,
+)  # knuckles: fraction of hand
 _X_FOOT, _Z_HEEL, _Z_TOE, _Z_BALL, _H_BALL = 0.056, -0.035, 0.117, 0.085, 0.014
 _COLLAR_NECK_SHARE = 0.6  # collar = 0.6 neck + 0.4 shoulder
 
@@ -62,20 +67,47 @@ def anthropometric_joints() -> np.ndarray:
   x_wrist = x_elbow + _L_FOREARM
   x_hand = x_wrist + _KNUCKLE * _L_HAND
   left = {
-    "hip": p(_X_HIP, _H_HIP), "knee": p(_X_HIP, _H_KNEE), "ankle": p(_X_HIP, _H_ANKLE),
-    "foot": p(_X_FOOT, _H_BALL, _Z_BALL), "shoulder": p(_X_SHOULDER, _H_SHOULDER),
-    "elbow": p(x_elbow, _H_SHOULDER), "wrist": p(x_wrist, _H_SHOULDER), "hand": p(x_hand, _H_SHOULDER),
-  }  # fmt: skip
+    "hip": p(_X_HIP, _H_HIP),
+    "knee": p(_X_HIP, _H_KNEE),
+    "ankle": p(_X_HIP, _H_ANKLE),
+    "foot": p(_X_FOOT, _H_BALL, _Z_BALL),
+    "shoulder": p(_X_SHOULDER, _H_SHOULDER),
+    "elbow": p(x_elbow, _H_SHOULDER),
+    "wrist": p(x_wrist, _H_SHOULDER),
+    "hand": p(x_hand, _H_SHOULDER),
+  }
   right = {k: v * np.array([-1.0, 1.0, 1.0]) for k, v in left.items()}
   neck = p(0, _H_NECK)
-  collar = {s: _COLLAR_NECK_SHARE * neck + (1 - _COLLAR_NECK_SHARE) * d["shoulder"]
-            for s, d in (("l", left), ("r", right))}  # fmt: skip
+  collar = {
+    s: _COLLAR_NECK_SHARE * neck + (1 - _COLLAR_NECK_SHARE) * d["shoulder"]
+    for s, d in (("l", left), ("r", right))
+  }
   j = [
-    p(0, _H_PELVIS), left["hip"], right["hip"], p(0, _H_SPINE[0]), left["knee"], right["knee"],
-    p(0, _H_SPINE[1]), left["ankle"], right["ankle"], p(0, _H_SPINE[2]), left["foot"], right["foot"],
-    neck, collar["l"], collar["r"], p(0, _H_HEAD, _Z_HEAD), left["shoulder"], right["shoulder"],
-    left["elbow"], right["elbow"], left["wrist"], right["wrist"], left["hand"], right["hand"],
-  ]  # fmt: skip
+    p(0, _H_PELVIS),
+    left["hip"],
+    right["hip"],
+    p(0, _H_SPINE[0]),
+    left["knee"],
+    right["knee"],
+    p(0, _H_SPINE[1]),
+    left["ankle"],
+    right["ankle"],
+    p(0, _H_SPINE[2]),
+    left["foot"],
+    right["foot"],
+    neck,
+    collar["l"],
+    collar["r"],
+    p(0, _H_HEAD, _Z_HEAD),
+    left["shoulder"],
+    right["shoulder"],
+    left["elbow"],
+    right["elbow"],
+    left["wrist"],
+    right["wrist"],
+    left["hand"],
+    right["hand"],
+  ]
   return np.stack(j)
 
 
@@ -117,52 +149,182 @@ def _left_parts() -> list[_Part]:
   x_wrist = x_elbow + _L_FOREARM
   X, Y, Z, mY = (1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0), (0, -1.0, 0)
   torso_keys = (
-    (_H_HIP, 0.098, 0.062, 0, 0), (_H_PELVIS, 0.092, 0.060, 0, 0), (_H_SPINE[0], 0.078, 0.054, 0, 0),
-    (_H_SPINE[1], 0.085, 0.058, 0, 0), (_H_SPINE[2], 0.092, 0.062, 0, 0), (0.800, 0.098, 0.056, 0, 0),
-  )  # fmt: skip
+    (_H_HIP, 0.098, 0.062, 0, 0),
+    (_H_PELVIS, 0.092, 0.060, 0, 0),
+    (_H_SPINE[0], 0.078, 0.054, 0, 0),
+    (_H_SPINE[1], 0.085, 0.058, 0, 0),
+    (_H_SPINE[2], 0.092, 0.062, 0, 0),
+    (0.800, 0.098, 0.056, 0, 0),
+  )
   head_keys = (
-    (0.800, 0.034, 0.034, 0, 0), (_H_NECK, 0.034, 0.036, 0, 0), (0.875, 0.040, 0.048, 0, 0.004),
-    (_H_HEAD, 0.046, 0.056, 0, _Z_HEAD), (0.940, 0.048, 0.058, 0, _Z_HEAD), (0.970, 0.041, 0.050, 0, 0.006),
-  )  # fmt: skip
+    (0.800, 0.034, 0.034, 0, 0),
+    (_H_NECK, 0.034, 0.036, 0, 0),
+    (0.875, 0.040, 0.048, 0, 0.004),
+    (_H_HEAD, 0.046, 0.056, 0, _Z_HEAD),
+    (0.940, 0.048, 0.058, 0, _Z_HEAD),
+    (0.970, 0.041, 0.050, 0, 0.006),
+  )
   h_top = 0.970
   foot_len = _Z_TOE - _Z_HEEL
   fu = lambda z: (z - _Z_HEEL) / foot_len  # noqa: E731
   foot_keys = (
-    (fu(-0.030), 0.022, 0.020, 0.022, 0), (fu(0.0), 0.036, 0.024, 0.036, 0),
-    (fu(0.040), 0.026, 0.028, 0.026, 0), (fu(_Z_BALL), _H_BALL, 0.030, _H_BALL, 0),
+    (fu(-0.030), 0.022, 0.020, 0.022, 0),
+    (fu(0.0), 0.036, 0.024, 0.036, 0),
+    (fu(0.040), 0.026, 0.028, 0.026, 0),
+    (fu(_Z_BALL), _H_BALL, 0.030, _H_BALL, 0),
     (fu(0.105), 0.009, 0.027, 0.009, 0),
-  )  # fmt: skip
+  )
   torso_len = 0.800 - _H_HIP
   head_len = h_top - 0.800
   return [
-    _Part("torso", 0, 0, -1, (0, _H_HIP, 0), Y, X, Z, torso_len,
-          tuple(((k[0] - _H_HIP) / torso_len,) + k[1:] for k in torso_keys),
-          (0.045, 0.045), 36, 4, exponent=2.4, cap_rings=6,
-          joint_keys=((1, 0, 1.0), (2, 3, 1.0), (3, 6, 1.0), (4, 9, 1.0))),
-    _Part("head", 12, 9, 15, (0, 0.800, 0), Y, X, Z, head_len,
-          tuple(((k[0] - 0.800) / head_len,) + k[1:] for k in head_keys),
-          (0.02, 0.030), 32, 3, blend=0.03, joint_keys=((1, 12, 1.0), (3, 15, 1.0)),
-          blend_at=((_H_NECK - 0.800) / head_len, (_H_HEAD - 0.800) / head_len)),
-    _Part("upper_arm", 16, 13, 18, (_X_SHOULDER, _H_SHOULDER, 0), X, Y, Z, _L_UPPER_ARM,
-          ((0.0, 0.027, 0.029, 0, 0), (0.5, 0.024, 0.025, 0, 0), (1.0, 0.019, 0.021, 0, 0)),
-          (0.027, 0.019), 20, 3, joint_keys=((0, 16, 1.0), (2, 18, 0.5)), side=1),
-    _Part("forearm", 18, 16, 20, (x_elbow, _H_SHOULDER, 0), X, Y, Z, _L_FOREARM,
-          ((0.0, 0.019, 0.021, 0, 0), (0.35, 0.019, 0.022, 0, 0), (1.0, 0.011, 0.016, 0, 0)),
-          (0.019, 0.011), 20, 3, joint_keys=((0, 18, 0.5), (2, 20, 0.5)), side=1),
-    _Part("hand", 20, 18, 22, (x_wrist, _H_SHOULDER, 0), X, Y, Z, _L_HAND,
-          ((0.0, 0.011, 0.016, 0, 0), (_KNUCKLE, 0.009, 0.025, 0, 0), (0.8, 0.007, 0.022, 0, 0)),
-          (0.0, 0.02), 20, 2, blend=0.035, joint_keys=((0, 20, 0.5), (1, 22, 1.0)), side=1,
-          blend_at=(0.0, _KNUCKLE)),
-    _Part("thigh", 1, 0, 4, (_X_HIP, _H_HIP, 0), mY, X, Z, _H_HIP - _H_KNEE,
-          ((0.0, 0.051, 0.052, 0, 0), (0.45, 0.045, 0.046, 0, 0), (1.0, 0.034, 0.035, 0, 0)),
-          (0.045, 0.030), 24, 4, joint_keys=((0, 1, 1.0), (2, 4, 0.5)), side=1),
-    _Part("shank", 4, 1, 7, (_X_HIP, _H_KNEE, 0), mY, X, Z, _H_KNEE - _H_ANKLE,
-          ((0.0, 0.034, 0.035, 0, 0), (0.3, 0.034, 0.036, 0, 0), (0.7, 0.026, 0.027, 0, 0),
-           (1.0, 0.021, 0.022, 0, 0)),
-          (0.030, 0.018), 24, 4, joint_keys=((0, 4, 0.5), (3, 7, 1.0)), side=1),
-    _Part("foot", 7, 4, 10, (_X_FOOT, 0, _Z_HEEL), Z, Y, X, foot_len, foot_keys,
-          (0.004, 0.010), 28, 2, exponent=6.0, blend=0.03, joint_keys=((3, 10, 1.0),), side=1,
-          blend_at=(None, fu(_Z_BALL))),
+    _Part(
+      "torso",
+      0,
+      0,
+      -1,
+      (0, _H_HIP, 0),
+      Y,
+      X,
+      Z,
+      torso_len,
+      tuple(((k[0] - _H_HIP) / torso_len,) + k[1:] for k in torso_keys),
+      (0.045, 0.045),
+      36,
+      4,
+      exponent=2.4,
+      cap_rings=6,
+      joint_keys=((1, 0, 1.0), (2, 3, 1.0), (3, 6, 1.0), (4, 9, 1.0)),
+    ),
+    _Part(
+      "head",
+      12,
+      9,
+      15,
+      (0, 0.800, 0),
+      Y,
+      X,
+      Z,
+      head_len,
+      tuple(((k[0] - 0.800) / head_len,) + k[1:] for k in head_keys),
+      (0.02, 0.030),
+      32,
+      3,
+      blend=0.03,
+      joint_keys=((1, 12, 1.0), (3, 15, 1.0)),
+      blend_at=((_H_NECK - 0.800) / head_len, (_H_HEAD - 0.800) / head_len),
+    ),
+    _Part(
+      "upper_arm",
+      16,
+      13,
+      18,
+      (_X_SHOULDER, _H_SHOULDER, 0),
+      X,
+      Y,
+      Z,
+      _L_UPPER_ARM,
+      ((0.0, 0.027, 0.029, 0, 0), (0.5, 0.024, 0.025, 0, 0), (1.0, 0.019, 0.021, 0, 0)),
+      (0.027, 0.019),
+      20,
+      3,
+      joint_keys=((0, 16, 1.0), (2, 18, 0.5)),
+      side=1,
+    ),
+    _Part(
+      "forearm",
+      18,
+      16,
+      20,
+      (x_elbow, _H_SHOULDER, 0),
+      X,
+      Y,
+      Z,
+      _L_FOREARM,
+      ((0.0, 0.019, 0.021, 0, 0), (0.35, 0.019, 0.022, 0, 0), (1.0, 0.011, 0.016, 0, 0)),
+      (0.019, 0.011),
+      20,
+      3,
+      joint_keys=((0, 18, 0.5), (2, 20, 0.5)),
+      side=1,
+    ),
+    _Part(
+      "hand",
+      20,
+      18,
+      22,
+      (x_wrist, _H_SHOULDER, 0),
+      X,
+      Y,
+      Z,
+      _L_HAND,
+      ((0.0, 0.011, 0.016, 0, 0), (_KNUCKLE, 0.009, 0.025, 0, 0), (0.8, 0.007, 0.022, 0, 0)),
+      (0.0, 0.02),
+      20,
+      2,
+      blend=0.035,
+      joint_keys=((0, 20, 0.5), (1, 22, 1.0)),
+      side=1,
+      blend_at=(0.0, _KNUCKLE),
+    ),
+    _Part(
+      "thigh",
+      1,
+      0,
+      4,
+      (_X_HIP, _H_HIP, 0),
+      mY,
+      X,
+      Z,
+      _H_HIP - _H_KNEE,
+      ((0.0, 0.051, 0.052, 0, 0), (0.45, 0.045, 0.046, 0, 0), (1.0, 0.034, 0.035, 0, 0)),
+      (0.045, 0.030),
+      24,
+      4,
+      joint_keys=((0, 1, 1.0), (2, 4, 0.5)),
+      side=1,
+    ),
+    _Part(
+      "shank",
+      4,
+      1,
+      7,
+      (_X_HIP, _H_KNEE, 0),
+      mY,
+      X,
+      Z,
+      _H_KNEE - _H_ANKLE,
+      (
+        (0.0, 0.034, 0.035, 0, 0),
+        (0.3, 0.034, 0.036, 0, 0),
+        (0.7, 0.026, 0.027, 0, 0),
+        (1.0, 0.021, 0.022, 0, 0),
+      ),
+      (0.030, 0.018),
+      24,
+      4,
+      joint_keys=((0, 4, 0.5), (3, 7, 1.0)),
+      side=1,
+    ),
+    _Part(
+      "foot",
+      7,
+      4,
+      10,
+      (_X_FOOT, 0, _Z_HEEL),
+      Z,
+      Y,
+      X,
+      foot_len,
+      foot_keys,
+      (0.004, 0.010),
+      28,
+      2,
+      exponent=6.0,
+      blend=0.03,
+      joint_keys=((3, 10, 1.0),),
+      side=1,
+      blend_at=(None, fu(_Z_BALL)),
+    ),
   ]
 
 
@@ -171,10 +333,17 @@ def _mirror(part: _Part) -> _Part:
   swap = {1: 2, 4: 5, 7: 8, 10: 11, 13: 14, 16: 17, 18: 19, 20: 21, 22: 23}
   jm = lambda j: swap.get(j, j)  # noqa: E731
   return dataclasses.replace(
-    part, origin=flip(part.origin), axis=flip(part.axis), e1=flip(part.e1), e2=flip(part.e2),
-    joint=jm(part.joint), parent=jm(part.parent), child=jm(part.child), side=-part.side,
+    part,
+    origin=flip(part.origin),
+    axis=flip(part.axis),
+    e1=flip(part.e1),
+    e2=flip(part.e2),
+    joint=jm(part.joint),
+    parent=jm(part.parent),
+    child=jm(part.child),
+    side=-part.side,
     joint_keys=tuple((k, jm(j), w) for k, j, w in part.joint_keys),
-  )  # fmt: skip
+  )
 
 
 def _parts() -> list[_Part]:
@@ -208,8 +377,16 @@ def _profile(part: _Part):
   first, last = keys[0], keys[-1]
   for k in range(m, 0, -1):
     t = k * np.pi / 2 / (m + 1)
-    rows.append((first[0] - cap0 * np.sin(t), first[1] * np.cos(t), first[2] * np.cos(t),
-                 first[3], first[4], -1))  # fmt: skip
+    rows.append(
+      (
+        first[0] - cap0 * np.sin(t),
+        first[1] * np.cos(t),
+        first[2] * np.cos(t),
+        first[3],
+        first[4],
+        -1,
+      )
+    )
   for i in range(len(keys)):
     rows.append(tuple(keys[i]) + (i,))
     if i + 1 < len(keys):
@@ -218,8 +395,9 @@ def _profile(part: _Part):
         rows.append(tuple((1 - f) * keys[i] + f * keys[i + 1]) + (-1,))
   for k in range(1, m + 1):
     t = k * np.pi / 2 / (m + 1)
-    rows.append((last[0] + cap1 * np.sin(t), last[1] * np.cos(t), last[2] * np.cos(t),
-                 last[3], last[4], -1))  # fmt: skip
+    rows.append(
+      (last[0] + cap1 * np.sin(t), last[1] * np.cos(t), last[2] * np.cos(t), last[3], last[4], -1)
+    )
   start_pole = (first[0] - cap0, first[3], first[4])
   end_pole = (last[0] + cap1, last[3], last[4])
   return rows, start_pole, end_pole
@@ -258,7 +436,7 @@ def _build_mesh(parts: list[_Part]) -> _Mesh:
     v = np.concatenate(pv)
     n_rings, n = len(rows), part.ring
     f = []
-    ring_start = lambda r: 1 + r * n  # noqa: E731
+    ring_start = lambda r, n=n: 1 + r * n  # noqa: E731
     for i in range(n):  # start fan
       f.append((0, ring_start(0) + (i + 1) % n, ring_start(0) + i))
     for r in range(n_rings - 1):
@@ -279,8 +457,14 @@ def _build_mesh(parts: list[_Part]) -> _Mesh:
     us.append(np.concatenate(pu))
     centres.append(np.concatenate(pc))
     count += len(v)
-  return _Mesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(part_ids),
-               np.concatenate(us), np.concatenate(centres), rings)  # fmt: skip
+  return _Mesh(
+    np.concatenate(verts),
+    np.concatenate(faces),
+    np.concatenate(part_ids),
+    np.concatenate(us),
+    np.concatenate(centres),
+    rings,
+  )
 
 
 def _signed_volume(v, f):
@@ -389,15 +573,20 @@ def _shape_directions(parts, mesh) -> np.ndarray:
   torso_field = -d / 2 + d * _ramp(h, _H_PELVIS, _H_SHOULDER)
   head_field = d / 2 * (1 - _ramp(h, _H_NECK, _H_HEAD))
   dirs[..., 3] = vertical(
-    np.where(legs, leg_field, 0) + np.where(torso, torso_field, 0)
-    + np.where(head, head_field, 0) + np.where(arms, d / 2, 0)
-  )  # fmt: skip
+    np.where(legs, leg_field, 0)
+    + np.where(torso, torso_field, 0)
+    + np.where(head, head_field, 0)
+    + np.where(arms, d / 2, 0)
+  )
 
   # beta4 arm length: upper arm and forearm +3 %, the hand follows.
   x_elbow = _X_SHOULDER + _L_UPPER_ARM
   x_wrist = x_elbow + _L_FOREARM
-  arm_field = np.interp(x_out, [_X_SHOULDER, x_elbow, x_wrist],
-                        [0, 0.03 * _L_UPPER_ARM, 0.03 * (_L_UPPER_ARM + _L_FOREARM)])  # fmt: skip
+  arm_field = np.interp(
+    x_out,
+    [_X_SHOULDER, x_elbow, x_wrist],
+    [0, 0.03 * _L_UPPER_ARM, 0.03 * (_L_UPPER_ARM + _L_FOREARM)],
+  )
   dirs[..., 4] = np.where(arms, arm_field * side, 0)[:, None] * lateral * H
 
   # beta5 shoulder width (+3 %): arms shift out, the upper torso widens towards the shoulders.
@@ -439,8 +628,13 @@ def _landmarks(mesh, parts) -> tuple[tuple, tuple]:
     return int(ids[np.argmin(np.linalg.norm(mesh.vertices[ids] - t, axis=1))])
 
   x_tip = _X_SHOULDER + _L_UPPER_ARM + _L_FOREARM + _L_HAND
-  face = ((0, 0.915, 0.09), (-0.018, 0.935, 0.08), (0.018, 0.935, 0.08),  # nose, right/left eye
-          (-0.06, 0.925, _Z_HEAD), (0.06, 0.925, _Z_HEAD))  # right/left ear
+  face = (
+    (0, 0.915, 0.09),
+    (-0.018, 0.935, 0.08),
+    (0.018, 0.935, 0.08),  # nose, right/left eye
+    (-0.06, 0.925, _Z_HEAD),
+    (0.06, 0.925, _Z_HEAD),
+  )  # right/left ear
   out = [nearest("head", 0, target) for target in face]
   for s in (1, -1):  # left foot, then right foot
     x = s * _X_FOOT
@@ -464,8 +658,15 @@ def _build():
   parts = _parts()
   mesh = _build_mesh(parts)
   landmark_ids, foot_ids = _landmarks(mesh, parts)
-  return parts, mesh, _regressor(parts, mesh), _skin_weights(parts, mesh), \
-    _shape_directions(parts, mesh), landmark_ids, foot_ids
+  return (
+    parts,
+    mesh,
+    _regressor(parts, mesh),
+    _skin_weights(parts, mesh),
+    _shape_directions(parts, mesh),
+    landmark_ids,
+    foot_ids,
+  )
 
 
 def builtin_body_model() -> BodyModel:
@@ -473,14 +674,22 @@ def builtin_body_model() -> BodyModel:
   parts, mesh, reg, weights, dirs, landmark_ids, foot_ids = _build()
   v = mesh.vertices.shape[0]
   return make_body_model(
-    mesh.vertices, dirs, np.zeros((v, 3, 207)), reg, weights, mesh.faces,
-    name=NAME, landmark_ids=landmark_ids, foot_ids=foot_ids,
-  )  # fmt: skip
+    mesh.vertices,
+    dirs,
+    np.zeros((v, 3, 207)),
+    reg,
+    weights,
+    mesh.faces,
+    name=NAME,
+    landmark_ids=landmark_ids,
+    foot_ids=foot_ids,
+  )
 
 
 def part_of_vertex() -> tuple[np.ndarray, tuple[str, ...]]:
   """``(V,)`` part index of each built-in vertex and the part names (left, then right, sides)."""
   parts, mesh, *_ = _build()
-  names = tuple(p.name if not p.side else f"{'left' if p.side > 0 else 'right'}_{p.name}"
-                for p in parts)  # fmt: skip
+  names = tuple(
+    p.name if not p.side else f"{'left' if p.side > 0 else 'right'}_{p.name}" for p in parts
+  )
   return mesh.part.copy(), names

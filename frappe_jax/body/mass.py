@@ -13,21 +13,67 @@ import numpy as np
 from . import model as body_model
 
 SEGMENT_NAMES = (
-  "head", "upper_trunk", "middle_trunk", "lower_trunk",
-  "left_upper_arm", "right_upper_arm", "left_forearm", "right_forearm", "left_hand", "right_hand",
-  "left_thigh", "right_thigh", "left_shank", "right_shank", "left_foot", "right_foot",
-)  # fmt: skip
+  "head",
+  "upper_trunk",
+  "middle_trunk",
+  "lower_trunk",
+  "left_upper_arm",
+  "right_upper_arm",
+  "left_forearm",
+  "right_forearm",
+  "left_hand",
+  "right_hand",
+  "left_thigh",
+  "right_thigh",
+  "left_shank",
+  "right_shank",
+  "left_foot",
+  "right_foot",
+)
 # SMPL joint -> segment: the body part each joint's rotation moves.
-JOINT_SEGMENT = np.array([
-  3, 10, 11, 2, 12, 13, 2, 14, 15, 1, 14, 15, 0, 1, 1, 0, 4, 5, 6, 7, 8, 9, 8, 9,
-], dtype=np.int32)  # fmt: skip
+JOINT_SEGMENT = np.array(
+  [
+    3,
+    10,
+    11,
+    2,
+    12,
+    13,
+    2,
+    14,
+    15,
+    1,
+    14,
+    15,
+    0,
+    1,
+    1,
+    0,
+    4,
+    5,
+    6,
+    7,
+    8,
+    9,
+    8,
+    9,
+  ],
+  dtype=np.int32,
+)
 # de Leva (1996), adjusted Zatsiorsky-Seluyanov segment masses in % of body mass (male, female);
 # the trunk in its upper, middle and lower parts; the head includes the neck.
 _DE_LEVA = {
-  "head": (6.94, 6.68), "upper_trunk": (15.96, 15.45), "middle_trunk": (16.33, 14.65),
-  "lower_trunk": (11.17, 12.47), "upper_arm": (2.71, 2.55), "forearm": (1.62, 1.38),
-  "hand": (0.61, 0.56), "thigh": (14.16, 14.78), "shank": (4.33, 4.81), "foot": (1.37, 1.29),
-}  # fmt: skip
+  "head": (6.94, 6.68),
+  "upper_trunk": (15.96, 15.45),
+  "middle_trunk": (16.33, 14.65),
+  "lower_trunk": (11.17, 12.47),
+  "upper_arm": (2.71, 2.55),
+  "forearm": (1.62, 1.38),
+  "hand": (0.61, 0.56),
+  "thigh": (14.16, 14.78),
+  "shank": (4.33, 4.81),
+  "foot": (1.37, 1.29),
+}
 
 
 def de_leva_fractions(table: str = "neutral") -> np.ndarray:
@@ -38,8 +84,12 @@ def de_leva_fractions(table: str = "neutral") -> np.ndarray:
   col = {"male": [0], "female": [1], "neutral": [0, 1]}
   if table not in col:
     raise ValueError(f"table must be 'male', 'female' or 'neutral', got {table!r}")
-  f = np.array([np.mean([_DE_LEVA[n.removeprefix("left_").removeprefix("right_")][i]
-                         for i in col[table]]) for n in SEGMENT_NAMES])  # fmt: skip
+  f = np.array(
+    [
+      np.mean([_DE_LEVA[n.removeprefix("left_").removeprefix("right_")][i] for i in col[table]])
+      for n in SEGMENT_NAMES
+    ]
+  )
   return f / f.sum()
 
 
@@ -97,7 +147,9 @@ def segment_masses(model: body_model.BodyModel, betas, mass, *, table: str = "ne
   vertex_segment, face_segment = _segments(model)
   apex = _rest_apexes(model, vertex_segment)
   rest, _ = _cone_volumes(model.v_template, model.faces, apex, face_segment)
-  shaped, _ = _cone_volumes(body_model.shaped_vertices(model, betas), model.faces, apex, face_segment)
+  shaped, _ = _cone_volumes(
+    body_model.shaped_vertices(model, betas), model.faces, apex, face_segment
+  )
   ratio = jnp.where(rest > 0, shaped / jnp.where(rest > 0, rest, 1.0), 1.0)
   w = jnp.asarray(de_leva_fractions(table), dtype=ratio.dtype) * ratio
   return jnp.asarray(mass)[..., None] * w / jnp.sum(w, -1, keepdims=True)
@@ -105,8 +157,14 @@ def segment_masses(model: body_model.BodyModel, betas, mass, *, table: str = "ne
 
 def _cross_rows(u, v):
   # Cross product along axis 1 of (F, 3, C) arrays.
-  return jnp.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
-                    u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], 1)  # fmt: skip
+  return jnp.stack(
+    [
+      u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+      u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+      u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+    ],
+    1,
+  )
 
 
 def segment_centroids(model: body_model.BodyModel, vertices):
@@ -145,7 +203,9 @@ def center_of_mass_from_vertices(model: body_model.BodyModel, vertices, masses):
   return jnp.sum(masses[..., None] * c, -2) / jnp.sum(masses, -1)[..., None]
 
 
-def center_of_mass(model: body_model.BodyModel, betas, pose, transl=None, *, table: str = "neutral"):
+def center_of_mass(
+  model: body_model.BodyModel, betas, pose, transl=None, *, table: str = "neutral"
+):
   """Whole-body centre of mass, ``(..., 3)`` metres, in the frame of ``forward``'s output.
 
   The mass-weighted mean of the segment centroids (``segment_centroids``) with the segment masses of

@@ -24,28 +24,84 @@ _SKIN_CHUNK = 64  # frames per skinning step of forward()
 
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 SMPL_JOINT_NAMES = (
-  "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
-  "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
-  "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
-  "left_hand", "right_hand",
-)  # fmt: skip
+  "pelvis",
+  "left_hip",
+  "right_hip",
+  "spine1",
+  "left_knee",
+  "right_knee",
+  "spine2",
+  "left_ankle",
+  "right_ankle",
+  "spine3",
+  "left_foot",
+  "right_foot",
+  "neck",
+  "left_collar",
+  "right_collar",
+  "head",
+  "left_shoulder",
+  "right_shoulder",
+  "left_elbow",
+  "right_elbow",
+  "left_wrist",
+  "right_wrist",
+  "left_hand",
+  "right_hand",
+)
 # Joint subsets of DESIGN.md §1: the 10 contact joints (left/right hip, knee, ankle, foot, wrist;
 # the column order of contact labels) and the lower body (pelvis, hips, knees, ankles, feet).
 CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
 LOWER_BODY_JOINTS = (0, 1, 2, 4, 5, 7, 8, 10, 11)
 # smplx's 21 vertex joints appended after the 24 (joints 24..44 of its 45-joint output).
 EXTRA_JOINT_NAMES = (
-  "nose", "right_eye", "left_eye", "right_ear", "left_ear", "left_big_toe", "left_small_toe",
-  "left_heel", "right_big_toe", "right_small_toe", "right_heel", "left_thumb", "left_index",
-  "left_middle", "left_ring", "left_pinky", "right_thumb", "right_index", "right_middle",
-  "right_ring", "right_pinky",
-)  # fmt: skip
+  "nose",
+  "right_eye",
+  "left_eye",
+  "right_ear",
+  "left_ear",
+  "left_big_toe",
+  "left_small_toe",
+  "left_heel",
+  "right_big_toe",
+  "right_small_toe",
+  "right_heel",
+  "left_thumb",
+  "left_index",
+  "left_middle",
+  "left_ring",
+  "left_pinky",
+  "right_thumb",
+  "right_index",
+  "right_middle",
+  "right_ring",
+  "right_pinky",
+)
 # The same landmarks on the SMPL mesh (smplx vertex_ids["smplh"]), and the 4 foot vertices of
 # WHAM's foot-sliding metric (left toe, left heel, right toe, right heel).
 SMPL_LANDMARK_IDS = (
-  332, 6260, 2800, 4071, 583, 3216, 3226, 3387, 6617, 6624, 6787,
-  2746, 2319, 2445, 2556, 2673, 6191, 5782, 5905, 6016, 6133,
-)  # fmt: skip
+  332,
+  6260,
+  2800,
+  4071,
+  583,
+  3216,
+  3226,
+  3387,
+  6617,
+  6624,
+  6787,
+  2746,
+  2319,
+  2445,
+  2556,
+  2673,
+  6191,
+  5782,
+  5905,
+  6016,
+  6133,
+)
 SMPL_FOOT_IDS = (3216, 3387, 6617, 6787)
 SMPL_NUM_VERTICES = 6890
 
@@ -239,7 +295,9 @@ def _inputs(model: BodyModel, betas, pose, transl):
     if transl.ndim < 1 or transl.shape[-1] != 3:
       raise ValueError(f"transl must have shape (..., 3), got {transl.shape}")
   try:
-    lead = jnp.broadcast_shapes(lead, betas.shape[:-1], *([] if transl is None else [transl.shape[:-1]]))
+    lead = jnp.broadcast_shapes(
+      lead, betas.shape[:-1], *([] if transl is None else [transl.shape[:-1]])
+    )
   except ValueError:
     raise ValueError(
       f"leading dims do not broadcast: pose {rot.shape[:-3]}, betas {betas.shape[:-1]}"
@@ -387,8 +445,12 @@ def forward(model: BodyModel, betas, pose, transl=None, *, num_joints: int = 24)
   coef = [jnp.broadcast_to(betas, lead + betas.shape[-1:]).reshape(frames, n_betas)]
   dirs = [jnp.transpose(model.shapedirs, (2, 1, 0)).reshape(n_betas, 3 * n)]
   if model.has_posedirs:
-    feature = (rot[..., 1:, :, :] - jnp.eye(3, dtype=rot.dtype)).reshape(rot.shape[:-3] + (NUM_POSE_FEATURES,))
-    coef.append(jnp.broadcast_to(feature, lead + feature.shape[-1:]).reshape(frames, NUM_POSE_FEATURES))
+    feature = (rot[..., 1:, :, :] - jnp.eye(3, dtype=rot.dtype)).reshape(
+      rot.shape[:-3] + (NUM_POSE_FEATURES,)
+    )
+    coef.append(
+      jnp.broadcast_to(feature, lead + feature.shape[-1:]).reshape(frames, NUM_POSE_FEATURES)
+    )
     dirs.append(jnp.transpose(model.posedirs, (2, 1, 0)).reshape(NUM_POSE_FEATURES, 3 * n))
   v_posed = model.v_template.T.reshape(3 * n) + jnp.concatenate(coef, -1) @ jnp.concatenate(dirs, 0)
   v_posed = v_posed.reshape(frames, 3, n)
@@ -403,7 +465,9 @@ def forward(model: BodyModel, betas, pose, transl=None, *, num_joints: int = 24)
     out = blended[..., 3, :] + sum(blended[..., k, :] * v[..., None, k, :] for k in range(3))
     return jnp.swapaxes(out, -1, -2)
 
-  verts = jax.lax.map(lambda va: skin(*va), (v_posed, a), batch_size=max(1, min(frames, _SKIN_CHUNK)))
+  verts = jax.lax.map(
+    lambda va: skin(*va), (v_posed, a), batch_size=max(1, min(frames, _SKIN_CHUNK))
+  )
   verts = verts.reshape(lead + (n, 3))
   joints = jnp.broadcast_to(g_t, lead + g_t.shape[-2:])
   if num_joints == 45:

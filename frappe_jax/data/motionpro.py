@@ -74,9 +74,12 @@ class SequencePath:
   def from_parts(cls, path, parts) -> "SequencePath":
     parts = tuple(parts)
     return cls(
-      path=pathlib.Path(path), name="/".join(parts), subject=parts[0],
-      date="/".join(parts[1:-1]), motion=parts[-1],
-    )  # fmt: skip
+      path=pathlib.Path(path),
+      name="/".join(parts),
+      subject=parts[0],
+      date="/".join(parts[1:-1]),
+      motion=parts[-1],
+    )
 
 
 @dataclasses.dataclass
@@ -238,8 +241,9 @@ def _read_smpl(path: pathlib.Path) -> dict:
   if betas.shape[0] > NUM_BETAS:
     warnings.warn(
       f"{path}: field 'betas' holds {betas.shape[0]} shape coefficients; keeping the first "
-      f"{NUM_BETAS}", stacklevel=3,
-    )  # fmt: skip
+      f"{NUM_BETAS}",
+      stacklevel=3,
+    )
     betas = betas[:NUM_BETAS]
   body_pose, orient, transl = a["body_pose"], a["global_orient"], a["transl"]
   if body_pose.ndim == 3 and body_pose.shape[1:] == (23, 3):
@@ -405,7 +409,16 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
   if (folder / "subject.json").is_file():
     subject_info = _read_subject(folder / "subject.json")
   return Sequence(
-    path=seq, pressure=pressure, betas=smpl["betas"], theta=theta, transl=transl,
-    keypoints=keypoints, contact=contact, image_features=features, frames=frames, camera=camera,
-    subject_info=subject_info, repaired=repaired,
-  )  # fmt: skip
+    path=seq,
+    pressure=pressure,
+    betas=smpl["betas"],
+    theta=theta,
+    transl=transl,
+    keypoints=keypoints,
+    contact=contact,
+    image_features=features,
+    frames=frames,
+    camera=camera,
+    subject_info=subject_info,
+    repaired=repaired,
+  )

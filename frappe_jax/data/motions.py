@@ -298,7 +298,7 @@ def _walk(t, p, J):
   stance = np.full(len(t), LEFT, np.int8)
   earliest = np.full(len(t), np.inf)
   swing_time = 2 * step - stance_time
-  for side, sign in ((LEFT, 1.0), (RIGHT, -1.0)):
+  for side in (LEFT, RIGHT):
     idx = np.arange(side, n_steps, 2)
     # The latest landing of this side at or before t.
     k = np.clip(np.searchsorted(land[idx], t, side="right") - 1, 0, len(idx) - 2)

@@ -133,35 +133,45 @@ class PreparedDataset:
         if not isinstance(seq.get(key), str):
           raise ValueError(f"{where}: {field}.{key} must be a string, got {seq.get(key)!r}")
       if seq.get("split") not in SPLITS:
-        raise ValueError(f"{where}: {field}.split must be one of {SPLITS}, got "
-                         f"{seq.get('split')!r}")
+        raise ValueError(
+          f"{where}: {field}.split must be one of {SPLITS}, got {seq.get('split')!r}"
+        )
       offset = _check_int(seq.get("offset"), f"{field}.offset", 0, where)
       length = _check_int(seq.get("length"), f"{field}.length", 1, where)
       if offset + length > self._num_frames:
-        raise ValueError(f"{where}: {field} (offset {offset}, length {length}) runs past "
-                         f"num_frames = {self._num_frames}")
-      parsed.append(SequenceInfo(seq["name"], seq["subject"], seq["motion"], seq["split"],
-                                 offset, length))
+        raise ValueError(
+          f"{where}: {field} (offset {offset}, length {length}) runs past "
+          f"num_frames = {self._num_frames}"
+        )
+      parsed.append(
+        SequenceInfo(seq["name"], seq["subject"], seq["motion"], seq["split"], offset, length)
+      )
     self._sequences = tuple(parsed)
     try:
       self._geometry = get_geometry(index.get("geometry"))
     except (TypeError, ValueError) as e:
       raise ValueError(f"{where}: geometry: {e}") from None
     feature_dim = index.get("feature_dim")
-    self._feature_dim = None if feature_dim is None else _check_int(
-      feature_dim, "feature_dim", 1, where)
+    self._feature_dim = (
+      None if feature_dim is None else _check_int(feature_dim, "feature_dim", 1, where)
+    )
     frame_shape = index.get("frame_shape")
     if frame_shape is not None:
-      if (not isinstance(frame_shape, list) or len(frame_shape) != 2
-          or not all(_is_int(v) and v > 0 for v in frame_shape)):
-        raise ValueError(f"{where}: frame_shape must be null or [h, w] of positive ints, got "
-                         f"{frame_shape!r}")
+      if (
+        not isinstance(frame_shape, list)
+        or len(frame_shape) != 2
+        or not all(_is_int(v) and v > 0 for v in frame_shape)
+      ):
+        raise ValueError(
+          f"{where}: frame_shape must be null or [h, w] of positive ints, got {frame_shape!r}"
+        )
       frame_shape = tuple(int(v) for v in frame_shape)
     self._frame_shape = frame_shape
     body_model = index.get("body_model")
     if not isinstance(body_model, dict) or not isinstance(body_model.get("name"), str):
-      raise ValueError(f"{where}: body_model must be an object with a string name, got "
-                       f"{body_model!r}")
+      raise ValueError(
+        f"{where}: body_model must be an object with a string name, got {body_model!r}"
+      )
     for key in ("synthetic", "model_mismatch"):
       if not isinstance(index.get(key), bool):
         raise ValueError(f"{where}: {key} must be true or false, got {index.get(key)!r}")
@@ -243,8 +253,10 @@ class PreparedDataset:
     if name in _SEQUENCE_ARRAYS:
       dtype, tail = _SEQUENCE_ARRAYS[name]
       return dtype, (num_seq, *tail)
-    raise ValueError(f"prepared dataset {self._path!r} has no array {name!r}; it has "
-                     f"{list(self.frame_array_names + tuple(_SEQUENCE_ARRAYS))}")
+    raise ValueError(
+      f"prepared dataset {self._path!r} has no array {name!r}; it has "
+      f"{list(self.frame_array_names + tuple(_SEQUENCE_ARRAYS))}"
+    )
 
   def array(self, name) -> np.ndarray:
     """The read-only memory map of ``<path>/<name>.npy``, opened (and checked) on first use."""
@@ -259,8 +271,9 @@ class PreparedDataset:
       except ValueError as e:
         raise ValueError(f"{file}: not a plain .npy array ({e})") from None
       if mm.dtype != dtype or mm.shape != shape:
-        raise ValueError(f"{file}: expected {np.dtype(dtype).name} {shape}, got "
-                         f"{mm.dtype.name} {mm.shape}")
+        raise ValueError(
+          f"{file}: expected {np.dtype(dtype).name} {shape}, got {mm.dtype.name} {mm.shape}"
+        )
       self._arrays[name] = mm
     return mm
 
@@ -314,15 +327,19 @@ class WindowSource(grain.sources.RandomAccessDataSource):
     self.window = _check_int(window, "window", 1, "WindowSource")
     self.stride = _check_int(stride, "stride", 1, "WindowSource")
     if self.stride > self.window:
-      raise ValueError(f"WindowSource: stride ({stride}) must not exceed window ({window}), or "
-                       f"frames between windows would never be seen")
+      raise ValueError(
+        f"WindowSource: stride ({stride}) must not exceed window ({window}), or "
+        f"frames between windows would never be seen"
+      )
     seq_ids = tuple(range(len(dataset.sequences))) if split is None else dataset.split(split)
     if not seq_ids:
       raise ValueError(f"prepared dataset {dataset.path!r} has no {split!r} sequences")
     self.split = split
-    rows = [np.stack([np.full_like(s, i), s], axis=1)
-            for i in seq_ids
-            for s in [window_starts(dataset.sequences[i].length, self.window, self.stride)]]
+    rows = [
+      np.stack([np.full_like(s, i), s], axis=1)
+      for i in seq_ids
+      for s in [window_starts(dataset.sequences[i].length, self.window, self.stride)]
+    ]
     self.windows = np.concatenate(rows)
     self._offsets = np.array([s.offset for s in dataset.sequences], np.int64)
     self._lengths = np.array([s.length for s in dataset.sequences], np.int64)
@@ -331,8 +348,10 @@ class WindowSource(grain.sources.RandomAccessDataSource):
     return len(self.windows)
 
   def __repr__(self) -> str:
-    return (f"WindowSource({self.dataset.path!r}, split={self.split!r}, window={self.window}, "
-            f"stride={self.stride}, {len(self)} windows)")
+    return (
+      f"WindowSource({self.dataset.path!r}, split={self.split!r}, window={self.window}, "
+      f"stride={self.stride}, {len(self)} windows)"
+    )
 
   def __getitem__(self, index) -> dict:
     if not 0 <= index < len(self):
@@ -377,20 +396,37 @@ def _shard(shard_index, shard_count) -> tuple[int, int]:
   if shard_index is None and shard_count is None:
     return jax.process_index(), jax.process_count()
   if shard_index is None or shard_count is None:
-    raise ValueError("give both shard_index and shard_count, or neither (then the JAX process "
-                     f"index and count are used); got {shard_index!r} and {shard_count!r}")
+    raise ValueError(
+      "give both shard_index and shard_count, or neither (then the JAX process "
+      f"index and count are used); got {shard_index!r} and {shard_count!r}"
+    )
   count = _check_int(shard_count, "shard_count", 1, "make_train_dataset")
   index = _check_int(shard_index, "shard_index", 0, "make_train_dataset")
   if index >= count:
-    raise ValueError(f"make_train_dataset: shard_index must be < shard_count = {count}, "
-                     f"got {index}")
+    raise ValueError(
+      f"make_train_dataset: shard_index must be < shard_count = {count}, got {index}"
+    )
   return index, count
 
 
-def make_train_dataset(dataset, *, batch_size=64, window=20, stride=20, seed=0, shuffle=True,
-                       num_epochs=None, worker_count=0, shard_index=None, shard_count=None,
-                       drop_remainder=True, read_threads=4, read_buffer=8, split="train",
-                       worker_buffer=2) -> grain.IterDataset:
+def make_train_dataset(
+  dataset,
+  *,
+  batch_size=64,
+  window=20,
+  stride=20,
+  seed=0,
+  shuffle=True,
+  num_epochs=None,
+  worker_count=0,
+  shard_index=None,
+  shard_count=None,
+  drop_remainder=True,
+  read_threads=4,
+  read_buffer=8,
+  split="train",
+  worker_buffer=2,
+) -> grain.IterDataset:
   """The training windows as a Grain ``IterDataset`` of batches (DESIGN.md §2.3).
 
   This process reads the windows ``shard_index, shard_index + shard_count, ...`` of the split's
@@ -435,11 +471,13 @@ def make_train_dataset(dataset, *, batch_size=64, window=20, stride=20, seed=0, 
   if shuffle:
     ds = ds.shuffle(seed=int(np.random.SeedSequence(seed).generate_state(1)[0] >> 1))
   ds = ds.repeat(num_epochs).batch(batch_size, drop_remainder=drop_remainder).map(source.read)
-  it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
-                                               prefetch_buffer_size=read_buffer))
+  it_ds = ds.to_iter_dataset(
+    grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_buffer)
+  )
   if worker_count > 0:
-    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(
-      num_workers=worker_count, per_worker_buffer_size=worker_buffer))
+    it_ds = it_ds.mp_prefetch(
+      grain.MultiprocessingOptions(num_workers=worker_count, per_worker_buffer_size=worker_buffer)
+    )
   return it_ds
 
 
@@ -453,8 +491,9 @@ def make_train_iterator(dataset, **kwargs) -> grain.DatasetIterator:
   return iter(make_train_dataset(dataset, **kwargs))
 
 
-def make_eval_windows(dataset, split="val", window=20, stride=10,
-                      batch_size=64) -> grain.MapDataset:
+def make_eval_windows(
+  dataset, split="val", window=20, stride=10, batch_size=64
+) -> grain.MapDataset:
   """Every window of ``split`` in order (sequence, then start), batched, none dropped.
 
   The last batch is completed with filler windows (``mask`` all False, arrays zero, ``seq_id``
@@ -476,8 +515,9 @@ def make_eval_windows(dataset, split="val", window=20, stride=10,
 _FRONTAL_R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)
 
 
-def random_batch(batch_size, window, frame_shape, *, feature_dim=None, lengths=None,
-                 seed=0) -> dict:  # fmt: skip
+def random_batch(
+  batch_size, window, frame_shape, *, feature_dim=None, lengths=None, seed=0
+) -> dict:
   """A random batch of the DESIGN.md §2.3 layout, for shapes, benchmarks and tests.
 
   Values are noise of plausible scale, not motion: pressure uniform uint8, poses ~N(0, 0.3) rad,
@@ -517,7 +557,7 @@ def random_batch(batch_size, window, frame_shape, *, feature_dim=None, lengths=N
     "mask": mask,
     "seq_id": np.arange(b, dtype=np.int32),
     "start": np.zeros(b, np.int32),
-  }  # fmt: skip
+  }
   if feature_dim is not None:
     features = rng.normal(size=(b, t, int(feature_dim)))
     batch["image_features"] = per_frame(features).astype(np.float32)

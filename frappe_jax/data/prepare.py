@@ -142,8 +142,10 @@ def _check_model(root: pathlib.Path, meta: dict | None, used: dict, allow: bool)
   meta_path = root / "frappe_synthetic.json"
   recorded = None if meta is None else meta.get("body_model")
   if recorded is not None:
-    if not (isinstance(recorded, dict) and all(isinstance(recorded.get(k), str)
-                                               for k in ("name", "sha256"))):
+    if not (
+      isinstance(recorded, dict)
+      and all(isinstance(recorded.get(k), str) for k in ("name", "sha256"))
+    ):
       raise ValueError(f"{meta_path}: field 'body_model' must be {{'name': str, 'sha256': str}}")
     recorded = {"name": recorded["name"], "sha256": recorded["sha256"]}
     if recorded == used:
@@ -240,9 +242,12 @@ def prepare(
   writers = {}
   try:
     for key, dtype, row_shape in (
-      ("pressure", np.uint8, geometry.shape), ("theta", np.float32, (24, 3)),
-      ("transl", np.float32, (3,)), ("joints", np.float32, (24, 3)), ("contact", np.uint8, (10,)),
-    ):  # fmt: skip
+      ("pressure", np.uint8, geometry.shape),
+      ("theta", np.float32, (24, 3)),
+      ("transl", np.float32, (3,)),
+      ("joints", np.float32, (24, 3)),
+      ("contact", np.uint8, (10,)),
+    ):
       writers[key] = _RowWriter(tmp / f"{key}.npy", dtype, row_shape)
     per_seq = {"betas": [], "mass": [], "cam_R": [], "cam_T": []}
     records = []
@@ -286,9 +291,14 @@ def prepare(
       deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
       if deviation > worst[0]:
         worst = (deviation, path.name)
-      for key, block in (("pressure", seq.pressure), ("theta", seq.theta),
-                         ("transl", seq.transl), ("joints", joints), ("contact", seq.contact),
-                         *((k, v) for k, v in optional.items() if v is not None)):  # fmt: skip
+      for key, block in (
+        ("pressure", seq.pressure),
+        ("theta", seq.theta),
+        ("transl", seq.transl),
+        ("joints", joints),
+        ("contact", seq.contact),
+        *((k, v) for k, v in optional.items() if v is not None),
+      ):
         writers[key].append(block)
       info = seq.subject_info or {}
       if "mass" in info:
@@ -299,10 +309,16 @@ def prepare(
       per_seq["mass"].append(mass)
       per_seq["cam_R"].append(np.asarray(seq.camera.R, np.float32))
       per_seq["cam_T"].append(np.asarray(seq.camera.T, np.float32))
-      records.append({
-        "name": path.name, "subject": path.subject, "motion": path.motion,
-        "split": split[path.subject], "offset": offset, "length": n,
-      })  # fmt: skip
+      records.append(
+        {
+          "name": path.name,
+          "subject": path.subject,
+          "motion": path.motion,
+          "split": split[path.subject],
+          "offset": offset,
+          "length": n,
+        }
+      )
       offset += n
     for w in writers.values():
       w.finish()
@@ -310,8 +326,9 @@ def prepare(
       _save_npy(tmp / f"{key}.npy", np.asarray(np.stack(values), np.float32))
     with open(tmp / "mean_pose.npz", "xb") as f:
       pose6d = _chordal_mean(rot_sum, train_count)[..., :, :2].reshape(24, 6)
-      np.savez(f, pose6d=pose6d.astype(np.float32),
-               transl=(transl_sum / train_count).astype(np.float32))  # fmt: skip
+      np.savez(
+        f, pose6d=pose6d.astype(np.float32), transl=(transl_sum / train_count).astype(np.float32)
+      )
       f.flush()
       os.fsync(f.fileno())
     fsync_dir(tmp)
@@ -324,14 +341,21 @@ def prepare(
       if key not in writers:
         (out / f"{key}.npy").unlink(missing_ok=True)
     index = {
-      "format": FORMAT, "version": VERSION, "num_frames": offset, "sequences": records,
-      "geometry": geometry.to_dict(), "body_model": used, "synthetic": meta is not None,
+      "format": FORMAT,
+      "version": VERSION,
+      "num_frames": offset,
+      "sequences": records,
+      "geometry": geometry.to_dict(),
+      "body_model": used,
+      "synthetic": meta is not None,
       "model_mismatch": mismatch,
-      "feature_dim": writers["image_features"].row_shape[0] if "image_features" in writers
+      "feature_dim": writers["image_features"].row_shape[0]
+      if "image_features" in writers
       else None,
       "frame_shape": list(writers["frames"].row_shape) if "frames" in writers else None,
-      "max_keypoint_deviation_m": worst[0], "source": os.path.abspath(root),
-    }  # fmt: skip
+      "max_keypoint_deviation_m": worst[0],
+      "source": os.path.abspath(root),
+    }
     with open(tmp / "index.json", "x") as f:
       json.dump(index, f, indent=1)
       f.flush()

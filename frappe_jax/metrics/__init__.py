@@ -12,7 +12,9 @@ GMPJPE, W-/WA-MPJPE, RTE, Jitter), ``contact`` (WBCE, FS, contact P/R/F1), ``hum
 E_com, E_cop, completeness), ``accumulate`` (pooling), ``evaluation`` (``evaluate``: the tables).
 """
 
-from ._common import CONTACT_JOINTS, FOOT_JOINTS, FPS, HIP_MIDPOINT, LOWER_BODY
+from frappe_jax.body import CONTACT_JOINTS
+
+from ._common import FOOT_JOINTS, FPS, HIP_MIDPOINT, LOWER_BODY
 from .accumulate import MetricAccumulator, MetricResult
 from .contact import ContactPRF, contact_prf, foot_sliding, prf_from_counts, wbce
 from .evaluation import (

@@ -20,13 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from frappe_jax.body import CONTACT_JOINTS, LOWER_BODY_JOINTS
+from frappe_jax.body import LOWER_BODY_JOINTS
 from frappe_jax.body.alignment import kabsch_rotation
 from frappe_jax.body.svd3 import kabsch_rotation3
 
 FPS = 30.0
 M2MM = 1000.0
-# SMPL joint subsets of DESIGN.md §1 / METRICS.md §5 (CONTACT_JOINTS from body, re-exported).
+# SMPL joint subsets of DESIGN.md §1 / METRICS.md §5 (CONTACT_JOINTS lives in body).
 LOWER_BODY = LOWER_BODY_JOINTS
 FOOT_JOINTS = (7, 8, 10, 11)
 HIP_MIDPOINT = (1, 2)  # WHAM's pelvis for SMPL-24 joints
@@ -78,8 +78,9 @@ def pair(pred, target, what="(..., T, J, 3)", names=("pred", "target"), ndim=3, 
     if x.ndim < ndim or x.shape[-1] != dim:
       raise ValueError(f"{name} must have shape {what}, got {x.shape}")
   if a.shape != b.shape:
-    raise ValueError(f"{names[0]} and {names[1]} must have the same shape, got {a.shape} and "
-                     f"{b.shape}")  # fmt: skip
+    raise ValueError(
+      f"{names[0]} and {names[1]} must have the same shape, got {a.shape} and {b.shape}"
+    )
   dtype = jnp.result_type(a, b)
   return a.astype(dtype), b.astype(dtype)
 

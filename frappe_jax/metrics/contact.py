@@ -9,11 +9,13 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from frappe_jax.body import CONTACT_JOINTS
+
 from . import _common as c
 
 
 @c.jitted("joints", "ground", "return_valid")
-def wbce(pred, contact, mask=None, *, joints=c.CONTACT_JOINTS, ground=0.0, return_valid=False):
+def wbce(pred, contact, mask=None, *, joints=CONTACT_JOINTS, ground=0.0, return_valid=False):
   """World-body contact error: height of the predicted contact joints above the floor, mm.
 
   ``WBCE = sum_{t,j} c_tj |z_pred,tj - ground| / sum c_tj`` (no alignment: the prediction is not
@@ -38,8 +40,10 @@ def wbce(pred, contact, mask=None, *, joints=c.CONTACT_JOINTS, ground=0.0, retur
   z = c.select(c.components(x)[2], ids)
   lab = jnp.asarray(contact)
   if lab.shape != z.shape:
-    raise ValueError(f"contact must have shape {z.shape} (..., T, K) for pred {x.shape} and "
-                     f"{z.shape[-1]} contact joints, got {lab.shape}")  # fmt: skip
+    raise ValueError(
+      f"contact must have shape {z.shape} (..., T, K) for pred {x.shape} and "
+      f"{z.shape[-1]} contact joints, got {lab.shape}"
+    )
   e = jnp.abs(z - ground) * c.M2MM
   frames = c.frame_mask(mask, x.shape[:-2])
   return c.finish(e, (lab > 0.5) & frames[..., None], return_valid)
@@ -93,8 +97,9 @@ def prf_from_counts(tp, fp, fn) -> ContactPRF:
   def ratio(a, b):
     return jnp.where(b > 0, a / jnp.where(b > 0, b, 1.0), jnp.nan)
 
-  return ContactPRF(ratio(tp, tp + fp), ratio(tp, tp + fn), ratio(2 * tp, 2 * tp + fp + fn),
-                    tp, fp, fn)  # fmt: skip
+  return ContactPRF(
+    ratio(tp, tp + fp), ratio(tp, tp + fn), ratio(2 * tp, 2 * tp + fp + fn), tp, fp, fn
+  )
 
 
 @c.jitted("threshold")
@@ -114,8 +119,10 @@ def contact_prf(pred_contact, gt_contact, mask=None, *, threshold=0.5) -> Contac
   """
   pr, gt = jnp.asarray(pred_contact), jnp.asarray(gt_contact)
   if pr.ndim < 2 or pr.shape != gt.shape:
-    raise ValueError(f"pred_contact and gt_contact must have the same shape (..., T, K), got "
-                     f"{pr.shape} and {gt.shape}")  # fmt: skip
+    raise ValueError(
+      f"pred_contact and gt_contact must have the same shape (..., T, K), got "
+      f"{pr.shape} and {gt.shape}"
+    )
   m = c.frame_mask(mask, pr.shape[:-1])[..., None]
   p, g = (pr > threshold) & m, (gt > 0.5) & m
   tp = jnp.sum(p & g, axis=(-2, -1))

@@ -63,9 +63,21 @@ def _root(joints, root, name):
 
 
 @c.jitted("root", "rte_normalize", "chunking", "segment", "fps", "joints")
-def joint_metrics(pred, target, mask=None, *, contact=None, pred_feet=None, target_feet=None,
-                  root=0, rte_normalize=None, chunking="wham", segment=100, fps=c.FPS,
-                  joints=None):  # fmt: skip
+def joint_metrics(
+  pred,
+  target,
+  mask=None,
+  *,
+  contact=None,
+  pred_feet=None,
+  target_feet=None,
+  root=0,
+  rte_normalize=None,
+  chunking="wham",
+  segment=100,
+  fps=c.FPS,
+  joints=None,
+):
   """Every joint-based metric of the tables in one traceable pass (jit it once per shape).
 
   Args:
@@ -115,27 +127,74 @@ def joint_metrics(pred, target, mask=None, *, contact=None, pred_feet=None, targ
 # --------------------------------------------------------------------------- tables
 
 TABLES = {
-  "pressure_only": ("Pressure only (paper Table 2)", (
-    ("MPJPE", "mpjpe"), ("LMPJPE", "lower_mpjpe"), ("PMPJPE", "pa_mpjpe"),
-    ("LPMPJPE", "lower_pa_mpjpe"), ("GTraj", "gtraj"), ("GMPJPE", "gmpjpe"))),
-  "fusion": ("Fusion: pose (paper Table 3)", (
-    ("MPJPE", "mpjpe"), ("PMPJPE", "pa_mpjpe"), ("PVE", "pve"), ("Accel", "accel"))),
-  "trajectory": ("Fusion: global trajectory (paper Table 4)", (
-    ("WMPJPE", "wmpjpe"), ("WAMPJPE", "wampjpe"), ("RTE", "rte"), ("Jitter", "jitter"),
-    ("WBCE", "wbce"))),
-  "ablation": ("Ablation (paper Table 5)", (
-    ("GTraj", "gtraj"), ("GMPJPE", "gmpjpe"), ("Jitter", "jitter"), ("MPJPE", "mpjpe"),
-    ("FS", "fs"))),
-  "humanoid": ("Humanoid (paper Table 6)", (
-    ("MPJPE-H", "mpjpe"), ("MPJPE-R", "mpjpe_r"), ("Fréchet", "frechet"),
-    ("Complete", "completeness"), ("E_com", "e_com"), ("E_cop", "e_cop"))),
-}  # fmt: skip
+  "pressure_only": (
+    "Pressure only (paper Table 2)",
+    (
+      ("MPJPE", "mpjpe"),
+      ("LMPJPE", "lower_mpjpe"),
+      ("PMPJPE", "pa_mpjpe"),
+      ("LPMPJPE", "lower_pa_mpjpe"),
+      ("GTraj", "gtraj"),
+      ("GMPJPE", "gmpjpe"),
+    ),
+  ),
+  "fusion": (
+    "Fusion: pose (paper Table 3)",
+    (("MPJPE", "mpjpe"), ("PMPJPE", "pa_mpjpe"), ("PVE", "pve"), ("Accel", "accel")),
+  ),
+  "trajectory": (
+    "Fusion: global trajectory (paper Table 4)",
+    (
+      ("WMPJPE", "wmpjpe"),
+      ("WAMPJPE", "wampjpe"),
+      ("RTE", "rte"),
+      ("Jitter", "jitter"),
+      ("WBCE", "wbce"),
+    ),
+  ),
+  "ablation": (
+    "Ablation (paper Table 5)",
+    (
+      ("GTraj", "gtraj"),
+      ("GMPJPE", "gmpjpe"),
+      ("Jitter", "jitter"),
+      ("MPJPE", "mpjpe"),
+      ("FS", "fs"),
+    ),
+  ),
+  "humanoid": (
+    "Humanoid (paper Table 6)",
+    (
+      ("MPJPE-H", "mpjpe"),
+      ("MPJPE-R", "mpjpe_r"),
+      ("Fréchet", "frechet"),
+      ("Complete", "completeness"),
+      ("E_com", "e_com"),
+      ("E_cop", "e_cop"),
+    ),
+  ),
+}
 UNITS = {
-  "mpjpe": "mm", "lower_mpjpe": "mm", "pa_mpjpe": "mm", "lower_pa_mpjpe": "mm", "gtraj": "mm",
-  "gmpjpe": "mm", "pve": "mm", "accel": "m/s²", "wmpjpe": "mm", "wampjpe": "mm", "rte": "mm",
-  "jitter": "10 m/s³", "wbce": "mm", "fs": "mm", "mpjpe_r": "mm", "frechet": "mm",
-  "completeness": "%", "e_com": "mm", "e_cop": "mm",
-}  # fmt: skip
+  "mpjpe": "mm",
+  "lower_mpjpe": "mm",
+  "pa_mpjpe": "mm",
+  "lower_pa_mpjpe": "mm",
+  "gtraj": "mm",
+  "gmpjpe": "mm",
+  "pve": "mm",
+  "accel": "m/s²",
+  "wmpjpe": "mm",
+  "wampjpe": "mm",
+  "rte": "mm",
+  "jitter": "10 m/s³",
+  "wbce": "mm",
+  "fs": "mm",
+  "mpjpe_r": "mm",
+  "frechet": "mm",
+  "completeness": "%",
+  "e_com": "mm",
+  "e_cop": "mm",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,12 +226,17 @@ class EvalReport:
         res = cols[col]
         row[col] = {
           "value": None if res is None or math.isnan(res.mean) else res.mean,
-          "unit": self.units[key], "count": 0 if res is None else res.count,
+          "unit": self.units[key],
+          "count": 0 if res is None else res.count,
           "invalid": 0 if res is None else res.invalid,
-        }  # fmt: skip
+        }
       out[name] = row
-    return {"synthetic": self.synthetic, "label": self.label, "tables": out,
-            "notes": list(self.notes)}  # fmt: skip
+    return {
+      "synthetic": self.synthetic,
+      "label": self.label,
+      "tables": out,
+      "notes": list(self.notes),
+    }
 
   def markdown(self, digits: int = 1) -> str:
     """The tables as Markdown (``markdown_tables([self], digits)``)."""
@@ -226,8 +290,9 @@ def _params(seq, where):
     raise TypeError(f"{where}: a sequence must be a mapping with betas, pose, transl")
   pose = seq.get("pose", seq.get("theta"))
   if pose is None or "betas" not in seq or "transl" not in seq:
-    raise ValueError(f"{where}: needs keys 'betas', 'pose' (or 'theta') and 'transl', got "
-                     f"{sorted(seq)}")  # fmt: skip
+    raise ValueError(
+      f"{where}: needs keys 'betas', 'pose' (or 'theta') and 'transl', got {sorted(seq)}"
+    )
   pose = np.asarray(pose, np.float32)
   transl = np.asarray(seq["transl"], np.float32)
   betas = np.asarray(seq["betas"], np.float32)
@@ -256,16 +321,18 @@ def _pad_chunk(x, size):
 
 
 @functools.partial(jax.jit, static_argnames=("root", "vertices", "com", "geometry", "mode"))
-def _body_chunk(model, pred, gt, mask, pressure, cop, threshold, *, root, vertices, com, geometry,
-                mode):  # fmt: skip
+def _body_chunk(
+  model, pred, gt, mask, pressure, cop, threshold, *, root, vertices, com, geometry, mode
+):
   """Joints of both bodies and the per-frame vertex / support metrics of one chunk of frames."""
   out = {}
   if vertices:
     pv = body.forward(model, *pred)
     gv = body.forward(model, *gt)
     pj, gj = pv.joints, gv.joints
-    out["pve"] = pve(pv.vertices, gv.vertices, mask, pred_joints=pj, target_joints=gj, root=root,
-                     return_valid=True)  # fmt: skip
+    out["pve"] = pve(
+      pv.vertices, gv.vertices, mask, pred_joints=pj, target_joints=gj, root=root, return_valid=True
+    )
     if model.foot_ids is not None:
       ids = np.asarray(model.foot_ids)
       out["feet"] = (pv.vertices[:, ids], gv.vertices[:, ids])
@@ -277,8 +344,9 @@ def _body_chunk(model, pred, gt, mask, pressure, cop, threshold, *, root, vertic
   if pressure is not None:
     pts, valid = mat.support_polygon(pressure, geometry, threshold)
     if com:
-      out["e_com"] = com_support_error(out["com"][..., :2], pts, valid, mask, mode=mode,
-                                       return_valid=True)  # fmt: skip
+      out["e_com"] = com_support_error(
+        out["com"][..., :2], pts, valid, mask, mode=mode, return_valid=True
+      )
     xy = mat.center_of_pressure(pressure, geometry) if cop is None else cop
     out["e_cop"] = cop_support_error(xy, pts, valid, mask, mode=mode, return_valid=True)
   return out
@@ -286,18 +354,32 @@ def _body_chunk(model, pred, gt, mask, pressure, cop, threshold, *, root, vertic
 
 # The one program per bucket length (a plain jit, so tests can count its compiles).
 @functools.partial(jax.jit, static_argnames=("root", "rte_normalize", "chunking", "joints"))
-def _sequence_pass(pred, target, mask, contact, pred_feet, target_feet, *, root, rte_normalize,
-                   chunking, joints):  # fmt: skip
-  return joint_metrics(pred, target, mask, contact=contact, pred_feet=pred_feet,
-                       target_feet=target_feet, root=root, rte_normalize=rte_normalize,
-                       chunking=chunking, joints=joints)  # fmt: skip
+def _sequence_pass(
+  pred, target, mask, contact, pred_feet, target_feet, *, root, rte_normalize, chunking, joints
+):
+  return joint_metrics(
+    pred,
+    target,
+    mask,
+    contact=contact,
+    pred_feet=pred_feet,
+    target_feet=target_feet,
+    root=root,
+    rte_normalize=rte_normalize,
+    chunking=chunking,
+    joints=joints,
+  )
 
 
 @jax.jit
 def _frechet_segments(robot, human, lengths):
   """``(S, L, K, 3)`` segments -> ``(S,)`` Fréchet distance averaged over the K joints, mm."""
-  d = frechet(jnp.moveaxis(robot, -2, -3), jnp.moveaxis(human, -2, -3),
-              p_len=lengths[:, None], q_len=lengths[:, None])  # fmt: skip
+  d = frechet(
+    jnp.moveaxis(robot, -2, -3),
+    jnp.moveaxis(human, -2, -3),
+    p_len=lengths[:, None],
+    q_len=lengths[:, None],
+  )
   return jnp.where(lengths > 0, jnp.mean(d, axis=-1) * c.M2MM, 0.0)  # padding segments: 0
 
 
@@ -309,8 +391,9 @@ def _segments_of(x, length):
   lengths = np.minimum(length, t - length * np.arange(s))
   # Bucket the segment count as well, so sequences of similar length share a compile.
   sb = bucket_length(s, minimum=1)
-  x = np.concatenate([x.reshape((s, length) + x.shape[1:]),
-                      np.zeros((sb - s, length) + x.shape[1:], x.dtype)])  # fmt: skip
+  x = np.concatenate(
+    [x.reshape((s, length) + x.shape[1:]), np.zeros((sb - s, length) + x.shape[1:], x.dtype)]
+  )
   return x, np.concatenate([lengths, np.zeros(sb - s, int)]).astype(np.int32)
 
 
@@ -409,8 +492,10 @@ def evaluate(
   ids = humanoid.get("robot_joint_ids")
   if robot[0] is not None:
     if ids is None or 0 not in list(ids):
-      raise ValueError("humanoid['robot_joint_ids'] must list the SMPL joint of each robot "
-                       "keypoint, including 0 (the pelvis, used as the root)")  # fmt: skip
+      raise ValueError(
+        "humanoid['robot_joint_ids'] must list the SMPL joint of each robot "
+        "keypoint, including 0 (the pelvis, used as the root)"
+      )
     ids = [int(i) for i in ids]
   keys = {key for t in tables for _, key in TABLES[t][1]}
   need_vertices = "pve" in keys or ("fs" in keys and fs_points == "vertices") or "e_com" in keys
@@ -436,11 +521,19 @@ def evaluate(
       sl = [_pad_chunk(x[s:e], chunk) for x in (pb, pp, pt, gb, gp, gt)]
       m = np.arange(chunk) < e - s
       out = _body_chunk(
-        model, tuple(sl[:3]), tuple(sl[3:]), m,
+        model,
+        tuple(sl[:3]),
+        tuple(sl[3:]),
+        m,
         None if press is None else _pad_chunk(press[s:e], chunk),
-        None if cop is None else _pad_chunk(cop[s:e], chunk), support_threshold,
-        root=root, vertices=need_vertices, com=want_com, geometry=geometry, mode=support_mode,
-      )  # fmt: skip
+        None if cop is None else _pad_chunk(cop[s:e], chunk),
+        support_threshold,
+        root=root,
+        vertices=need_vertices,
+        com=want_com,
+        geometry=geometry,
+        mode=support_mode,
+      )
       joints_p.append(out["joints"][0][: e - s])
       joints_g.append(out["joints"][1][: e - s])
       for key in ("pve", "e_com", "e_cop"):
@@ -456,9 +549,9 @@ def evaluate(
     lab = None
     if contact[i] is not None:
       lab = np.asarray(contact[i])
-      if lab.shape != (t, len(c.CONTACT_JOINTS)):
+      if lab.shape != (t, len(body.CONTACT_JOINTS)):
         raise ValueError(
-          f"{where}: contact must be ({t}, {len(c.CONTACT_JOINTS)}), got {lab.shape}"
+          f"{where}: contact must be ({t}, {len(body.CONTACT_JOINTS)}), got {lab.shape}"
         )
       lab = pad_frames(lab.astype(np.float32), length)[0]
     fp = fg = None
@@ -468,8 +561,18 @@ def evaluate(
       else:
         fp, fg = jp[:, list(c.FOOT_JOINTS)], jg[:, list(c.FOOT_JOINTS)]
       fp, fg = pad_frames(fp, length)[0], pad_frames(fg, length)[0]
-    res = _sequence_pass(jp_b, jg_b, mask, lab, fp, fg, root=root, rte_normalize=rte_normalize,
-                         chunking=chunking, joints=joints)  # fmt: skip
+    res = _sequence_pass(
+      jp_b,
+      jg_b,
+      mask,
+      lab,
+      fp,
+      fg,
+      root=root,
+      rte_normalize=rte_normalize,
+      chunking=chunking,
+      joints=joints,
+    )
     for key, (values, valid) in res.items():
       if key in keys:
         acc.add(key, values, valid)

@@ -36,8 +36,9 @@ def frechet(p, q, *, p_len=None, q_len=None):
   p = c.float_array("p", p)
   q = c.float_array("q", q)
   if p.ndim < 2 or q.ndim < 2 or p.shape[-1] != q.shape[-1]:
-    raise ValueError(f"p and q must have shapes (..., n, d) and (..., m, d), got {p.shape} and "
-                     f"{q.shape}")  # fmt: skip
+    raise ValueError(
+      f"p and q must have shapes (..., n, d) and (..., m, d), got {p.shape} and {q.shape}"
+    )
   dtype = jnp.result_type(p, q)
   p, q = p.astype(dtype), q.astype(dtype)
   n, m = p.shape[-2], q.shape[-2]
@@ -102,8 +103,10 @@ def _support_error(xy, support_points, support_valid, mask, mode, return_valid):
   pts = c.float_array("support_points", support_points)
   valid = jnp.asarray(support_valid, bool)
   if pts.shape[:-2] != xy.shape[:-1] or pts.shape[-1] != 2 or valid.shape != pts.shape[:-1]:
-    raise ValueError(f"support_points must be {xy.shape[:-1] + ('K', 2)} and support_valid "
-                     f"{xy.shape[:-1] + ('K',)}, got {pts.shape} and {valid.shape}")  # fmt: skip
+    raise ValueError(
+      f"support_points must be {xy.shape[:-1] + ('K', 2)} and support_valid "
+      f"{xy.shape[:-1] + ('K',)}, got {pts.shape} and {valid.shape}"
+    )
   if mode == "outside":
     d = mat.point_polygon_distance(xy, pts.astype(xy.dtype), valid)
   elif mode == "centroid":
@@ -114,8 +117,9 @@ def _support_error(xy, support_points, support_valid, mask, mode, return_valid):
 
 
 @c.jitted("mode", "return_valid")
-def com_support_error(xy, support_points, support_valid, mask=None, *, mode="outside",
-                      return_valid=False):  # fmt: skip
+def com_support_error(
+  xy, support_points, support_valid, mask=None, *, mode="outside", return_valid=False
+):
   """E_com: distance of the body's centre-of-mass ground projection to the support region, mm.
 
   Args:
@@ -135,8 +139,9 @@ def com_support_error(xy, support_points, support_valid, mask=None, *, mode="out
 
 
 @c.jitted("mode", "return_valid")
-def cop_support_error(xy, support_points, support_valid, mask=None, *, mode="outside",
-                      return_valid=False):  # fmt: skip
+def cop_support_error(
+  xy, support_points, support_valid, mask=None, *, mode="outside", return_valid=False
+):
   """E_cop: distance of a centre of pressure to the support region, mm (as ``com_support_error``).
 
   ``xy`` is a measured CoP ``(..., T, 2)`` (``mat.center_of_pressure``, or a robot's foot-sensor

@@ -95,8 +95,9 @@ def lower_body_pa_mpjpe(
 
 
 @c.jitted("root", "return_valid")
-def pve(pred, target, mask=None, *, pred_joints=None, target_joints=None, root=0,
-        return_valid=False):  # fmt: skip
+def pve(
+  pred, target, mask=None, *, pred_joints=None, target_joints=None, root=0, return_valid=False
+):
   """Per-vertex error (MPVPE), per frame, in mm (METRICS.md §3).
 
   Each mesh is shifted by the root of its own *joints* (not by its vertex centroid).
@@ -129,8 +130,18 @@ def pve(pred, target, mask=None, *, pred_joints=None, target_joints=None, root=0
 
 
 @c.jitted("root", "trim_ends", "fps", "unit", "joints", "return_valid")
-def accel_error(pred, target, mask=None, *, root=0, trim_ends=True, fps=c.FPS, unit="m/s^2",
-                joints=None, return_valid=False):  # fmt: skip
+def accel_error(
+  pred,
+  target,
+  mask=None,
+  *,
+  root=0,
+  trim_ends=True,
+  fps=c.FPS,
+  unit="m/s^2",
+  joints=None,
+  return_valid=False,
+):
   """Acceleration error of the root-aligned joints (METRICS.md §3 "Accel error").
 
   ``a_i = x_i - 2 x_{i+1} + x_{i+2}`` for both bodies; ``e_i = 1/J sum_j |a_pred - a_gt|``, scaled

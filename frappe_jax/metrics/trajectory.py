@@ -79,10 +79,12 @@ def _merge(x, seg, axis_extra):
   blocks = jnp.arange(x.shape[-1 - axis_extra])
   last = jnp.max(seg, axis=-1, keepdims=True)  # the merged (final) segment
   shape = seg.shape + (1,) * axis_extra
-  tail = jnp.sum(jnp.where((blocks >= last).reshape(shape), x, 0.0), axis=-1 - axis_extra,
-                 keepdims=True)  # fmt: skip
-  return jnp.where((blocks < last).reshape(shape), x, jnp.where((blocks == last).reshape(shape),
-                                                                tail, 0.0))  # fmt: skip
+  tail = jnp.sum(
+    jnp.where((blocks >= last).reshape(shape), x, 0.0), axis=-1 - axis_extra, keepdims=True
+  )
+  return jnp.where(
+    (blocks < last).reshape(shape), x, jnp.where((blocks == last).reshape(shape), tail, 0.0)
+  )
 
 
 def _spread(x, seg, axis_extra):
@@ -131,9 +133,12 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
     ks = jnp.arange(1, first + 1, dtype=csum.dtype)
     pos = jnp.argmax(csum[..., None, :] >= ks[:, None], axis=-1)  # (..., nb, first)
     present = (csum[..., -1:] >= ks).astype(p.dtype)
-    fx, fy = (jnp.take_along_axis(a.reshape((3,) + lead + (nb, segment, j)),
-                                  pos[None, ..., None], axis=-2).reshape((3,) + lead + (nb, first * j))
-              for a in (p, g))  # fmt: skip
+    fx, fy = (
+      jnp.take_along_axis(
+        a.reshape((3,) + lead + (nb, segment, j)), pos[None, ..., None], axis=-2
+      ).reshape((3,) + lead + (nb, first * j))
+      for a in (p, g)
+    )
     wp = jnp.repeat(present, j, axis=-1)  # (..., nb, first*J)
   else:
     fx, fy = x, y
@@ -153,8 +158,9 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
 
 
 @c.jitted("segment", "chunking", "joints", "return_valid")
-def wmpjpe(pred, target, mask=None, *, segment=100, chunking="wham", joints=None,
-           return_valid=False):  # fmt: skip
+def wmpjpe(
+  pred, target, mask=None, *, segment=100, chunking="wham", joints=None, return_valid=False
+):
   """W-MPJPE (WHAM's W-MPJPE_100), per frame, mm (METRICS.md §4.1-4.2).
 
   The sequence is cut into segments of ``segment`` frames; each segment's prediction is mapped
@@ -183,19 +189,36 @@ def wmpjpe(pred, target, mask=None, *, segment=100, chunking="wham", joints=None
   Returns:
     ``(..., T)`` errors in mm. A segment whose fit points all coincide is NaN and invalid.
   """
-  return _segment_errors(pred, target, mask, first=2, segment=segment, chunking=chunking,
-                         joints=joints, return_valid=return_valid)  # fmt: skip
+  return _segment_errors(
+    pred,
+    target,
+    mask,
+    first=2,
+    segment=segment,
+    chunking=chunking,
+    joints=joints,
+    return_valid=return_valid,
+  )
 
 
 @c.jitted("segment", "chunking", "joints", "return_valid")
-def wampjpe(pred, target, mask=None, *, segment=100, chunking="wham", joints=None,
-            return_valid=False):  # fmt: skip
+def wampjpe(
+  pred, target, mask=None, *, segment=100, chunking="wham", joints=None, return_valid=False
+):
   """WA-MPJPE (WHAM's WA-MPJPE_100), per frame, mm (METRICS.md §4.3).
 
   As ``wmpjpe``, but each segment's similarity is fitted on **all** its (real) frames' joints.
   """
-  return _segment_errors(pred, target, mask, first=None, segment=segment, chunking=chunking,
-                         joints=joints, return_valid=return_valid)  # fmt: skip
+  return _segment_errors(
+    pred,
+    target,
+    mask,
+    first=None,
+    segment=segment,
+    chunking=chunking,
+    joints=joints,
+    return_valid=return_valid,
+  )
 
 
 @c.jitted("normalize", "return_valid")
@@ -218,8 +241,9 @@ def rte(pred_root, target_root, mask=None, *, normalize=None, return_valid=False
   Returns:
     ``(..., T)`` errors in mm (or %).
   """
-  p, g = c.pair(pred_root, target_root, what="(..., T, 3)", names=("pred_root", "target_root"),
-                ndim=2)  # fmt: skip
+  p, g = c.pair(
+    pred_root, target_root, what="(..., T, 3)", names=("pred_root", "target_root"), ndim=2
+  )
   if normalize not in (None, "path_length"):
     raise ValueError(f"normalize must be None or 'path_length', got {normalize!r}")
   real = c.frame_mask(mask, p.shape[:-1])

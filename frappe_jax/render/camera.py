@@ -96,9 +96,12 @@ def look_at(
   y = np.cross(z, x)  # camera y points down the image: -up projected
   rot = np.stack([x, y, z])
   return Camera(
-    R=jnp.asarray(rot, jnp.float32), T=jnp.asarray(-rot @ eye, jnp.float32),
-    K=jnp.asarray(intrinsics(width, height, focal)), width=width, height=height,
-  )  # fmt: skip
+    R=jnp.asarray(rot, jnp.float32),
+    T=jnp.asarray(-rot @ eye, jnp.float32),
+    K=jnp.asarray(intrinsics(width, height, focal)),
+    width=width,
+    height=height,
+  )
 
 
 def default_camera(width: int = 128, height: int = 128) -> Camera:
@@ -170,9 +173,12 @@ def camera_to_json(camera: Camera) -> dict:
   if np.shape(camera.R) != (3, 3):
     raise ValueError(f"camera_to_json takes one camera, got R of shape {np.shape(camera.R)}")
   return {
-    "R": np.asarray(camera.R, np.float64).tolist(), "T": np.asarray(camera.T, np.float64).tolist(),
-    "K": np.asarray(camera.K, np.float64).tolist(), "width": camera.width, "height": camera.height,
-  }  # fmt: skip
+    "R": np.asarray(camera.R, np.float64).tolist(),
+    "T": np.asarray(camera.T, np.float64).tolist(),
+    "K": np.asarray(camera.K, np.float64).tolist(),
+    "width": camera.width,
+    "height": camera.height,
+  }
 
 
 def _field(data, key, shape, source):
@@ -231,6 +237,9 @@ def camera_from_json(data, source: str = "camera.json") -> Camera:
       raise ValueError(f"{source}: field {key!r} must be a positive int, got {value!r}")
     size.append(value)
   return Camera(
-    R=jnp.asarray(rot, jnp.float32), T=jnp.asarray(t, jnp.float32), K=jnp.asarray(k, jnp.float32),
-    width=size[0], height=size[1],
-  )  # fmt: skip
+    R=jnp.asarray(rot, jnp.float32),
+    T=jnp.asarray(t, jnp.float32),
+    K=jnp.asarray(k, jnp.float32),
+    width=size[0],
+    height=size[1],
+  )

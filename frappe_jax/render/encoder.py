@@ -28,15 +28,19 @@ def _params(seed: int, features: int, grid: int):
   # Drawn on the CPU whatever the default device, so that no backend's rounding of the scaling
   # step can differ; eagerly even inside a jit trace (FRAPPE's frames path calls this while
   # tracing), so the cache never holds tracers and no step recomputes the weights.
-  with (jax.ensure_compile_time_eval(), jax.threefry_partitionable(False),
-        jax.default_device(jax.devices("cpu")[0])):  # fmt: skip
+  with (
+    jax.ensure_compile_time_eval(),
+    jax.threefry_partitionable(False),
+    jax.default_device(jax.devices("cpu")[0]),
+  ):
     keys = jax.random.split(jax.random.key(seed), len(LAYERS) + 1)
     params = {}
     channels = 1
     for n, ((size, out), key) in enumerate(zip(LAYERS, keys)):
       bound = (6.0 / (size * size * channels)) ** 0.5
       params[f"conv{n}"] = jax.random.uniform(
-        key, (size, size, channels, out), jnp.float32, -bound, bound)  # fmt: skip
+        key, (size, size, channels, out), jnp.float32, -bound, bound
+      )
       channels = out
     pooled = channels * grid * grid
     bound = (3.0 / pooled) ** 0.5  # unit-variance projection of unit-scale inputs

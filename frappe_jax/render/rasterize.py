@@ -161,8 +161,15 @@ def _frame_keys(verts, rot, trans, k, faces, *, width, height, window, near, far
 def _zbuffer(verts, rot, trans, k, faces, *, width, height, window, chunk, near, far, depth_cue):
   """``(B, V, 3)`` frames -> ``(B, H, W)`` int32 packed keys (``_EMPTY`` where nothing is drawn)."""
   keys_of = functools.partial(
-    _frame_keys, faces=faces, width=width, height=height, window=window, near=near, far=far,
-    depth_cue=depth_cue)  # fmt: skip
+    _frame_keys,
+    faces=faces,
+    width=width,
+    height=height,
+    window=window,
+    near=near,
+    far=far,
+    depth_cue=depth_cue,
+  )
 
   def one(args):
     index, key = keys_of(*args)
@@ -194,9 +201,19 @@ def _keys(vertices, faces, camera, window, chunk, near, far, depth_cue):
   trans = jnp.broadcast_to(camera.T, (*lead, 3)).reshape(n, 3).astype(dtype)
   k = jnp.broadcast_to(camera.K, (*lead, 3, 3)).reshape(n, 3, 3).astype(dtype)
   keys = _zbuffer(
-    verts, rot, trans, k, faces, width=camera.width, height=camera.height, window=int(window),
-    chunk=max(1, min(int(chunk), n)), near=float(near), far=float(far),
-    depth_cue=tuple(float(d) for d in depth_cue))  # fmt: skip
+    verts,
+    rot,
+    trans,
+    k,
+    faces,
+    width=camera.width,
+    height=camera.height,
+    window=int(window),
+    chunk=max(1, min(int(chunk), n)),
+    near=float(near),
+    far=float(far),
+    depth_cue=tuple(float(d) for d in depth_cue),
+  )
   return keys.reshape(*lead, camera.height, camera.width)
 
 

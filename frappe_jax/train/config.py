@@ -12,6 +12,7 @@ import ml_collections
 
 from frappe_jax import _files
 
+
 def load_config(name_or_path: str) -> ml_collections.ConfigDict:
   """A config from ``frappe_jax.configs`` by name, or from a ``.py`` file with ``get_config()``.
 
@@ -27,13 +28,16 @@ def load_config(name_or_path: str) -> ml_collections.ConfigDict:
     spec.loader.exec_module(module)
   else:
     if name.startswith("_") or not name.isidentifier():
-      raise ValueError(f"--config must be a config name ({', '.join(config_names())}) or a "
-                       f".py file, got {name_or_path!r}")  # fmt: skip
+      raise ValueError(
+        f"--config must be a config name ({', '.join(config_names())}) or a "
+        f".py file, got {name_or_path!r}"
+      )
     try:
       module = importlib.import_module(f"frappe_jax.configs.{name}")
     except ModuleNotFoundError:
-      raise ValueError(f"unknown config {name!r}; known: {', '.join(config_names())} (or a "
-                       f".py path)") from None  # fmt: skip
+      raise ValueError(
+        f"unknown config {name!r}; known: {', '.join(config_names())} (or a .py path)"
+      ) from None
   if not callable(getattr(module, "get_config", None)):
     raise ValueError(f"config {name_or_path!r} defines no get_config()")
   config = module.get_config(arg) if arg else module.get_config()
@@ -89,8 +93,9 @@ def resolve_config(config, data_path=None) -> ml_collections.ConfigDict:
 def save_config(config, workdir) -> None:
   """Write ``config`` to ``<workdir>/config.json`` (atomically; process 0 of a multi-host run)."""
   if jax.process_index() == 0:
-    _files.atomic_write_bytes(os.path.join(workdir, "config.json"),
-                              config.to_json(indent=2).encode())  # fmt: skip
+    _files.atomic_write_bytes(
+      os.path.join(workdir, "config.json"), config.to_json(indent=2).encode()
+    )
 
 
 def stored_config(workdir) -> ml_collections.ConfigDict:

@@ -16,6 +16,7 @@ from frappe_jax.data import pipeline
 
 from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
 
+
 def owner_starts(frames, length, window: int, stride: int) -> np.ndarray:
   """The start of the window that owns each frame: the one in which it is most central.
 
@@ -64,21 +65,40 @@ def make_eval_step(model, loss_config, mesh=None):
   loss_config = {k: loss_config[k] for k in ("weights", "rho", "pose_representation")}
 
   def eval_step(variables, batch, body_model):
-    total, (terms, _, pred) = loss_fn(model, variables["params"], variables["batch_stats"],
-                                      batch, None, body_model, loss_config=loss_config,
-                                      train=False)  # fmt: skip
+    total, (terms, _, pred) = loss_fn(
+      model,
+      variables["params"],
+      variables["batch_stats"],
+      batch,
+      None,
+      body_model,
+      loss_config=loss_config,
+      train=False,
+    )
     frames = jnp.sum(batch["mask"])
     return pred["rotmat"], pred["transl"], total, terms, frames
 
   if mesh is None:
     return jax.jit(eval_step)
   repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
-  return jax.jit(eval_step, in_shardings=(repl, data, repl), out_shardings=(data, data, repl,
-                                                                            repl, repl))
+  return jax.jit(
+    eval_step, in_shardings=(repl, data, repl), out_shardings=(data, data, repl, repl, repl)
+  )
 
 
-def predict_split(eval_step, variables, dataset, body_model, *, split="val", window=20, stride=10,
-                  batch_size=64, mesh=None, keys=None) -> SequencePredictions:  # fmt: skip
+def predict_split(
+  eval_step,
+  variables,
+  dataset,
+  body_model,
+  *,
+  split="val",
+  window=20,
+  stride=10,
+  batch_size=64,
+  mesh=None,
+  keys=None,
+) -> SequencePredictions:
   """Slide windows over every sequence of ``split`` and stitch per-frame predictions.
 
   Each frame takes the prediction of the window in which it is most central (``owner_starts``;
@@ -97,8 +117,9 @@ def predict_split(eval_step, variables, dataset, body_model, *, split="val", win
   rot = np.zeros((total, 24, 3, 3), np.float32)
   tr = np.zeros((total, 3), np.float32)
   loss_sum, term_sums, frames_sum = 0.0, {}, 0
-  batches = pipeline.make_eval_windows(dataset, split=split, window=window, stride=stride,
-                                       batch_size=batch_size)  # fmt: skip
+  batches = pipeline.make_eval_windows(
+    dataset, split=split, window=window, stride=stride, batch_size=batch_size
+  )
   for batch in batches.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=2)):
     r, t, loss, terms, n = eval_step(variables, shard_global_batch(batch, mesh, keys), body_model)
     r, t = (np.asarray(multihost_utils.process_allgather(x, tiled=True)) for x in (r, t))
@@ -110,8 +131,9 @@ def predict_split(eval_step, variables, dataset, body_model, *, split="val", win
     sid, start, mask = batch["seq_id"], batch["start"], batch["mask"]
     frame = start[:, None] + np.arange(window)
     real = sid >= 0
-    owner = owner_starts(frame, np.where(real, lengths[np.maximum(sid, 0)], 1)[:, None], window,
-                         stride)  # fmt: skip
+    owner = owner_starts(
+      frame, np.where(real, lengths[np.maximum(sid, 0)], 1)[:, None], window, stride
+    )
     take = mask & real[:, None] & (owner == start[:, None])
     rows = (local[np.maximum(sid, 0)][:, None] + frame)[take]
     rot[rows], tr[rows] = r[take], t[take]
@@ -136,8 +158,13 @@ def targets(dataset, seq_ids) -> dict:
   target, contact, pressure = [], [], []
   for i in seq_ids:
     rows = sequence_rows(dataset, i)
-    target.append({"betas": np.asarray(betas[i]), "theta": np.asarray(dataset.array("theta")[rows]),
-                   "transl": np.asarray(dataset.array("transl")[rows])})  # fmt: skip
+    target.append(
+      {
+        "betas": np.asarray(betas[i]),
+        "theta": np.asarray(dataset.array("theta")[rows]),
+        "transl": np.asarray(dataset.array("transl")[rows]),
+      }
+    )
     contact.append(np.asarray(dataset.array("contact")[rows]))
     pressure.append(np.asarray(dataset.array("pressure")[rows]))
   return {"target": target, "contact": contact, "pressure": pressure}
@@ -161,8 +188,9 @@ def baseline_predictions(dataset, body_model, seq_ids, kind: str) -> SequencePre
     raise ValueError(f"kind must be 'B1' or 'B3' (B2 is the untrained model), got {kind!r}")
   mean = dataset.mean_pose()
   rot = np.asarray(body.rot6d_to_matrix(jnp.asarray(mean["pose6d"])), np.float32)
-  train_rows = np.concatenate([np.arange(dataset.num_frames)[sequence_rows(dataset, i)]
-                               for i in dataset.split("train")])
+  train_rows = np.concatenate(
+    [np.arange(dataset.num_frames)[sequence_rows(dataset, i)] for i in dataset.split("train")]
+  )
   height = float(np.mean(dataset.array("joints")[train_rows, 0, 2]))
   center = mat_center(dataset.geometry)
   rotmat, transl = [], []
@@ -172,29 +200,47 @@ def baseline_predictions(dataset, body_model, seq_ids, kind: str) -> SequencePre
     j0 = np.asarray(body.rest_joints(body_model, jnp.asarray(dataset.array("betas")[i]))[0])
     pelvis = np.broadcast_to(np.array([*center, height], np.float32), (n, 3)).copy()
     if kind == "B3":
-      cop, valid = mat.center_of_pressure(jnp.asarray(dataset.array("pressure")[rows]),
-                                          dataset.geometry, return_valid=True)  # fmt: skip
+      cop, valid = mat.center_of_pressure(
+        jnp.asarray(dataset.array("pressure")[rows]), dataset.geometry, return_valid=True
+      )
       pelvis[:, :2] = np.where(np.asarray(valid)[:, None], np.asarray(cop), center)
     rotmat.append(np.broadcast_to(rot, (n, 24, 3, 3)))
     transl.append((pelvis - j0).astype(np.float32))
   return SequencePredictions(seq_ids=tuple(seq_ids), rotmat=rotmat, transl=transl)
 
 
-def report_of(predictions: SequencePredictions, dataset, body_model, *, label: str,
-              tables=tuple(metrics.TABLES), truth=None, notes=()) -> metrics.EvalReport:
+def report_of(
+  predictions: SequencePredictions,
+  dataset,
+  body_model,
+  *,
+  label: str,
+  tables=tuple(metrics.TABLES),
+  truth=None,
+  notes=(),
+) -> metrics.EvalReport:
   """``metrics.evaluate`` of stitched predictions against the dataset's ground truth.
 
   Shape is not estimated (DESIGN.md §4): predictions use the subjects' betas.
   """
   truth = targets(dataset, predictions.seq_ids) if truth is None else truth
-  pred = [{"betas": t["betas"], "pose": r, "transl": x}
-          for t, r, x in zip(truth["target"], predictions.rotmat, predictions.transl)]
+  pred = [
+    {"betas": t["betas"], "pose": r, "transl": x}
+    for t, r, x in zip(truth["target"], predictions.rotmat, predictions.transl)
+  ]
   tables = tuple(t for t in tables if t != "humanoid")  # needs robot data we do not have
   return metrics.evaluate(
-    body_model, pred, truth["target"], contact=truth["contact"], pressure=truth["pressure"],
-    geometry=dataset.geometry, tables=tables, synthetic=dataset.synthetic, label=label,
+    body_model,
+    pred,
+    truth["target"],
+    contact=truth["contact"],
+    pressure=truth["pressure"],
+    geometry=dataset.geometry,
+    tables=tables,
+    synthetic=dataset.synthetic,
+    label=label,
     notes=notes,
-  )  # fmt: skip
+  )
 
 
 def flat_metrics(report: metrics.EvalReport, prefix: str = "val/") -> dict:

@@ -13,6 +13,7 @@ import numpy as np
 from frappe_jax import _files
 from frappe_jax._log import read_log
 
+
 class RunLog:
   """The run's JSONL log and TensorBoard scalars (README "Logs").
 
@@ -90,8 +91,10 @@ class Progress:
     filled = int(24 * step / max(self.total, 1))
     eta_text = "?" if math.isnan(eta) else f"{int(eta // 60)}:{int(eta % 60):02d}"
     rate_text = "?" if math.isnan(rate) else f"{rate:.2f}"
-    text = (f"{self.label} [{'#' * filled}{'-' * (24 - filled)}] {step}/{self.total} "
-            f"{rate_text} steps/s ETA {eta_text}" + (f"  {info}" if info else ""))  # fmt: skip
+    text = (
+      f"{self.label} [{'#' * filled}{'-' * (24 - filled)}] {step}/{self.total} "
+      f"{rate_text} steps/s ETA {eta_text}" + (f"  {info}" if info else "")
+    )
     self.stream.write(("\r" + text + "\x1b[K") if self.tty else text + "\n")
     self.stream.flush()
 

@@ -26,19 +26,41 @@ from frappe_jax.data import body_model_sha256, pipeline, prepare
 from frappe_jax.models import build_model, param_counts
 
 from .config import load_config, resolve_config, save_config, stored_config
-from .evaluation import (SequencePredictions, baseline_predictions, flat_metrics, make_eval_step,
-                         predict_split, report_of, sequence_rows, targets)
+from .evaluation import (
+  SequencePredictions,
+  baseline_predictions,
+  flat_metrics,
+  make_eval_step,
+  predict_split,
+  report_of,
+  sequence_rows,
+  targets,
+)
 from .logs import Progress, RunLog
-from .step import (Optimizer, TrainState, create_state, data_mesh, init_variables, make_optimizer,
-                   make_train_step, plateau_update, replicated, shard_batch, step_keys)
+from .step import (
+  Optimizer,
+  TrainState,
+  create_state,
+  data_mesh,
+  init_variables,
+  make_optimizer,
+  make_train_step,
+  plateau_update,
+  replicated,
+  shard_batch,
+  step_keys,
+)
 
 
 def _initialize_distributed(dist) -> None:
   """``jax.distributed.initialize`` for a multi-host run (``config.distributed``), once."""
   if dist.coordinator_address is None or jax.distributed.is_initialized():
     return
-  jax.distributed.initialize(coordinator_address=dist.coordinator_address,
-                             num_processes=dist.num_processes, process_id=dist.process_id)
+  jax.distributed.initialize(
+    coordinator_address=dist.coordinator_address,
+    num_processes=dist.num_processes,
+    process_id=dist.process_id,
+  )
 
 
 def load_body(spec) -> body.BodyModel:
@@ -50,8 +72,10 @@ def open_dataset(path, workdir, body_model, geometry=None, out=print) -> pipelin
   """A prepared dataset at ``path``, or a raw MotionPRO-layout root prepared into
   ``<workdir>/prepared`` on first use."""
   if not path:
-    raise ValueError("config.data.path is empty: give --data DIR (a prepared dataset or a raw "
-                     "MotionPRO-layout root)")  # fmt: skip
+    raise ValueError(
+      "config.data.path is empty: give --data DIR (a prepared dataset or a raw "
+      "MotionPRO-layout root)"
+    )
   if not os.path.isdir(path):
     raise FileNotFoundError(f"data directory {path!r} does not exist")
   if os.path.isfile(os.path.join(path, "index.json")):
@@ -113,16 +137,21 @@ class Run:
       return math.inf if value is None or not math.isfinite(value) else value
 
     options = ocp.CheckpointManagerOptions(
-      enable_async_checkpointing=True, cleanup_tmp_directories=True, best_fn=best,
+      enable_async_checkpointing=True,
+      cleanup_tmp_directories=True,
+      best_fn=best,
       best_mode="min",
-      preservation_policy=checkpoint_managers.AnyPreservationPolicy([
-        checkpoint_managers.LatestN(n=1),
-        checkpoint_managers.BestN(get_metric_fn=best, reverse=True, n=int(train.keep_best)),
-      ]),
-    )  # fmt: skip
+      preservation_policy=checkpoint_managers.AnyPreservationPolicy(
+        [
+          checkpoint_managers.LatestN(n=1),
+          checkpoint_managers.BestN(get_metric_fn=best, reverse=True, n=int(train.keep_best)),
+        ]
+      ),
+    )
     with ORBAX_LOCK:
-      manager = ocp.CheckpointManager(os.path.join(self.workdir, "checkpoints"), options=options,
-                                      item_names=("state", "data"))  # fmt: skip
+      manager = ocp.CheckpointManager(
+        os.path.join(self.workdir, "checkpoints"), options=options, item_names=("state", "data")
+      )
     try:
       yield manager
     finally:
@@ -132,11 +161,16 @@ class Run:
   def iterator(self):
     data = self.config.data
     return pipeline.make_train_iterator(
-      self.dataset, batch_size=int(data.batch_size) // jax.process_count(),
-      window=int(data.window), stride=int(data.stride), seed=int(data.seed),
-      worker_count=int(data.worker_count), read_threads=int(data.read_threads),
-      shard_index=jax.process_index(), shard_count=jax.process_count(),
-    )  # fmt: skip
+      self.dataset,
+      batch_size=int(data.batch_size) // jax.process_count(),
+      window=int(data.window),
+      stride=int(data.stride),
+      seed=int(data.seed),
+      worker_count=int(data.worker_count),
+      read_threads=int(data.read_threads),
+      shard_index=jax.process_index(),
+      shard_count=jax.process_count(),
+    )
 
   def fresh_state(self) -> TrainState:
     # A copy: the step donates the state, and ``initial`` stays the untrained baseline (B2).
@@ -152,10 +186,18 @@ class Run:
 
   def predict(self, variables, split="val") -> SequencePredictions:
     data = self.config.data
-    return predict_split(self.eval_step, variables, self.dataset, self.body_model, split=split,
-                         window=int(data.window), stride=int(data.eval_stride),
-                         batch_size=int(data.eval_batch_size), mesh=self.mesh,
-                         keys=self.keys)  # fmt: skip
+    return predict_split(
+      self.eval_step,
+      variables,
+      self.dataset,
+      self.body_model,
+      split=split,
+      window=int(data.window),
+      stride=int(data.eval_stride),
+      batch_size=int(data.eval_batch_size),
+      mesh=self.mesh,
+      keys=self.keys,
+    )
 
 
 def build_run(config, workdir, *, data=None, out=print) -> Run:
@@ -166,37 +208,50 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
   body_model = load_body(config.body_model)
   dataset = open_dataset(data or config.data.path, workdir, body_model, config.data.geometry, out)
   if dataset.body_model.get("sha256") != body_model_sha256(body_model):
-    out(f"WARNING: {dataset.path} was prepared with body model "
-        f"{dataset.body_model.get('name')!r}, training uses {body_model.name!r}")  # fmt: skip
+    out(
+      f"WARNING: {dataset.path} was prepared with body model "
+      f"{dataset.body_model.get('name')!r}, training uses {body_model.name!r}"
+    )
   if not dataset.split("val"):
     raise ValueError(f"{dataset.path} has no validation sequences (evaluation needs them)")
   _check_eval_config(config)
   model = model_for(config, dataset)
   mesh = data_mesh()
   if int(config.data.batch_size) % mesh.size:
-    raise ValueError(f"data.batch_size ({config.data.batch_size}) must divide by the number of "
-                     f"devices ({mesh.size})")  # fmt: skip
+    raise ValueError(
+      f"data.batch_size ({config.data.batch_size}) must divide by the number of "
+      f"devices ({mesh.size})"
+    )
   # Placed once: a step's replicated arguments are then never broadcast again.
   body_model = jax.device_put(body_model, replicated(mesh))
-  source = pipeline.WindowSource(dataset, split="train", window=int(config.data.window),
-                                 stride=int(config.data.stride))  # fmt: skip
+  source = pipeline.WindowSource(
+    dataset, split="train", window=int(config.data.window), stride=int(config.data.stride)
+  )
   example = source.read(np.array([0]))
-  initial = jax.device_put(init_variables(model, example, int(config.train.seed)),
-                           replicated(mesh))
+  initial = jax.device_put(init_variables(model, example, int(config.train.seed)), replicated(mesh))
   optimizer = make_optimizer(config.optim, int(config.train.num_steps), initial["params"])
   loss_config = config.loss.to_dict()
-  return Run(config=config, workdir=workdir, dataset=dataset, body_model=body_model, model=model,
-             mesh=mesh, optimizer=optimizer,
-             train_step=make_train_step(model, optimizer, loss_config, mesh),
-             eval_step=make_eval_step(model, loss_config, mesh), initial=initial)  # fmt: skip
+  return Run(
+    config=config,
+    workdir=workdir,
+    dataset=dataset,
+    body_model=body_model,
+    model=model,
+    mesh=mesh,
+    optimizer=optimizer,
+    train_step=make_train_step(model, optimizer, loss_config, mesh),
+    eval_step=make_eval_step(model, loss_config, mesh),
+    initial=initial,
+  )
 
 
 def _variables(state):
   return {"params": state.params, "batch_stats": state.batch_stats}
 
 
-def train(config, workdir, *, data=None, resume: bool = False, out=print, progress=True,
-          stop_after=None) -> dict:  # fmt: skip
+def train(
+  config, workdir, *, data=None, resume: bool = False, out=print, progress=True, stop_after=None
+) -> dict:
   """Train ``config`` in ``workdir`` (checkpoints, logs); returns a summary dict.
 
   Args:
@@ -223,8 +278,10 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
     latest = manager.latest_step()
     if latest is not None:
       if not resume:
-        raise ValueError(f"{workdir} already holds checkpoints (latest step {latest}); pass "
-                         f"--resume to continue, or use another --workdir")  # fmt: skip
+        raise ValueError(
+          f"{workdir} already holds checkpoints (latest step {latest}); pass "
+          f"--resume to continue, or use another --workdir"
+        )
       _check_resumable(stored_config(workdir), config, workdir, out)
     # Only now: a refused run must not overwrite the stored config of the run it was refused.
     save_config(config, workdir)
@@ -233,9 +290,16 @@ def train(config, workdir, *, data=None, resume: bool = False, out=print, progre
     if latest is not None:
       out(f"resumed {workdir} at step {int(state.step)}")
     state, last_eval = _loop(run, manager, iterator, state, progress, stop_after)
-    summary = {"workdir": workdir, "steps": int(state.step), "final": last_eval,
-               "best_step": manager.best_step(), "seconds": time.perf_counter() - t0,
-               "params": param_counts(state.params)["total"], "state": state, "run": run}
+    summary = {
+      "workdir": workdir,
+      "steps": int(state.step),
+      "final": last_eval,
+      "best_step": manager.best_step(),
+      "seconds": time.perf_counter() - t0,
+      "params": param_counts(state.params)["total"],
+      "state": state,
+      "run": run,
+    }
   return summary
 
 
@@ -246,17 +310,22 @@ def _loop(run, manager, iterator, state, progress, stop_after):
   start = int(state.step)
   log = RunLog(run.workdir, start)
   dropout = jax.random.fold_in(jax.random.key(int(tr.seed)), 1)
-  bar = (Progress(num_steps, label=config.model.kind, lines=progress == "lines") if progress
-         else None)  # fmt: skip
+  bar = (
+    Progress(num_steps, label=config.model.kind, lines=progress == "lines") if progress else None
+  )
   last_eval = None
   end = num_steps if stop_after is None else min(num_steps, int(stop_after))
   tick, tick_step = time.perf_counter(), start
 
   def save(step, value):
     with ORBAX_LOCK:
-      manager.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)),
-        metrics={tr.best_metric: math.inf if value is None else value})  # fmt: skip
+      manager.save(
+        step,
+        args=ocp.args.Composite(
+          state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)
+        ),
+        metrics={tr.best_metric: math.inf if value is None else value},
+      )
       manager.wait_until_finished()
 
   try:
@@ -292,19 +361,37 @@ def _check_eval_config(config) -> None:
   tables = tuple(config.train.eval_tables)
   unknown = [t for t in tables if t not in metrics.TABLES or t == "humanoid"]
   if unknown:
-    raise ValueError(f"train.eval_tables: {unknown} are not tables of a run's evaluation; choose "
-                     f"from {[t for t in metrics.TABLES if t != 'humanoid']}")  # fmt: skip
-  keys = {"val/loss", *(f"val/{t}" for t in losses.TERMS),
-          *(f"val/{key}" for t in tables for _, key in metrics.TABLES[t][1])}
+    raise ValueError(
+      f"train.eval_tables: {unknown} are not tables of a run's evaluation; choose "
+      f"from {[t for t in metrics.TABLES if t != 'humanoid']}"
+    )
+  keys = {
+    "val/loss",
+    *(f"val/{t}" for t in losses.TERMS),
+    *(f"val/{key}" for t in tables for _, key in metrics.TABLES[t][1]),
+  }
   if config.train.best_metric not in keys:
-    raise ValueError(f"train.best_metric {config.train.best_metric!r} is not an evaluation value "
-                     f"of train.eval_tables {list(tables)}; choose from {sorted(keys)}")
+    raise ValueError(
+      f"train.best_metric {config.train.best_metric!r} is not an evaluation value "
+      f"of train.eval_tables {list(tables)}; choose from {sorted(keys)}"
+    )
 
 
 # What a checkpoint's state and data-iterator position depend on: these must not change on resume.
-RESUME_FIXED = ("model", "init_pose", "body_model", "data.path", "data.window", "data.stride",
-                "data.batch_size", "data.seed", "data.worker_count", "optim.freeze",
-                "optim.clip_norm", "train.seed")
+RESUME_FIXED = (
+  "model",
+  "init_pose",
+  "body_model",
+  "data.path",
+  "data.window",
+  "data.stride",
+  "data.batch_size",
+  "data.seed",
+  "data.worker_count",
+  "optim.freeze",
+  "optim.clip_norm",
+  "train.seed",
+)
 
 
 def _check_resumable(stored, config, workdir, out) -> None:
@@ -319,23 +406,30 @@ def _check_resumable(stored, config, workdir, out) -> None:
 
   changed = [k for k in RESUME_FIXED if plain(stored, k) != plain(config, k)]
   if changed:
-    raise ValueError(f"cannot resume {workdir}: {', '.join(changed)} differ from its config.json "
-                     f"(the checkpoint was made with them); start a new --workdir instead")
+    raise ValueError(
+      f"cannot resume {workdir}: {', '.join(changed)} differ from its config.json "
+      f"(the checkpoint was made with them); start a new --workdir instead"
+    )
   steps = plain(stored, "train.num_steps"), plain(config, "train.num_steps")
   if steps[0] != steps[1] and config.optim.schedule != "constant":
-    out(f"WARNING: train.num_steps changed from {steps[0]} to {steps[1]}: the "
-        f"{config.optim.schedule} schedule is stretched from here on, so this is not the run "
-        f"either length would give")
+    out(
+      f"WARNING: train.num_steps changed from {steps[0]} to {steps[1]}: the "
+      f"{config.optim.schedule} schedule is stretched from here on, so this is not the run "
+      f"either length would give"
+    )
 
 
 def _evaluate_during_training(run, state, log, step):
   preds = run.predict(_variables(state))
   tables = tuple(run.config.train.eval_tables)
-  report = report_of(preds, run.dataset, run.body_model, label=run.config.model.kind,
-                     tables=tables)  # fmt: skip
+  report = report_of(preds, run.dataset, run.body_model, label=run.config.model.kind, tables=tables)
   state = plateau_update(state, run.optimizer, preds.loss)
-  values = {"val/loss": preds.loss, **{f"val/{k}": v for k, v in preds.terms.items()},
-            **flat_metrics(report), "lr_scale": float(state.plateau.scale)}  # fmt: skip
+  values = {
+    "val/loss": preds.loss,
+    **{f"val/{k}": v for k, v in preds.terms.items()},
+    **flat_metrics(report),
+    "lr_scale": float(state.plateau.scale),
+  }
   return log.write("eval", step, values), state
 
 
@@ -360,8 +454,14 @@ def restore_variables(run: Run, checkpoint="best") -> tuple[dict, int]:
   return _variables(state), step
 
 
-def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=("B1", "B2", "B3"),
-            tables=tuple(metrics.TABLES)) -> tuple[dict, dict]:  # fmt: skip
+def compare(
+  run: Run,
+  models: Mapping[str, dict],
+  *,
+  split="val",
+  baselines=("B1", "B2", "B3"),
+  tables=tuple(metrics.TABLES),
+) -> tuple[dict, dict]:
   """Evaluate named variable sets of ``run``'s model (and the baselines) on ``split``.
 
   Args:
@@ -384,8 +484,10 @@ def compare(run: Run, models: Mapping[str, dict], *, split="val", baselines=("B1
     preds["B2 untrained"] = run.predict(run.initial, split)
   if "B3" in baselines:
     preds["B3 mean pose at CoP"] = baseline_predictions(run.dataset, run.body_model, seq_ids, "B3")
-  reports = {label: report_of(p, run.dataset, run.body_model, label=label, tables=tables,
-                              truth=truth) for label, p in preds.items()}  # fmt: skip
+  reports = {
+    label: report_of(p, run.dataset, run.body_model, label=label, tables=tables, truth=truth)
+    for label, p in preds.items()
+  }
   return reports, preds
 
 
@@ -405,15 +507,22 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
   out(markdown)
   eval_dir = os.path.join(workdir, "eval")
   os.makedirs(eval_dir, exist_ok=True)
-  result = {"step": step, "checkpoint": checkpoint,
-            "reports": {k: r.as_dict() for k, r in reports.items()}}  # fmt: skip
+  result = {
+    "step": step,
+    "checkpoint": checkpoint,
+    "reports": {k: r.as_dict() for k, r in reports.items()},
+  }
   if jax.process_index() == 0:
-    _files.atomic_write_bytes(os.path.join(eval_dir, "report.json"),
-                              json.dumps(result, indent=2).encode())  # fmt: skip
+    _files.atomic_write_bytes(
+      os.path.join(eval_dir, "report.json"), json.dumps(result, indent=2).encode()
+    )
     _files.atomic_write_bytes(os.path.join(eval_dir, "report.md"), markdown.encode())
   result["markdown"] = markdown
-  result["figures"] = (_figures(run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"))
-                       if figures and jax.process_index() == 0 else [])  # fmt: skip
+  result["figures"] = (
+    _figures(run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"))
+    if figures and jax.process_index() == 0
+    else []
+  )
   for path in result["figures"]:
     out(f"wrote {path}")
   return result
@@ -425,16 +534,20 @@ def _figures(run, preds: SequencePredictions, eval_dir, log_path) -> list[str]:
   i, seq = 0, preds.seq_ids[0]
   rows = sequence_rows(run.dataset, seq)
   betas = jnp.asarray(run.dataset.array("betas")[seq])
-  pred_joints = body.joints_only(run.body_model, betas, jnp.asarray(preds.rotmat[i]),
-                                 jnp.asarray(preds.transl[i]))  # fmt: skip
+  pred_joints = body.joints_only(
+    run.body_model, betas, jnp.asarray(preds.rotmat[i]), jnp.asarray(preds.transl[i])
+  )
   return viz.save_eval_figures(
-    eval_dir, pressure=np.asarray(run.dataset.array("pressure")[rows]),
-    geometry=run.dataset.geometry, pred_joints=np.asarray(pred_joints),
+    eval_dir,
+    pressure=np.asarray(run.dataset.array("pressure")[rows]),
+    geometry=run.dataset.geometry,
+    pred_joints=np.asarray(pred_joints),
     gt_joints=np.asarray(run.dataset.array("joints")[rows]),
-    contact=np.asarray(run.dataset.array("contact")[rows]), parents=run.body_model.parents,
+    contact=np.asarray(run.dataset.array("contact")[rows]),
+    parents=run.body_model.parents,
     log=log_path if os.path.isfile(log_path) else None,
     name=run.dataset.sequences[seq].name.replace("/", "_"),
-  )  # fmt: skip
+  )
 
 
 @contextlib.contextmanager
@@ -466,8 +579,10 @@ def _quickstart_dir(workdir) -> str:
   workdir = os.path.abspath(workdir)
   if os.path.isdir(workdir) and os.listdir(workdir):
     if not os.path.isfile(os.path.join(workdir, QUICKSTART_MARKER)):
-      raise ValueError(f"quickstart workdir {workdir!r} is not empty and holds no earlier "
-                       f"quickstart; choose an empty or new directory")  # fmt: skip
+      raise ValueError(
+        f"quickstart workdir {workdir!r} is not empty and holds no earlier "
+        f"quickstart; choose an empty or new directory"
+      )
     for name in ("raw", "prepared", "pressure_only", "frappe", QUICKSTART_MARKER):
       path = os.path.join(workdir, name)
       if os.path.isdir(path):
@@ -513,45 +628,64 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
   geometry = mat.centered_geometry(rows, cols, cell, name=f"quickstart_{rows}x{cols}")
   phases = {}
   out(f"frappe-jax quickstart ({size}): SYNTHETIC data, workdir {workdir}")
-  out(f"  mat {rows} x {cols} cells of {cell * 100:g} cm ({cols * cell:g} m x {rows * cell:g} m; "
-      f"the paper's mat is 160 x 120 cells of 1.25 cm), 6 subjects (5 train / 1 val), "
-      f"{len(motions or synthetic.MOTIONS)} motion types x {seconds:g} s each")  # fmt: skip
-  _files.atomic_write_bytes(os.path.join(workdir, QUICKSTART_MARKER),
-                            json.dumps({"size": size}).encode())  # fmt: skip
+  out(
+    f"  mat {rows} x {cols} cells of {cell * 100:g} cm ({cols * cell:g} m x {rows * cell:g} m; "
+    f"the paper's mat is 160 x 120 cells of 1.25 cm), 6 subjects (5 train / 1 val), "
+    f"{len(motions or synthetic.MOTIONS)} motion types x {seconds:g} s each"
+  )
+  _files.atomic_write_bytes(
+    os.path.join(workdir, QUICKSTART_MARKER), json.dumps({"size": size}).encode()
+  )
   body_model = body.builtin_body_model()
   with _phase(phases, "generate data", out):
-    synthetic.generate_dataset(os.path.join(workdir, "raw"), num_subjects=6, seconds=seconds,
-                               motions=motions, geometry=geometry, body_model=body_model,
-                               frames=False, features=True)  # fmt: skip
+    synthetic.generate_dataset(
+      os.path.join(workdir, "raw"),
+      num_subjects=6,
+      seconds=seconds,
+      motions=motions,
+      geometry=geometry,
+      body_model=body_model,
+      frames=False,
+      features=True,
+    )
   with _phase(phases, "prepare", out):
-    prepare(os.path.join(workdir, "raw"), os.path.join(workdir, "prepared"),
-            body_model=body_model)  # fmt: skip
+    prepare(os.path.join(workdir, "raw"), os.path.join(workdir, "prepared"), body_model=body_model)
   # One step of these small models keeps about one core busy: the two runs train side by side.
   names = {"pressure_only": "pressure", "frappe": "frappe"}
   configs = {name: load_config(f"quickstart:{kind},{size}") for name, kind in names.items()}
   for name, config in configs.items():
-    out(f"training {name}: {config.model.size} size, {config.train.num_steps} steps of "
-        f"{config.data.batch_size} x {config.data.window} frames "
-        f"(lr {config.optim.learning_rate:g}, {config.optim.schedule})")  # fmt: skip
+    out(
+      f"training {name}: {config.model.size} size, {config.train.num_steps} steps of "
+      f"{config.data.batch_size} x {config.data.window} frames "
+      f"(lr {config.optim.learning_rate:g}, {config.optim.schedule})"
+    )
 
   def run_one(name):
-    return train(configs[name], os.path.join(workdir, name), out=out, progress="lines",
-                 data=os.path.join(workdir, "prepared"))  # fmt: skip
+    return train(
+      configs[name],
+      os.path.join(workdir, name),
+      out=out,
+      progress="lines",
+      data=os.path.join(workdir, "prepared"),
+    )
 
   with _phase(phases, "train both models", out):
     pool = concurrent.futures.ThreadPoolExecutor(len(names))
     futures = {name: pool.submit(run_one, name) for name in names}
     # The first failure is reported at once, not after the other run has finished.
-    done, _ = concurrent.futures.wait(futures.values(),
-                                      return_when=concurrent.futures.FIRST_EXCEPTION)
+    done, _ = concurrent.futures.wait(
+      futures.values(), return_when=concurrent.futures.FIRST_EXCEPTION
+    )
     failed = [f for f in done if f.exception() is not None]
     pool.shutdown(wait=not failed)
     if failed:
       raise failed[0].exception()
     summaries = {name: f.result() for name, f in futures.items()}
   for name, summary in summaries.items():
-    out(f"  {name}: {summary['steps']} steps, {summary['params']:,} parameters, "
-        f"{summary['seconds']:.1f} s")  # fmt: skip
+    out(
+      f"  {name}: {summary['steps']} steps, {summary['params']:,} parameters, "
+      f"{summary['seconds']:.1f} s"
+    )
   runs = {name: s["run"] for name, s in summaries.items()}
   variables = {name: _variables(s["state"]) for name, s in summaries.items()}
   logs = {name: os.path.join(workdir, name, "log.jsonl") for name in names}
@@ -560,15 +694,22 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
     reports = {}
     for name, run in runs.items():
       # B1 and B3 depend on the data only: the first run's are everyone's; B2 is per model.
-      rep, _ = compare(run, {labels[name]: variables[name]},
-                       baselines=("B2",) if reports else ("B1", "B2", "B3"))  # fmt: skip
+      rep, _ = compare(
+        run, {labels[name]: variables[name]}, baselines=("B2",) if reports else ("B1", "B2", "B3")
+      )
       for label, r in rep.items():
         if label.startswith("B2"):
           label = f"B2 untrained {labels[name].split(' ')[0]}"
           r = dataclasses.replace(r, label=label)
         reports[label] = r
-  order = [labels["pressure_only"], labels["frappe"], "B1 mean pose",
-           "B2 untrained pressure-only", "B2 untrained FRAPPE", "B3 mean pose at CoP"]
+  order = [
+    labels["pressure_only"],
+    labels["frappe"],
+    "B1 mean pose",
+    "B2 untrained pressure-only",
+    "B2 untrained FRAPPE",
+    "B3 mean pose at CoP",
+  ]
   ordered = [reports[k] for k in order]
   markdown = metrics.markdown_tables(ordered)
   out("")
@@ -582,27 +723,40 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
       ok = ours <= (1 - QUICKSTART_TARGET) * worst
       met &= ok
       below = 100 * (1 - ours / worst)
-      checks.append(f"  {labels[name]} {key.upper()}: {ours:.1f} mm, {below:.0f} "
-                    f"% below the better of B1 and B2 ({worst:.1f} mm): "
-                    f"{'ok' if ok else 'MISSED'} (target 25 %)")  # fmt: skip
+      checks.append(
+        f"  {labels[name]} {key.upper()}: {ours:.1f} mm, {below:.0f} "
+        f"% below the better of B1 and B2 ({worst:.1f} mm): "
+        f"{'ok' if ok else 'MISSED'} (target 25 %)"
+      )
   out("targets (SYNTHETIC):")
   for line in checks:
     out(line)
-  p_mpjpe, f_mpjpe = _mm(reports[labels["pressure_only"]], "mpjpe"), _mm(reports[labels["frappe"]],
-                                                                          "mpjpe")  # fmt: skip
+  p_mpjpe, f_mpjpe = (
+    _mm(reports[labels["pressure_only"]], "mpjpe"),
+    _mm(reports[labels["frappe"]], "mpjpe"),
+  )
   beats = f_mpjpe < p_mpjpe
-  out(f"FRAPPE {'beats' if beats else 'does NOT beat'} the pressure-only model on MPJPE: "
-      f"{f_mpjpe:.1f} vs {p_mpjpe:.1f} mm"
-      + ("" if beats else " -- the image branch did not help: a defect to report"))  # fmt: skip
+  out(
+    f"FRAPPE {'beats' if beats else 'does NOT beat'} the pressure-only model on MPJPE: "
+    f"{f_mpjpe:.1f} vs {p_mpjpe:.1f} mm"
+    + ("" if beats else " -- the image branch did not help: a defect to report")
+  )
   phases["total"] = time.perf_counter() - t_start
   out("phases: " + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()))
   result = {
-    "workdir": workdir, "size": size, "synthetic": True,
-    "reports": {k: r.as_dict() for k, r in zip(order, ordered)}, "markdown": markdown,
-    "logs": logs, "phases": phases, "targets_met": bool(met), "frappe_beats_pressure": bool(beats),
+    "workdir": workdir,
+    "size": size,
+    "synthetic": True,
+    "reports": {k: r.as_dict() for k, r in zip(order, ordered)},
+    "markdown": markdown,
+    "logs": logs,
+    "phases": phases,
+    "targets_met": bool(met),
+    "frappe_beats_pressure": bool(beats),
     "mpjpe": {"pressure_only": p_mpjpe, "frappe": f_mpjpe},
-  }  # fmt: skip
-  _files.atomic_write_bytes(os.path.join(workdir, "quickstart_report.json"),
-                            json.dumps(result, indent=2).encode())  # fmt: skip
+  }
+  _files.atomic_write_bytes(
+    os.path.join(workdir, "quickstart_report.json"), json.dumps(result, indent=2).encode()
+  )
   _files.atomic_write_bytes(os.path.join(workdir, "quickstart_report.md"), markdown.encode())
   return result

@@ -59,8 +59,9 @@ def _schedule(optim, num_steps):
     return optax.constant_schedule(lr)
   if kind in ("cosine", "warmup_cosine"):
     end = lr * float(optim.final_lr_factor)
-    return optax.warmup_cosine_decay_schedule(0.0 if warmup else lr, lr, max(warmup, 0),
-                                              max(int(num_steps), warmup + 1), end)  # fmt: skip
+    return optax.warmup_cosine_decay_schedule(
+      0.0 if warmup else lr, lr, max(warmup, 0), max(int(num_steps), warmup + 1), end
+    )
   raise ValueError(f"optim.schedule must be 'constant', 'cosine' or 'warmup_cosine', got {kind!r}")
 
 
@@ -81,21 +82,25 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   if freeze:
     unknown = sorted(set(freeze) - set(params))
     if unknown:
-      raise ValueError(f"optim.freeze names {unknown}, which are no parameter blocks; the "
-                       f"model has {sorted(params)}")  # fmt: skip
+      raise ValueError(
+        f"optim.freeze names {unknown}, which are no parameter blocks; the "
+        f"model has {sorted(params)}"
+      )
     labels = {k: ("frozen" if k in freeze else "train") for k in params}
     tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
   # torch's ReduceLROnPlateau (the published code) tolerates ``patience`` evaluations without
   # improvement and cuts at the next one; optax cuts at the ``patience``-th.
   plateau = optax.contrib.reduce_on_plateau(
-    factor=float(optim.plateau_factor), patience=int(optim.plateau_patience) + 1,
+    factor=float(optim.plateau_factor),
+    patience=int(optim.plateau_patience) + 1,
     rtol=float(optim.plateau_rtol),
-  )  # fmt: skip
+  )
   return Optimizer(tx, plateau, schedule, freeze)
 
 
-def loss_fn(model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config,
-            train: bool = True):  # fmt: skip
+def loss_fn(
+  model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config, train: bool = True
+):
   """The training objective of one batch.
 
   Args:
@@ -113,23 +118,27 @@ def loss_fn(model: nn.Module, params, batch_stats, batch, rng, body_model, *, lo
   variables = {"params": params, "batch_stats": batch_stats}
   inputs = batch_inputs(model, batch)
   if train:
-    pred, updates = model.apply(variables, **inputs, train=True, rngs={"dropout": rng},
-                                mutable=["batch_stats"])  # fmt: skip
+    pred, updates = model.apply(
+      variables, **inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"]
+    )
     batch_stats = updates["batch_stats"]
   else:
     pred = model.apply(variables, **inputs)
   total, terms = losses.total_loss(
-    pred, batch, dict(loss_config["weights"]), body_model, rho=loss_config["rho"],
+    pred,
+    batch,
+    dict(loss_config["weights"]),
+    body_model,
+    rho=loss_config["rho"],
     pose_representation=loss_config["pose_representation"],
-  )  # fmt: skip
+  )
   return total, (terms, batch_stats, pred)
 
 
 def data_mesh(devices=None) -> jax.sharding.Mesh:
   """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto (STACK.md §5)."""
   devices = jax.devices() if devices is None else list(devices)
-  return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,),
-                       devices=devices)  # fmt: skip
+  return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices)
 
 
 def replicated(mesh):
@@ -150,8 +159,10 @@ def shard_batch(batch: Mapping, mesh, keys=None) -> dict:
   for k in keys:
     x = np.asarray(batch[k])
     if (x.shape[0] * jax.process_count()) % mesh.size:
-      raise ValueError(f"the global batch ({x.shape[0] * jax.process_count()} windows) must divide"
-                       f" by the number of devices ({mesh.size})")  # fmt: skip
+      raise ValueError(
+        f"the global batch ({x.shape[0] * jax.process_count()} windows) must divide"
+        f" by the number of devices ({mesh.size})"
+      )
     out[k] = jax.make_array_from_process_local_data(sharding, x)
   return out
 
@@ -168,8 +179,9 @@ def shard_global_batch(batch: Mapping, mesh, keys=None) -> dict:
   for k in keys:
     x = np.asarray(batch[k])
     if x.shape[0] % mesh.size:
-      raise ValueError(f"the batch ({x.shape[0]} windows) must divide by the number of devices "
-                       f"({mesh.size})")
+      raise ValueError(
+        f"the batch ({x.shape[0]} windows) must divide by the number of devices ({mesh.size})"
+      )
     out[k] = jax.make_array_from_callback(x.shape, sharding, lambda index, x=x: x[index])
   return out
 
@@ -203,10 +215,12 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
     )
     # Frozen blocks: a zero gradient (so XLA prunes their backward pass and a NaN there cannot
     # veto the update), and their running statistics stay as they are.
-    grads = {k: jax.tree.map(jnp.zeros_like, g) if k in optimizer.frozen else g
-             for k, g in grads.items()}  # fmt: skip
-    batch_stats = {k: state.batch_stats[k] if k in optimizer.frozen else v
-                   for k, v in batch_stats.items()}  # fmt: skip
+    grads = {
+      k: jax.tree.map(jnp.zeros_like, g) if k in optimizer.frozen else g for k, g in grads.items()
+    }
+    batch_stats = {
+      k: state.batch_stats[k] if k in optimizer.frozen else v for k, v in batch_stats.items()
+    }
     grad_norm = optax.tree.norm(grads)
     # The schedule counts the updates applied (skipped non-finite steps hold its count back).
     scale = state.plateau.scale
@@ -225,16 +239,24 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
       batch_stats=keep(batch_stats, state.batch_stats),
       nonfinite=state.nonfinite + (~finite).astype(jnp.int32),
     )
-    out = {"loss": total, **{f"loss/{k}": v for k, v in terms.items()},
-           "grad_norm": grad_norm, "lr": lr,
-           "finite": finite}  # fmt: skip
+    out = {
+      "loss": total,
+      **{f"loss/{k}": v for k, v in terms.items()},
+      "grad_norm": grad_norm,
+      "lr": lr,
+      "finite": finite,
+    }
     return state, out
 
   if mesh is None:
     return jax.jit(train_step, donate_argnums=(0,))
   repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
-  return jax.jit(train_step, donate_argnums=(0,), in_shardings=(repl, data, repl, repl),
-                 out_shardings=(repl, repl))  # fmt: skip
+  return jax.jit(
+    train_step,
+    donate_argnums=(0,),
+    in_shardings=(repl, data, repl, repl),
+    out_shardings=(repl, repl),
+  )
 
 
 def init_variables(model, example_batch, seed: int) -> dict:
@@ -249,15 +271,19 @@ def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
   """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``)."""
   params = variables["params"]
   state = TrainState(
-    step=jnp.zeros((), jnp.int32), params=params, batch_stats=variables["batch_stats"],
-    opt_state=optimizer.tx.init(params), plateau=optimizer.plateau.init(params),
+    step=jnp.zeros((), jnp.int32),
+    params=params,
+    batch_stats=variables["batch_stats"],
+    opt_state=optimizer.tx.init(params),
+    plateau=optimizer.plateau.init(params),
     nonfinite=jnp.zeros((), jnp.int32),
-  )  # fmt: skip
+  )
   return state if mesh is None else jax.device_put(state, replicated(mesh))
 
 
 def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:
   """Feed one validation loss to the reduce-on-plateau rule (patience counts these calls)."""
-  _, plateau = optimizer.plateau.update(updates=state.params, state=state.plateau,
-                                        value=jnp.asarray(value, jnp.float32))  # fmt: skip
+  _, plateau = optimizer.plateau.update(
+    updates=state.params, state=state.plateau, value=jnp.asarray(value, jnp.float32)
+  )
   return state.replace(plateau=plateau)
