@@ -33,6 +33,7 @@ from frappe_jax import train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.models import build_model, param_counts  # noqa: E402
+from frappe_jax.train.step import step_keys  # noqa: E402
 
 FEATURES = 256  # the synthetic features' width (frappe_jax.render.encoder)
 
@@ -48,7 +49,7 @@ def bench(name, config, b, t, frame_shape, body_model, runs):
   optimizer = train.make_optimizer(config.optim, 1000, variables["params"])
   step = train.make_train_step(model, optimizer, config.loss.to_dict(), mesh)
   state = train.create_state(variables, optimizer, mesh)
-  sharded = train.shard_batch(batch, mesh, train.step_keys(model))
+  sharded = train.shard_batch(batch, mesh, step_keys(model))
   key = jax.random.key(0)
   start = time.perf_counter()
   compiled = step.lower(state, sharded, key, body_model).compile()

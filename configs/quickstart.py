@@ -1,4 +1,7 @@
-"""The quickstart's runs: ``small`` models trained briefly on the coarse synthetic mat.
+"""The quickstart experiment: synthetic data on a coarse mat and ``small`` models trained briefly.
+
+Everything the quickstart (``frappe-jax quickstart``) varies is defined here: ``SIZES`` (per size,
+the training steps and the synthetic data), ``SUBJECTS``, ``GEOMETRY`` and the training config.
 
 ``get_config("KIND,SIZE")``: KIND ``pressure`` or ``frappe``; SIZE ``default`` (the README's
 run), ``notebook`` (shorter) or ``smoke`` (tiny models, seconds; tests). A short run wants a
@@ -9,16 +12,23 @@ and a cosine decay, gradients clipped at norm 1.
 from frappe_jax.configs import smoke
 from frappe_jax.configs._base import base_config
 
-STEPS = {"default": 400, "notebook": 90, "smoke": 4}
+# size -> training steps, seconds per synthetic sequence, motion types (None: all 13).
+SIZES = {
+  "default": {"steps": 400, "seconds": 4.0, "motions": None},
+  "notebook": {"steps": 90, "seconds": 1.5, "motions": None},
+  "smoke": {"steps": 4, "seconds": 1.0, "motions": ("walk", "squat", "prone_swim")},
+}
+SUBJECTS = 6  # split 5 train / 1 validation by participant
+GEOMETRY = (40, 30, 0.05)  # rows, cols, cell (m): a coarse 2.0 m x 1.5 m mat
 
 
 def get_config(arg: str = "pressure,default"):
   kind, _, size = arg.partition(",")
   size = size or "default"
-  if kind not in ("pressure", "frappe") or size not in STEPS:
+  if kind not in ("pressure", "frappe") or size not in SIZES:
     raise ValueError(
       f"quickstart config wants 'KIND,SIZE' with KIND pressure|frappe and SIZE "
-      f"{'|'.join(STEPS)}, got {arg!r}"
+      f"{'|'.join(SIZES)}, got {arg!r}"
     )
   if size == "smoke":
     config = smoke.get_config(kind)
@@ -32,6 +42,6 @@ def get_config(arg: str = "pressure,default"):
       final_lr_factor=0.05,
       clip_norm=1.0,
     )
-  steps = STEPS[size]
+  steps = SIZES[size]["steps"]
   config.train.update(num_steps=steps, eval_every=max(steps // 2, 1), log_every=max(steps // 40, 1))
   return config

@@ -20,129 +20,26 @@ from frappe_jax import _env
 
 _env.apply_speed_settings()
 
-import jax  # noqa: E402  (after the speed settings, on purpose)
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 from frappe_jax import body, data, mat, train  # noqa: E402
+from frappe_jax.apps import body_report, quickstart  # noqa: E402
+from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
+from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
-
-BODY_DENSITY = 1010.0  # kg/m^3, DESIGN.md §13
-WINDOW_BATCH = 64 * 20  # 64 windows x 20 frames, the training batch
-
-
-def _median_seconds(fn, *args, runs):
-  jax.block_until_ready(fn(*args))
-  times = []
-  for _ in range(runs):
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - t)
-  return float(np.median(times))
-
-
-def _standing_pose():
-  """Root Rx(+90 deg): SMPL's canonical y-up body stands up in the z-up world, facing -y."""
-  pose = np.zeros((24, 3), np.float32)
-  pose[0] = [np.pi / 2, 0, 0]
-  return pose
-
-
-def _walking_pose():
-  pose = _standing_pose()
-  names = body.SMPL_JOINT_NAMES
-  for joint, aa in (
-    ("left_hip", [-0.4, 0, 0]),
-    ("right_hip", [0.3, 0, 0]),
-    ("left_knee", [0.5, 0, 0]),
-    ("left_shoulder", [0, 0, -1.2]),
-    ("right_shoulder", [0, 0, 1.2]),
-    ("right_elbow", [0, -0.5, 0]),
-  ):
-    pose[names.index(joint)] = aa
-  return pose
-
-
-def body_report(
-  model: body.BodyModel, *, batch: int = WINDOW_BATCH, runs: int = 5, out=print
-) -> dict:
-  """Print and return a report on ``model``: geometry, mass, centre of mass and speed."""
-  t0 = time.perf_counter()
-  zero = jnp.zeros(model.num_betas)
-  v = np.asarray(model.v_template)
-  stature = float(np.ptp(v[:, 1]))
-  volume = float(body.mesh_volume(model, zero))
-  mass = volume * BODY_DENSITY
-  out(
-    f"body model {model.name!r}: {model.num_vertices} vertices, {model.faces.shape[0]} faces, "
-    f"{model.num_betas} betas, pose blend shapes: {'yes' if model.has_posedirs else 'no'}"
-  )
-  out(
-    f"  rest stature {stature:.3f} m, mesh volume {volume * 1000:.1f} L -> {mass:.1f} kg at "
-    f"{BODY_DENSITY:.0f} kg/m^3"
-  )
-  com_fn = jax.jit(body.center_of_mass)
-  joints_fn = jax.jit(body.joints_only)
-  report = {
-    "model": model.name,
-    "vertices": model.num_vertices,
-    "stature_m": stature,
-    "volume_m3": volume,
-    "mass_kg": mass,
-  }
-  for label, pose in (("standing", _standing_pose()), ("walking step", _walking_pose())):
-    pose = jnp.asarray(pose)
-    # Put the lowest vertex on the floor (z = 0), as a supported body stands.
-    lowest = float(jnp.min(body.forward(model, zero, pose).vertices[:, 2]))
-    transl = jnp.array([0.0, 0.0, -lowest])
-    com = np.asarray(com_fn(model, zero, pose, transl))
-    pelvis = np.asarray(joints_fn(model, zero, pose, transl))[0]
-    out(
-      f"  {label:>12}: centre of mass ({com[0]:+.3f}, {com[1]:+.3f}, {com[2]:.3f}) m "
-      f"({100 * com[2] / stature:.1f} % of stature), pelvis at {pelvis[2]:.3f} m"
-    )
-    report[f"com_{label.replace(' ', '_')}_m"] = com.tolist()
-  masses = np.asarray(body.segment_masses(model, zero, mass))
-  out(
-    "  segment masses (de Leva 1996): "
-    + ", ".join(
-      f"{n} {m_:.1f}" for n, m_ in zip(body.SEGMENT_NAMES, masses) if not n.startswith("right_")
-    )
-    + " kg (right side equal)"
-  )
-  t_setup = time.perf_counter() - t0
-
-  key = jax.random.split(jax.random.key(0), 2)
-  poses = jnp.asarray(_standing_pose()) + 0.3 * jax.random.normal(key[0], (batch, 24, 3))
-  betas = jax.random.normal(key[1], (batch, model.num_betas))
-
-  # The model and betas are arguments, not closed-over constants, so XLA does not fold them in.
-  def vertices_loss(p, m, b):
-    return jnp.mean(body.forward(m, b, p).vertices ** 2)
-
-  def joints_loss(p, m, b):
-    return jnp.mean(body.joints_only(m, b, p) ** 2)
-
-  t0 = time.perf_counter()
-  timings = {
-    name: _median_seconds(jax.jit(fn), poses, model, betas, runs=runs)
-    for name, fn in (
-      ("joints_only", joints_loss),
-      ("joints_only fwd+bwd", jax.value_and_grad(joints_loss)),
-      ("forward", vertices_loss),
-      ("forward fwd+bwd", jax.value_and_grad(vertices_loss)),
-    )
-  }
-  out(f"  speed at batch {batch} on {jax.devices()[0].platform} (median of {runs}):")
-  for name, sec in timings.items():
-    out(f"    {name:>20}: {sec * 1000:8.2f} ms  {batch / sec:12,.0f} frames/s")
-    report[f"{name.replace(' ', '_').replace('+', '_')}_frames_per_s"] = batch / sec
-  out(f"  phases: report {t_setup:.1f} s, speed {time.perf_counter() - t0:.1f} s")
-  return report
 
 
 def cmd_quickstart(args):
-  train.quickstart(size=args.size, workdir=args.workdir)
+  quickstart(size=args.size, workdir=args.workdir)
+
+
+def _prepared(path, workdir, config) -> str:
+  """``--data`` (or the config's data) as a prepared dataset: a raw root is prepared first."""
+  return train.prepare_if_raw(
+    path or config.data.path,
+    workdir,
+    body_model=train.load_body(config.body_model),
+    geometry=config.data.geometry,
+  )
 
 
 def cmd_train(args):
@@ -153,19 +50,24 @@ def cmd_train(args):
   else:
     config = train.load_config(args.config)
   config = train.apply_overrides(config, args.set)
-  summary = train.train(config, args.workdir, data=args.data, resume=args.resume)
-  final = summary["final"] or {}
+  train.initialize_distributed(config)
+  data = _prepared(args.data, args.workdir, config)
+  result = train.train(config, args.workdir, data=data, resume=args.resume)
+  final = result.final or {}
   shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
   print(
-    f"trained {summary['steps']} steps in {summary['seconds']:.1f} s -> {summary['workdir']}"
-    f" (best step {summary['best_step']})"
+    f"trained {result.steps} steps in {result.seconds:.1f} s -> {result.workdir}"
+    f" (best step {result.best_step})"
   )
   print("  " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
 
 
 def cmd_eval(args):
+  config = train.stored_config(args.workdir)
+  train.initialize_distributed(config)
+  data = _prepared(args.data, args.workdir, config) if args.data else None
   train.evaluate_workdir(
-    args.workdir, data=args.data, checkpoint=args.checkpoint, figures=not args.no_figures
+    args.workdir, data=data, checkpoint=args.checkpoint, figures=not args.no_figures
   )
 
 
@@ -253,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
   p = sub.add_parser("quickstart", help="the main job on the built-in defaults")
   p.add_argument(
     "--size",
-    choices=list(train.QUICKSTART_DATA),
+    choices=list(quickstart_experiment.SIZES),
     default="default",
     help="default: the README's run (<= 10 min on 2 cores); notebook: shorter; "
     "smoke: tiny models, a check that everything runs",

@@ -107,6 +107,12 @@ class MatGeometry:
     x0, y0 = self.origin
     return (x0, y0, x0 + self.cols * self.cell, y0 + self.rows * self.cell)
 
+  @property
+  def center(self) -> tuple[float, float]:
+    """World ``(x, y)`` of the mat's centre, metres."""
+    x0, y0, x1, y1 = self.bounds
+    return ((x0 + x1) / 2, (y0 + y1) / 2)
+
   def to_dict(self) -> dict:
     """Plain JSON-ready fields; ``get_geometry(d)`` rebuilds the geometry."""
     out = dataclasses.asdict(self)

@@ -47,10 +47,10 @@ def test_convert_smpl_round_trip_and_errors(tmp_path, builtin_model):
 
 
 def test_report_function_returns_figures(builtin_model):
-  from frappe_jax import cli
+  from frappe_jax.apps import body_report
 
   lines = []
-  report = cli.body_report(builtin_model, batch=2, runs=1, out=lines.append)
+  report = body_report(builtin_model, batch=2, runs=1, out=lines.append)
   assert report["vertices"] == builtin_model.num_vertices
   assert report["stature_m"] == pytest.approx(1.70, abs=1e-5)
   com = report["com_standing_m"]

@@ -1,4 +1,5 @@
-"""The import graph follows DESIGN.md §9: leaves, then middle modules, then train, then cli."""
+"""The import graph follows the layers: leaves, then middle modules, then train, then the apps and
+the CLI."""
 
 import ast
 import pathlib
@@ -16,7 +17,9 @@ ALLOWED = {
   **{leaf: set() for leaf in LEAVES},
   **{mid: set(LEAVES) for mid in MIDDLE},
   "train": LEAVES | MIDDLE | {"configs"},
-  "cli": LEAVES | MIDDLE | {"train", "configs"},
+  # Applications on top of training (the quickstart, reports), beside the CLI.
+  "apps": LEAVES | MIDDLE | {"train", "configs"},
+  "cli": LEAVES | MIDDLE | {"train", "apps", "configs"},
   # Configs name the models' and losses' defaults; they never reach data, metrics or training.
   "configs": LEAVES | {"models", "losses"},
 }

@@ -1,4 +1,4 @@
-"""``prepare`` (frappe_jax.data.prepare): prepared form, split, mean pose, model-mismatch rule."""
+"""``prepare`` (frappe_jax.data.convert): prepared form, split, mean pose, model-mismatch rule."""
 
 import json
 import os
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from test_motionpro import GEOMETRY, write_sequence  # the raw-layout writer (tests/ is on sys.path)
 
-from frappe_jax.body import matrix_to_axis_angle, mesh_volume
-from frappe_jax.data import BODY_DENSITY, body_model_sha256, prepare
+from frappe_jax.body import BODY_DENSITY, body_model_sha256, matrix_to_axis_angle, mesh_volume
+from frappe_jax.data import prepare
 
 # (subject, motion, frames, feature file): 7 participants, so the 5 : 1 rule makes P6 validation.
 LAYOUT = [

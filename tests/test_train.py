@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 
 from frappe_jax import body, mat, train
+from frappe_jax._log import read_log
 from frappe_jax.data import pipeline, prepare
 from frappe_jax.data.synthetic import generate_dataset
+from frappe_jax.train import checkpoints
 
 GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
 
@@ -51,7 +53,7 @@ def run(dataset, tmp_path_factory):
 
 def _batch(run, index=0):
   it = pipeline.make_train_iterator(run.dataset, batch_size=4, window=8, stride=8, seed=index)
-  return train.shard_batch(next(it), run.mesh, run.keys)
+  return train.shard_batch(next(it), run.mesh, run.batch_keys)
 
 
 def _leaves_equal(a, b):
@@ -141,9 +143,9 @@ def test_non_finite_loss_leaves_the_state_unchanged(run):
 def test_frozen_blocks_get_no_update(run):
   config = _config()
   config.optim.freeze = ("pressure_encoder",)
-  opt = train.make_optimizer(config.optim, 10, run.initial["params"])
+  opt = train.make_optimizer(config.optim, 10, run.untrained["params"])
   step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
-  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt, run.mesh)
+  state = train.create_state(jax.tree.map(jnp.copy, run.untrained), opt, run.mesh)
   before = jax.device_get(state)
   state, m = step(state, _batch(run), jax.random.key(0), run.body_model)
   after = jax.device_get(state)
@@ -158,7 +160,7 @@ def test_frozen_blocks_get_no_update(run):
   np.testing.assert_allclose(float(m["loss"]), float(full["loss"]), rtol=1e-6)
   config.optim.freeze = ("no_such_block",)
   with pytest.raises(ValueError, match="no_such_block"):
-    train.make_optimizer(config.optim, 10, run.initial["params"])
+    train.make_optimizer(config.optim, 10, run.untrained["params"])
 
 
 def test_schedules_and_plateau(run):
@@ -171,19 +173,19 @@ def test_schedules_and_plateau(run):
     plateau_patience=2,
     plateau_factor=0.5,
   )
-  opt = train.make_optimizer(config.optim, 20, run.initial["params"])
+  opt = train.make_optimizer(config.optim, 20, run.untrained["params"])
   sched = [float(opt.schedule(s)) for s in (0, 2, 4, 20)]
   np.testing.assert_allclose(sched, [0.0, 5e-3, 1e-2, 1e-3], rtol=1e-6, atol=1e-9)
   config.optim.schedule = "triangle"
   with pytest.raises(ValueError, match="optim.schedule"):
-    train.make_optimizer(config.optim, 20, run.initial["params"])
+    train.make_optimizer(config.optim, 20, run.untrained["params"])
   # Patience 2 counts evaluations, as torch's ReduceLROnPlateau: a flat validation loss (the first
   # call sets the best value) is tolerated twice and halves the scale at the third; an
   # improvement resets the count.
   # The logged learning rate is the one the update used: a skipped step does not advance the
   # schedule (its count lives in the optimizer state that the guard holds back).
   step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
-  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt, run.mesh)
+  state = train.create_state(jax.tree.map(jnp.copy, run.untrained), opt, run.mesh)
   batch = dict(_batch(run))
   bad = dict(batch, transl=batch["transl"].at[0, 0, 0].set(jnp.nan))
   lrs = []
@@ -191,7 +193,7 @@ def test_schedules_and_plateau(run):
     state, m = step(state, b, jax.random.key(0), run.body_model)
     lrs.append(float(m["lr"]))
   np.testing.assert_allclose(lrs, [0.0, 0.0, 2.5e-3], atol=1e-9)
-  state = train.create_state(jax.tree.map(jnp.copy, run.initial), opt)
+  state = train.create_state(jax.tree.map(jnp.copy, run.untrained), opt)
   scales = []
   for value in (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5):
     state = train.plateau_update(state, opt, value)
@@ -264,13 +266,13 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
     p1 = np.asarray(
       body.joints_only(builtin_model, betas, jnp.asarray(b1.rotmat[k]), jnp.asarray(b1.transl[k]))
     )[:, 0]
-    centre = np.broadcast_to(train.mat_center(GEOMETRY), (info.length, 2))
+    centre = np.broadcast_to(np.array(GEOMETRY.center), (info.length, 2))
     np.testing.assert_allclose(p1[:, :2], centre, atol=1e-5)
     press = dataset.array("pressure")[info.offset : info.offset + info.length].astype(np.float64)
     centres = np.asarray(mat.cell_centers(GEOMETRY))[..., :2]  # (H, W, 2) world xy of each cell
     total = press.sum((1, 2))
     cop = np.einsum("thw,hwc->tc", press, centres) / np.maximum(total, 1e-12)[:, None]
-    cop = np.where(total[:, None] > 0, cop, train.mat_center(GEOMETRY))
+    cop = np.where(total[:, None] > 0, cop, np.array(GEOMETRY.center))
     p3 = np.asarray(
       body.joints_only(builtin_model, betas, jnp.asarray(b3.rotmat[k]), jnp.asarray(b3.transl[k]))
     )[:, 0]
@@ -284,11 +286,11 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
     train.compare(run, {}, baselines=("B4",))
 
 
-def _params_of(workdir, run, checkpoint="latest"):
-  variables, step = train.restore_variables(
-    train.build_run(train.stored_config(workdir), workdir), checkpoint
-  )
-  return jax.device_get(variables), step
+def _final_state(workdir):
+  """The full TrainState of a work directory's latest checkpoint."""
+  run = train.build_run(train.stored_config(workdir), workdir)
+  with checkpoints.open_checkpoints(run) as c:
+    return jax.device_get(c.restore(c.latest_step(), checkpoints.abstract_state(run)))
 
 
 def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset, tmp_path):
@@ -297,7 +299,7 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   parted = tmp_path / "parted"
   # Stopped between two evaluations (step 3 of eval_every 2), as an interruption would be.
   first = train.train(config, parted, data=dataset.path, progress=False, stop_after=3)
-  assert first["steps"] == 3
+  assert first.steps == 3
   stored = (parted / "config.json").read_text()
   with pytest.raises(ValueError, match="--resume"):
     train.train(config, parted, data=dataset.path, progress=False)
@@ -311,13 +313,13 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   junk.mkdir()
   (junk / "_CHECKPOINT_METADATA").write_text("{")
   second = train.train(config, parted, data=dataset.path, progress=False, resume=True)
-  assert second["steps"] == 6
-  a, b = jax.device_get(straight["state"]), jax.device_get(second["state"])
+  assert second.steps == 6 and straight.steps == 6
+  a, b = _final_state(tmp_path / "straight"), _final_state(parted)
   for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
     assert _leaves_equal(getattr(a, field), getattr(b, field)), field
   # Logs: the resumed run's records continue the first one's, nothing doubled.
-  steps = [(r["kind"], r["step"]) for r in train.read_log(parted / "log.jsonl")]
-  straight_log = train.read_log(tmp_path / "straight" / "log.jsonl")
+  steps = [(r["kind"], r["step"]) for r in read_log(parted / "log.jsonl")]
+  straight_log = read_log(tmp_path / "straight" / "log.jsonl")
   assert steps == [(r["kind"], r["step"]) for r in straight_log]
   assert [s for k, s in steps if k == "train"] == [1, 2, 3, 4, 5, 6]
   assert [s for k, s in steps if k == "eval"] == [2, 4, 6]
@@ -328,7 +330,7 @@ def test_log_schema(dataset, tmp_path):
   summary = train.train(
     _config(num_steps=2, eval_every=2), tmp_path, data=dataset.path, progress=False
   )
-  records = train.read_log(tmp_path / "log.jsonl")
+  records = read_log(tmp_path / "log.jsonl")
   kinds = [r["kind"] for r in records]
   assert kinds == ["train", "train", "eval"]
   tr, ev = records[1], records[2]
@@ -349,11 +351,11 @@ def test_log_schema(dataset, tmp_path):
     assert key in tr, key
   for key in ("val/loss", "val/mpjpe", "val/gtraj", "val/pa_mpjpe", "lr_scale"):
     assert key in ev, key
-  assert ev == summary["final"]
+  assert ev == summary.final
   assert json.loads((tmp_path / "config.json").read_text())["train"]["num_steps"] == 2
   (tmp_path / "bad.jsonl").write_text('{"kind": "train", "step": 1}\nnot json\n')
   with pytest.raises(ValueError, match="bad.jsonl:2"):
-    train.read_log(tmp_path / "bad.jsonl")
+    read_log(tmp_path / "bad.jsonl")
 
 
 def test_evaluation_settings_are_checked_before_training(dataset, tmp_path):

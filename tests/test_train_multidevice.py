@@ -19,6 +19,7 @@ from frappe_jax import _env
 _env.apply_speed_settings()
 import jax, jax.numpy as jnp, numpy as np
 from frappe_jax import train
+from frappe_jax.train.step import replicated
 from frappe_jax.body import builtin_body_model
 from frappe_jax.configs import smoke
 from frappe_jax.data import pipeline
@@ -43,7 +44,7 @@ for n in (1, 8):
                                                   jax.random.key(2), body_model,
                                                   loss_config=loss_config)[0]))
   grads = [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(jax.device_get(grad(
-    jax.device_put(variables["params"], train.replicated(mesh)))))]
+    jax.device_put(variables["params"], replicated(mesh)))))]
   losses = []
   for i in range(3):
     state, m = step(state, train.shard_batch(batch, mesh), jax.random.key(1), body_model)

@@ -7,8 +7,9 @@ the interleaved layout; arrays take arbitrary leading dims.
 
 from .alignment import align, kabsch_rotation, similarity_transform
 from .builtin import builtin_body_model
-from .io import load_body_model, save_body_model
+from .io import body_model_sha256, load_body_model, save_body_model
 from .mass import (
+  BODY_DENSITY,
   SEGMENT_NAMES,
   center_of_mass,
   center_of_mass_from_vertices,

@@ -8,6 +8,7 @@ strings stored as 0-d arrays) are ignored. Our own ``.npz`` (``save_body_model``
 seven keys plus the model's name, landmark and foot vertex ids and a format version.
 """
 
+import hashlib
 import os
 
 import numpy as np
@@ -204,3 +205,26 @@ def save_body_model(model: BodyModel, path) -> None:
     if ids is not None:
       arrays[key] = np.asarray(ids, dtype=np.int64)
   atomic_write(target, lambda f: np.savez_compressed(f, **arrays))
+
+
+_MODEL_FIELDS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "faces")
+
+
+def body_model_sha256(model: BodyModel) -> str:
+  """Hex sha256 identifying a body model by its arrays (not its name).
+
+  Covers each of ``v_template``, ``shapedirs``, ``posedirs``, ``J_regressor``, ``weights``,
+  ``faces`` (name, little-endian dtype, shape, then the C-order bytes) and the parents, so two
+  models agree exactly when they pose every body identically. The generator records this in
+  ``frappe_synthetic.json``.
+  """
+  if not isinstance(model, BodyModel):
+    raise TypeError(f"model must be a BodyModel, got {type(model).__name__}")
+  h = hashlib.sha256()
+  for field in _MODEL_FIELDS:
+    a = np.asarray(getattr(model, field))
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    h.update(f"{field}:{a.dtype.str}:{a.shape};".encode())
+    h.update(a.tobytes())
+  h.update(f"parents:{tuple(int(p) for p in model.parents)}".encode())
+  return h.hexdigest()

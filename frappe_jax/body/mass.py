@@ -12,6 +12,10 @@ import numpy as np
 
 from . import model as body_model
 
+# kg/m^3: a body's mass is its mesh volume times this where no mass is recorded (the generator's
+# subjects, prepared subjects without subject.json).
+BODY_DENSITY = 1010.0
+
 SEGMENT_NAMES = (
   "head",
   "upper_trunk",

@@ -4,6 +4,7 @@
 ``prepare`` converts it once into the memory-mappable prepared form of interfaces.md.
 """
 
+from .convert import prepare
 from .motionpro import (
   CONTACT_JOINTS,
   REPAIRS,
@@ -13,4 +14,3 @@ from .motionpro import (
   read_sequence,
   split_subjects,
 )
-from .prepare import BODY_DENSITY, body_model_sha256, prepare

@@ -150,8 +150,7 @@ def _tilt(base, target, geometry):
   ``(cells, 6)`` monomials ``[1, x, y, x^2, xy, y^2]`` of cell centres relative to the mat centre.
   """
   c = base.shape[0]
-  x0, y0, x1, y1 = geometry.bounds
-  mid = jnp.array([(x0 + x1) / 2, (y0 + y1) / 2], jnp.float32)
+  mid = jnp.array(geometry.center, jnp.float32)
   x = mat.cell_centers(geometry)[..., :2].reshape(-1, 2) - mid  # (N, 2)
   mono = jnp.stack(
     [jnp.ones(x.shape[0]), x[:, 0], x[:, 1], x[:, 0] ** 2, x[:, 0] * x[:, 1], x[:, 1] ** 2], -1

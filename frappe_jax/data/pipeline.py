@@ -1,6 +1,6 @@
 """The input pipeline: windows of a prepared dataset as the batches of DESIGN.md §2.3 (Grain).
 
-A prepared dataset (written by ``frappe_jax.data.prepare``) is a directory of ``.npy`` arrays with
+A prepared dataset (written by ``frappe_jax.data.prepare``, module ``data/convert.py``) is a directory of ``.npy`` arrays with
 one row per frame (``pressure``, ``theta``, ``transl``, ``joints``, ``contact``, optional
 ``image_features`` and ``frames``) or per sequence (``betas``, ``mass``, ``cam_R``, ``cam_T``), and
 an ``index.json`` saying which rows belong to which sequence. Everything is read through

@@ -40,13 +40,11 @@ from frappe_jax._files import atomic_write_bytes
 from frappe_jax.data import physics
 from frappe_jax.data.motionpro import CONTACT_JOINTS
 from frappe_jax.data.motions import FREE, MOTIONS
-from frappe_jax.data.prepare import body_model_sha256
 from frappe_jax.render import camera as camera_lib
 from frappe_jax.render import encode, encoder_params, rasterize
 
 GENERATOR_VERSION = "1.0"
 FPS = 30
-DENSITY = 1010.0  # kg/m^3, body density that turns mesh volume into mass
 STATURE_RANGE = (1.57, 1.85)  # m (the paper's participants)
 BMI_RANGE = (18.5, 31.5)  # kg/m^2
 MASS_RANGE = (44.0, 108.0)  # kg
@@ -75,7 +73,7 @@ def _shape_measures(model, betas):
   return jnp.max(v[..., 1], -1) - jnp.min(v[..., 1], -1), body.mesh_volume(model, betas)
 
 
-def subject_betas(model, stature, mass, *, density=DENSITY):
+def subject_betas(model, stature, mass, *, density=body.BODY_DENSITY):
   """Betas whose rest mesh has ``stature`` (m) and ``volume x density = mass`` (kg).
 
   beta0 sets the stature (on the built-in model it is linear: +-1 = +-7 cm, solved by a secant
@@ -267,8 +265,7 @@ def generate_sequence(
   pin_rel = np.stack([joints_rel[:, list(j), :2].mean(1) for j in _PIN_JOINTS], 1)
   xy = _place_xy(traj["stance"], air, traj["root_xy"], pin_rel, com_rel[:, :2])
   lo, hi = (lo_xy + xy).min(0), (hi_xy + xy).max(0)
-  x0, y0, x1, y1 = geometry.bounds
-  xy = xy + (np.array([(x0 + x1) / 2, (y0 + y1) / 2]) - (lo + hi) / 2)
+  xy = xy + (np.array(geometry.center) - (lo + hi) / 2)
   transl = np.concatenate([xy, root_z[:, None]], -1)
   com = com_rel + transl
   force, zmp = physics.ground_reaction(com, subject.mass, dt, air)
@@ -494,7 +491,7 @@ def generate_dataset(
     "generator_version": GENERATOR_VERSION,
     "seed": int(seed),
     "fps": FPS,
-    "body_model": {"name": model.name, "sha256": body_model_sha256(model)},
+    "body_model": {"name": model.name, "sha256": body.body_model_sha256(model)},
     "geometry": geometry.to_dict(),
     "calibration": physics.CALIBRATION,
     "sensor": {
@@ -505,7 +502,7 @@ def generate_dataset(
       "dead_cell_fraction": dead_cell_fraction,
     },
     "camera": camera_json,
-    "density": DENSITY,
+    "density": body.BODY_DENSITY,
     "seconds": float(seconds),
     "frames": bool(frames),
     "features": features,

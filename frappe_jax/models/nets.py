@@ -13,6 +13,7 @@ the regressor; ``fusion="concat"`` replaces FCAM by ``Dense(D)([pressure, image]
 ``temporal="shared"`` runs one LSAM on both streams.
 """
 
+import dataclasses
 import math
 
 import flax.linen as nn
@@ -102,15 +103,23 @@ def _as_tuple(x):
 def model_config(
   size: str = "small", kind: str = "pressure", **overrides
 ) -> ml_collections.ConfigDict:
-  """The model config for a size and kind; ``overrides`` replace any field (ablations included).
+  """The model config for a size and kind: the one place the models' hyper-parameters live.
 
-  Fields: ``kind`` ("pressure" | "frappe"), ``size``, ``encoder_width``, ``feature_dim`` (D),
-  ``gru_hidden`` (D / 2), ``num_heads``, ``regressor_hidden``, ``regressor_iterations`` (3),
-  ``dropout`` (0.5), ``fcam_ff_dim``, ``pressure_scale`` (1/255: uint8 counts -> [0, 1]),
-  ``use_lsam`` (True), ``fusion`` ("fcam" | "concat"), ``temporal`` ("separate" | "shared"),
-  ``image_encoder_seed`` / ``image_encoder_features`` (the frozen encoder of
-  ``frappe_jax.render.encoder`` for frames; match the generator's), ``init_pose6d`` /
-  ``init_transl`` (None: the fallback; fill them with ``load_mean_pose``).
+  ``overrides`` replace any field (ablations included); ``build_model`` turns the config into
+  modules, which have no defaults of their own. Fields:
+
+  - ``kind``: "pressure" (PressureNet) or "frappe"; ``size``: the name of the ``SIZES`` row.
+  - ``encoder_width`` (ResNet-18 stage-1 channels), ``feature_dim`` (D), ``gru_hidden`` (per
+    direction; D / 2 so LSAM's residual adds), ``num_heads``, ``regressor_hidden``,
+    ``fcam_ff_dim`` (FCAM's feed-forward width): from ``SIZES[size]``.
+  - ``regressor_iterations`` (3), ``dropout`` (0.5), ``pressure_scale`` (1/255: uint8 counts ->
+    [0, 1]).
+  - Ablations (paper Table 5): ``use_lsam`` (True), ``fusion`` ("fcam" | "concat"),
+    ``temporal`` ("separate" | "shared": one LSAM on both streams).
+  - ``image_encoder_seed`` / ``image_encoder_features``: the frozen encoder of
+    ``frappe_jax.render.encoder`` for frames (match the generator's).
+  - ``init_pose6d`` ``(24, 6)`` / ``init_transl`` ``(3,)``: the regressor's starting point as
+    nested tuples (None: ``fallback_init``; a run fills them with the training-set mean pose).
   """
   if size not in SIZES:
     raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
@@ -129,8 +138,8 @@ def model_config(
       temporal="separate",
       image_encoder_seed=0,
       image_encoder_features=256,
-      init_pose6d=None,
-      init_transl=None,
+      init_pose6d=ml_collections.config_dict.placeholder(tuple),
+      init_transl=ml_collections.config_dict.placeholder(tuple),
     )
   )
   unknown = set(overrides) - set(config.keys())
@@ -138,72 +147,43 @@ def model_config(
     raise ValueError(
       f"unknown model config fields {sorted(unknown)}; known: {sorted(config.keys())}"
     )
-  # None-valued fields are typed on first assignment; unlock that for the init pose.
-  with config.ignore_type():
-    config.update(overrides)
+  config.update(overrides)
   return config
 
 
-def _modules_kwargs(config):
-  """Validated module attributes from a config."""
-  kind, fusion, temporal = config.kind, config.fusion, config.temporal
-  if kind not in KINDS:
-    raise ValueError(f"config.kind must be one of {KINDS}, got {kind!r}")
-  if fusion not in FUSIONS:
-    raise ValueError(f"config.fusion must be one of {FUSIONS}, got {fusion!r}")
-  if temporal not in TEMPORALS:
-    raise ValueError(f"config.temporal must be one of {TEMPORALS}, got {temporal!r}")
-  d = int(config.feature_dim)
+def _check(config) -> None:
+  """The constraints between a model config's fields (types are the config's own)."""
+  for field, choices in (("kind", KINDS), ("fusion", FUSIONS), ("temporal", TEMPORALS)):
+    if config[field] not in choices:
+      raise ValueError(f"model.{field} must be one of {choices}, got {config[field]!r}")
+  d = config.feature_dim
   if config.use_lsam and d != 2 * config.gru_hidden:
     raise ValueError(
-      f"config.feature_dim ({d}) must be 2 * gru_hidden ({config.gru_hidden}) for LSAM's residual"
+      f"model.feature_dim ({d}) must be 2 * gru_hidden ({config.gru_hidden}) for LSAM's residual"
     )
   if d % config.num_heads:
-    raise ValueError(f"config.feature_dim ({d}) must divide by num_heads ({config.num_heads})")
-  default_pose, default_transl = fallback_init()
-  pose = (
-    default_pose
-    if config.init_pose6d is None
-    else _as_tuple(np.asarray(config.init_pose6d, np.float64))
-  )
-  transl = (
-    default_transl
-    if config.init_transl is None
-    else _as_tuple(np.asarray(config.init_transl, np.float64))
-  )
-  if np.shape(pose) != (NUM_JOINTS, 6) or np.shape(transl) != (3,):
-    raise ValueError(
-      f"config.init_pose6d must be (24, 6) and init_transl (3,), "
-      f"got {np.shape(pose)} and {np.shape(transl)}"
-    )
-  kwargs = {
-    "encoder_width": int(config.encoder_width),
-    "feature_dim": d,
-    "gru_hidden": int(config.gru_hidden),
-    "num_heads": int(config.num_heads),
-    "regressor_hidden": int(config.regressor_hidden),
-    "regressor_iterations": int(config.regressor_iterations),
-    "dropout": float(config.dropout),
-    "pressure_scale": float(config.pressure_scale),
-    "use_lsam": bool(config.use_lsam),
-    "init_pose6d": pose,
-    "init_transl": transl,
-  }
-  if kind == "frappe":
-    kwargs.update(
-      fusion=fusion,
-      temporal=temporal,
-      fcam_ff_dim=int(config.fcam_ff_dim),
-      image_encoder_seed=int(config.image_encoder_seed),
-      image_encoder_features=int(config.image_encoder_features),
-    )
-  return kwargs
+    raise ValueError(f"model.feature_dim ({d}) must divide by num_heads ({config.num_heads})")
+  for field, shape in (("init_pose6d", (NUM_JOINTS, 6)), ("init_transl", (3,))):
+    if config[field] is not None and np.shape(config[field]) != shape:
+      raise ValueError(f"model.{field} must be {shape}, got {np.shape(config[field])}")
 
 
 def build_model(config) -> nn.Module:
-  """``PressureNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config`` config."""
-  kwargs = _modules_kwargs(config)
-  return FRAPPE(**kwargs) if config.kind == "frappe" else PressureNet(**kwargs)
+  """``PressureNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config`` config.
+
+  Every module attribute is the config field of the same name; ``init_pose6d`` / ``init_transl``
+  left None take ``fallback_init()``.
+  """
+  _check(config)
+  cls = FRAPPE if config.kind == "frappe" else PressureNet
+  default_pose, default_transl = fallback_init()
+  values = {
+    **config,
+    "init_pose6d": _as_tuple(default_pose if config.init_pose6d is None else config.init_pose6d),
+    "init_transl": _as_tuple(default_transl if config.init_transl is None else config.init_transl),
+  }
+  names = [f.name for f in dataclasses.fields(cls) if f.name not in ("parent", "name")]
+  return cls(**{name: values[name] for name in names})
 
 
 def _outputs(pose6d, transl):
@@ -218,15 +198,15 @@ class PressureNet(nn.Module):
 
   init_pose6d: tuple
   init_transl: tuple
-  encoder_width: int = 8
-  feature_dim: int = 64
-  gru_hidden: int = 32
-  num_heads: int = 2
-  regressor_hidden: int = 128
-  regressor_iterations: int = 3
-  dropout: float = 0.5
-  pressure_scale: float = 1.0 / 255.0
-  use_lsam: bool = True
+  encoder_width: int
+  feature_dim: int
+  gru_hidden: int
+  num_heads: int
+  regressor_hidden: int
+  regressor_iterations: int
+  dropout: float
+  pressure_scale: float
+  use_lsam: bool
 
   def setup(self):
     self.pressure_encoder = PressureEncoder(
@@ -271,11 +251,11 @@ class FRAPPE(PressureNet):
   ``image_encoder_features``, are no parameters of this model and get no gradient).
   """
 
-  fusion: str = "fcam"
-  temporal: str = "separate"
-  fcam_ff_dim: int = 64
-  image_encoder_seed: int = 0
-  image_encoder_features: int = 256
+  fusion: str
+  temporal: str
+  fcam_ff_dim: int
+  image_encoder_seed: int
+  image_encoder_features: int
 
   def setup(self):
     super().setup()

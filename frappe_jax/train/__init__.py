@@ -1,65 +1,39 @@
-"""Training and evaluation: the jitted step, stitched evaluation, baselines, checkpoints, logs.
+"""Training and evaluation of a run (the top layer below the apps and the CLI).
 
-Modules: ``config`` (configs by name or file, overrides), ``step`` (TrainState, the optimizer, the
-jitted train step, meshes), ``evaluation`` (stitched predictions, baselines, reports), ``logs``
-(JSONL + TensorBoard, progress bar), ``runs`` (``train``, ``evaluate_workdir``, ``quickstart``).
+Data flows one way: config -> pipeline -> model -> losses -> train_step -> metrics. Modules, in
+the order a run uses them:
 
-The top layer below the CLI (DESIGN.md §9): config -> pipeline -> model -> losses -> train_step
--> metrics. Everything here runs unchanged on one CPU, on every device of one host (data
-parallel: the batch is sharded over a one-axis mesh, parameters are replicated) and on several
-hosts (``config.distributed``: ``jax.distributed.initialize``, one Grain shard per process).
+- ``config``: experiment configs by name or ``.py`` file, type-checked overrides, ``config.json``.
+- ``step``: ``TrainState``, the optimizer, the one jitted ``train_step``, meshes and sharding.
+- ``stitch``: the evaluation step, sliding windows over whole sequences, per-frame stitching.
+- ``run``: ``build_run`` (data, body model, model, compiled steps; no side effects) and the
+  explicit ``prepare_if_raw`` / ``initialize_distributed``.
+- ``checkpoints``: orbax checkpoints of a work directory (latest + best, exact resume).
+- ``report``: baselines B1-B3, metric tables, ``compare``, ``evaluate_workdir`` (``frappe-jax eval``).
+- ``logs``: ``log.jsonl`` + TensorBoard, the progress bar.
+- ``loop``: ``train`` -> ``TrainResult`` (the work-directory layout is in its docstring).
 
-A run's work directory::
-
-  config.json          the resolved config (``--resume`` reads it back)
-  checkpoints/<step>/  orbax: the TrainState and the Grain iterator state, latest + best
-  log.jsonl            one JSON object per line (schema: ``RunLog``)
-  tensorboard/         TensorBoard event files (the same scalars)
-  eval/                ``frappe-jax eval``: report.json, report.md and the PNGs of ``viz``
+Everything runs unchanged on one CPU, on every device of one host (data parallel: the batch is
+sharded over a one-axis mesh, parameters are replicated) and on several hosts
+(``config.distributed``).
 """
 
-from frappe_jax._log import read_log
-
-from .config import (
-  apply_overrides,
-  config_names,
-  load_config,
-  resolve_config,
-  save_config,
-  stored_config,
-)
-from .evaluation import (
-  SequencePredictions,
+from .checkpoints import Checkpoints, restore_variables, variables_of
+from .config import apply_overrides, config_names, load_config, save_config, stored_config
+from .logs import RunLog
+from .loop import TrainResult, train
+from .report import (
+  BASELINE_LABELS,
   baseline_predictions,
-  flat_metrics,
-  make_eval_step,
-  mat_center,
-  owner_starts,
-  predict_split,
-  report_of,
-  sequence_rows,
-  targets,
-)
-from .logs import Progress, RunLog
-from .runs import (
-  QUICKSTART_DATA,
-  QUICKSTART_GEOMETRY,
-  QUICKSTART_TARGET,
-  Run,
-  build_run,
+  baseline_reports,
   compare,
   evaluate_workdir,
-  load_body,
-  model_for,
-  open_dataset,
-  quickstart,
-  restore_variables,
-  train,
+  flat_metrics,
+  report_of,
+  targets,
 )
+from .run import Run, build_run, initialize_distributed, load_body, prepare_if_raw
 from .step import (
-  DATA_AXIS,
-  LOSS_FIELDS,
-  Optimizer,
   TrainState,
   create_state,
   data_mesh,
@@ -68,26 +42,21 @@ from .step import (
   make_optimizer,
   make_train_step,
   plateau_update,
-  replicated,
   shard_batch,
-  shard_global_batch,
-  step_keys,
 )
+from .stitch import SequencePredictions, owner_starts, predict_split
 
 __all__ = [
-  "DATA_AXIS",
-  "LOSS_FIELDS",
-  "QUICKSTART_DATA",
-  "QUICKSTART_GEOMETRY",
-  "QUICKSTART_TARGET",
-  "Optimizer",
-  "Progress",
+  "BASELINE_LABELS",
+  "Checkpoints",
   "Run",
   "RunLog",
   "SequencePredictions",
+  "TrainResult",
   "TrainState",
   "apply_overrides",
   "baseline_predictions",
+  "baseline_reports",
   "build_run",
   "compare",
   "config_names",
@@ -96,30 +65,22 @@ __all__ = [
   "evaluate_workdir",
   "flat_metrics",
   "init_variables",
+  "initialize_distributed",
   "load_body",
   "load_config",
   "loss_fn",
-  "make_eval_step",
   "make_optimizer",
   "make_train_step",
-  "mat_center",
-  "model_for",
-  "open_dataset",
   "owner_starts",
   "plateau_update",
   "predict_split",
-  "quickstart",
-  "read_log",
-  "replicated",
+  "prepare_if_raw",
   "report_of",
-  "resolve_config",
   "restore_variables",
   "save_config",
-  "sequence_rows",
   "shard_batch",
-  "shard_global_batch",
-  "step_keys",
   "stored_config",
   "targets",
   "train",
+  "variables_of",
 ]

@@ -2,6 +2,7 @@
 ``config.json``."""
 
 import ast
+import copy
 import importlib
 import importlib.util
 import json
@@ -58,9 +59,10 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides) -> ml_collecti
   """``["train.num_steps=10", "optim.learning_rate=1e-3", ...]`` applied to a copy of config.
 
   Values are Python literals (``10``, ``1e-3``, ``"fcam"``, ``(1, 2)``, ``None``); anything else is
-  taken as a string. The field must exist.
+  taken as a string. The field must exist and the value must fit its type (``set_field``), so
+  downstream code reads typed values.
   """
-  config = ml_collections.ConfigDict(config.to_dict())
+  config = copy.deepcopy(config)
   for item in overrides or ():
     key, sep, text = item.partition("=")
     if not sep:
@@ -69,22 +71,65 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides) -> ml_collecti
       value = ast.literal_eval(text)
     except (ValueError, SyntaxError):
       value = text
-    *path, leaf = key.split(".")
-    parent = config
-    for part in path:
-      if not isinstance(parent, ml_collections.ConfigDict) or part not in parent:
-        raise ValueError(f"override {item!r}: no config field {part!r} (in {key!r})")
-      parent = parent[part]
-    if leaf not in parent:
-      raise ValueError(f"override {item!r}: no config field {key!r}")
-    with parent.ignore_type():
-      parent[leaf] = value
+    set_field(config, key, value, where=f"override {item!r}")
   return config
+
+
+def set_field(config: ml_collections.ConfigDict, key: str, value, *, where: str) -> None:
+  """Assign ``config.<key> = value`` keeping the field's type.
+
+  An int is accepted for a float field, a list for a tuple field (nested lists become nested
+  tuples) and ``"nan"`` / ``"inf"`` for a float field; None only where the field may be None (a
+  placeholder, or a field that holds None). A bool is never taken for a number.
+
+  Raises:
+    ValueError: naming ``where`` and the field when it does not exist, is a section, or the value
+      does not fit its type.
+  """
+  *path, leaf = key.split(".")
+  parent = config
+  for i, part in enumerate(path):
+    if not isinstance(parent, ml_collections.ConfigDict) or part not in parent:
+      raise ValueError(f"{where}: no config field {'.'.join(path[: i + 1])!r} (in {key!r})")
+    parent = parent[part]
+  if not isinstance(parent, ml_collections.ConfigDict) or leaf not in parent:
+    raise ValueError(f"{where}: no config field {key!r}")
+  current, kind = parent[leaf], parent.get_type(leaf)
+  if isinstance(current, ml_collections.ConfigDict):
+    raise ValueError(
+      f"{where}: {key!r} is a section; set one of its fields ({', '.join(sorted(current))}), "
+      f"e.g. {key}.{sorted(current)[0]}=..."
+    )
+  if value is None:
+    nullable = current is None or isinstance(
+      parent._fields.get(leaf), ml_collections.FieldReference
+    )
+    if not nullable:
+      raise ValueError(f"{where}: {key} cannot be None (it is a {kind.__name__})")
+  elif kind is float and isinstance(value, str):
+    try:
+      value = float(value)
+    except ValueError:
+      raise ValueError(f"{where}: {key} must be a number, got {value!r}") from None
+  elif kind in (int, float) and isinstance(value, bool):
+    raise ValueError(f"{where}: {key} must be a {kind.__name__}, got the bool {value}")
+  elif kind is tuple and isinstance(value, (list, tuple)):
+    value = _as_tuples(value)
+  try:
+    parent[leaf] = value
+  except TypeError:
+    raise ValueError(
+      f"{where}: {key} must be a {kind.__name__}, got {type(value).__name__} {value!r}"
+    ) from None
+
+
+def _as_tuples(x):
+  return tuple(_as_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
 def resolve_config(config, data_path=None) -> ml_collections.ConfigDict:
   """A copy of ``config`` with ``data.path`` replaced by ``data_path`` (when given), absolute."""
-  resolved = ml_collections.ConfigDict(config.to_dict())
+  resolved = copy.deepcopy(config)
   path = data_path or resolved.data.path
   resolved.data.path = os.path.abspath(path) if path else path
   return resolved
@@ -99,12 +144,38 @@ def save_config(config, workdir) -> None:
 
 
 def stored_config(workdir) -> ml_collections.ConfigDict:
-  """The ``config.json`` a run wrote into ``workdir``."""
+  """The ``config.json`` a run wrote into ``workdir``, with the types of the full config.
+
+  JSON keeps no tuples and no field types, so the values are set into ``base_config`` of the
+  stored model kind and size (fields it does not know are kept as read).
+  """
+  from frappe_jax.configs._base import base_config
+
   path = os.path.join(workdir, "config.json")
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{workdir!r} holds no config.json: not a frappe-jax work directory")
   with open(path, encoding="utf-8") as f:
     try:
-      return ml_collections.ConfigDict(json.load(f))
+      raw = json.load(f)
     except json.JSONDecodeError as e:
       raise ValueError(f"{path}: not valid JSON ({e})") from None
+  if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
+    raise ValueError(f"{path}: not a frappe-jax config (no 'model' section)")
+  model = raw["model"]
+  try:
+    config = base_config(model.get("kind", "frappe"), model.get("size", "published"))
+  except ValueError as e:
+    raise ValueError(f"{path}: {e}") from None
+  _merge(config, raw, "", path)
+  return config
+
+
+def _merge(config, raw: dict, prefix: str, path: str) -> None:
+  for key, value in raw.items():
+    if key not in config:
+      with config.unlocked():
+        config[key] = value
+    elif isinstance(config[key], ml_collections.ConfigDict) and isinstance(value, dict):
+      _merge(config[key], value, f"{prefix}{key}.", path)
+    else:
+      set_field(config, key, value, where=f"{path}: field {prefix}{key}")

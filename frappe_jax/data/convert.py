@@ -1,4 +1,4 @@
-"""``frappe-jax prepare``: convert a raw dataset once into memory-mappable arrays with an index.
+"""``prepare`` (``frappe-jax prepare``): convert a raw dataset once into memory-mappable arrays with an index.
 
 The prepared form (interfaces.md) holds per-frame arrays (``pressure.npy``, ``theta.npy``,
 ``transl.npy``, ``joints.npy``, ``contact.npy``, optional ``image_features.npy`` and
@@ -23,7 +23,6 @@ its ``index.json`` is removed just before the first rename and the new one is wr
 an index never describes other arrays than its own.
 """
 
-import hashlib
 import json
 import os
 import pathlib
@@ -38,39 +37,22 @@ import numpy as np
 
 from .. import mat
 from .._files import fsync_dir
-from ..body import BodyModel, axis_angle_to_matrix, joints_only, mesh_volume
+from ..body import (
+  BODY_DENSITY,
+  BodyModel,
+  axis_angle_to_matrix,
+  body_model_sha256,
+  joints_only,
+  mesh_volume,
+)
 from ..body.builtin import NAME as BUILTIN_NAME
 from .motionpro import NUM_BETAS, find_sequences, read_json_object, read_sequence, split_subjects
+from .pipeline import FORMAT, VERSION
 
-__all__ = ["BODY_DENSITY", "FORMAT", "VERSION", "body_model_sha256", "prepare"]
+__all__ = ["FORMAT", "VERSION", "prepare"]
 
-FORMAT = "frappe_prepared"
-VERSION = 1
-# kg/m^3: the mass of a subject without subject.json is its mesh volume times this (DESIGN.md §13).
-BODY_DENSITY = 1010.0
-_MODEL_FIELDS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "faces")
 _HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) + padded dict
 _OPTIONAL = ("image_features", "frames")
-
-
-def body_model_sha256(model: BodyModel) -> str:
-  """Hex sha256 identifying a body model by its arrays (not its name).
-
-  Covers each of ``v_template``, ``shapedirs``, ``posedirs``, ``J_regressor``, ``weights``,
-  ``faces`` (name, little-endian dtype, shape, then the C-order bytes) and the parents, so two
-  models agree exactly when they pose every body identically. The generator records this in
-  ``frappe_synthetic.json``.
-  """
-  if not isinstance(model, BodyModel):
-    raise TypeError(f"model must be a BodyModel, got {type(model).__name__}")
-  h = hashlib.sha256()
-  for field in _MODEL_FIELDS:
-    a = np.asarray(getattr(model, field))
-    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
-    h.update(f"{field}:{a.dtype.str}:{a.shape};".encode())
-    h.update(a.tobytes())
-  h.update(f"parents:{tuple(int(p) for p in model.parents)}".encode())
-  return h.hexdigest()
 
 
 # --------------------------------------------------------------------------- atomic files

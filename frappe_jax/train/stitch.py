@@ -1,5 +1,9 @@
-"""Evaluation over whole sequences: sliding windows stitched per frame, the baselines B1-B3 and
-the metric tables of ``frappe_jax.metrics``."""
+"""Whole sequences from windows: the evaluation step, sliding windows and per-frame stitching.
+
+A trained model sees 20-frame windows; evaluation (and prediction on a recording) slides windows
+over each whole sequence and gives every frame the prediction of the window in which it is most
+central (``owner_starts``).
+"""
 
 import dataclasses
 import math
@@ -11,7 +15,6 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
-from frappe_jax import body, mat, metrics
 from frappe_jax.data import pipeline
 
 from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
@@ -150,105 +153,3 @@ def predict_split(
 def sequence_rows(dataset, seq_id):
   info = dataset.sequences[seq_id]
   return slice(info.offset, info.offset + info.length)
-
-
-def targets(dataset, seq_ids) -> dict:
-  """Ground truth of ``seq_ids`` for ``metrics.evaluate``: ``target``, ``contact``, ``pressure``."""
-  betas = dataset.array("betas")
-  target, contact, pressure = [], [], []
-  for i in seq_ids:
-    rows = sequence_rows(dataset, i)
-    target.append(
-      {
-        "betas": np.asarray(betas[i]),
-        "theta": np.asarray(dataset.array("theta")[rows]),
-        "transl": np.asarray(dataset.array("transl")[rows]),
-      }
-    )
-    contact.append(np.asarray(dataset.array("contact")[rows]))
-    pressure.append(np.asarray(dataset.array("pressure")[rows]))
-  return {"target": target, "contact": contact, "pressure": pressure}
-
-
-def mat_center(geometry) -> np.ndarray:
-  """World ``(x, y)`` of the mat's centre, metres."""
-  x0, y0, x1, y1 = mat.get_geometry(geometry).bounds
-  return np.array([(x0 + x1) / 2, (y0 + y1) / 2], np.float32)
-
-
-def baseline_predictions(dataset, body_model, seq_ids, kind: str) -> SequencePredictions:
-  """The trivial baselines of DESIGN.md §6 on ``seq_ids``.
-
-  ``"B1"``: the training-set mean pose (root included, ``mean_pose.npz``) with the pelvis at the
-  mat centre and the training set's mean pelvis height; ``"B3"``: B1 with the pelvis xy at each
-  frame's centre of pressure (the mat centre on an empty frame). B2, the untrained model, is
-  ``predict_split`` with the initial variables.
-  """
-  if kind not in ("B1", "B3"):
-    raise ValueError(f"kind must be 'B1' or 'B3' (B2 is the untrained model), got {kind!r}")
-  mean = dataset.mean_pose()
-  rot = np.asarray(body.rot6d_to_matrix(jnp.asarray(mean["pose6d"])), np.float32)
-  train_rows = np.concatenate(
-    [np.arange(dataset.num_frames)[sequence_rows(dataset, i)] for i in dataset.split("train")]
-  )
-  height = float(np.mean(dataset.array("joints")[train_rows, 0, 2]))
-  center = mat_center(dataset.geometry)
-  rotmat, transl = [], []
-  for i in seq_ids:
-    rows = sequence_rows(dataset, i)
-    n = rows.stop - rows.start
-    j0 = np.asarray(body.rest_joints(body_model, jnp.asarray(dataset.array("betas")[i]))[0])
-    pelvis = np.broadcast_to(np.array([*center, height], np.float32), (n, 3)).copy()
-    if kind == "B3":
-      cop, valid = mat.center_of_pressure(
-        jnp.asarray(dataset.array("pressure")[rows]), dataset.geometry, return_valid=True
-      )
-      pelvis[:, :2] = np.where(np.asarray(valid)[:, None], np.asarray(cop), center)
-    rotmat.append(np.broadcast_to(rot, (n, 24, 3, 3)))
-    transl.append((pelvis - j0).astype(np.float32))
-  return SequencePredictions(seq_ids=tuple(seq_ids), rotmat=rotmat, transl=transl)
-
-
-def report_of(
-  predictions: SequencePredictions,
-  dataset,
-  body_model,
-  *,
-  label: str,
-  tables=tuple(metrics.TABLES),
-  truth=None,
-  notes=(),
-) -> metrics.EvalReport:
-  """``metrics.evaluate`` of stitched predictions against the dataset's ground truth.
-
-  Shape is not estimated (DESIGN.md §4): predictions use the subjects' betas.
-  """
-  truth = targets(dataset, predictions.seq_ids) if truth is None else truth
-  pred = [
-    {"betas": t["betas"], "pose": r, "transl": x}
-    for t, r, x in zip(truth["target"], predictions.rotmat, predictions.transl)
-  ]
-  tables = tuple(t for t in tables if t != "humanoid")  # needs robot data we do not have
-  return metrics.evaluate(
-    body_model,
-    pred,
-    truth["target"],
-    contact=truth["contact"],
-    pressure=truth["pressure"],
-    geometry=dataset.geometry,
-    tables=tables,
-    synthetic=dataset.synthetic,
-    label=label,
-    notes=notes,
-  )
-
-
-def flat_metrics(report: metrics.EvalReport, prefix: str = "val/") -> dict:
-  """``{"val/mpjpe": mm, ...}`` from a report (each metric once; None where undefined)."""
-  out = {}
-  for name, cols in report.tables.items():
-    for col, key in report.columns[name]:
-      res = cols[col]
-      value = None if res is None or res.count == 0 or math.isnan(res.mean) else res.mean
-      out.setdefault(prefix + key, value)
-  return out
