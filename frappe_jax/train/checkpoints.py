@@ -69,14 +69,15 @@ class Checkpoints:
   def best_step(self) -> int | None:
     return self._manager.best_step()
 
-  def save(self, step: int, state: TrainState, iterator, value=None) -> None:
-    """Save ``state`` and ``iterator``'s position as ``step``, ranked by ``value`` (the eval-log
-    value of ``best_metric``; None: not evaluated)."""
+  def save(self, step: int, state: TrainState, iterator=None, value=None) -> None:
+    """Save ``state`` (and ``iterator``'s position, when given) as ``step``, ranked by ``value``
+    (the eval-log value of ``best_metric``; None: not evaluated)."""
+    items = {"state": ocp.args.StandardSave(state)}
+    if iterator is not None:
+      items["data"] = grain.checkpoint.CheckpointSave(iterator)
     self._manager.save(
       step,
-      args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state), data=grain.checkpoint.CheckpointSave(iterator)
-      ),
+      args=ocp.args.Composite(**items),
       metrics={self.best_metric: math.inf if value is None else value},
     )
     self._manager.wait_until_finished()

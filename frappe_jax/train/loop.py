@@ -135,7 +135,7 @@ def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progr
           bar.update(step, f"loss {float(m['loss']):.4f}")
       if step % tr.eval_every == 0 or step == tr.num_steps:
         last_eval, state = _evaluate(run, state, log, step)
-        checkpoints.save(step, state, iterator, last_eval.get(tr.best_metric))
+        checkpoints.save(step, state, iterator, value=last_eval.get(tr.best_metric))
     if start < end < tr.num_steps and end % tr.eval_every:
       # Stopped between evaluations, as an interruption would: keep the work, evaluate nothing
       # (an extra evaluation would move the plateau rule off the uninterrupted schedule).
