@@ -10,7 +10,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "frappe_jax"
 CONFIGS = PKG.parent / "configs"
 
 # Each top-level unit of the package and the units it may import (besides itself).
-LEAVES = {"body", "mat", "render"}
+LEAVES = {"body", "mat", "render", "vision"}
 MIDDLE = {"data", "models", "losses", "metrics", "viz"}
 ALLOWED = {
   **{leaf: set() for leaf in LEAVES},
