@@ -8,6 +8,7 @@ Subcommands:
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
+  features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 """
@@ -24,7 +25,7 @@ import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frappe_jax import body, data, mat, train  # noqa: E402
+from frappe_jax import body, data, mat, train, vision  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
 
 BODY_DENSITY = 1010.0  # kg/m^3, DESIGN.md §13
@@ -247,6 +248,37 @@ def cmd_prepare(args):
   print(f"  {summary['seconds']:.1f} s")
 
 
+def cmd_features(args):
+  t0 = time.perf_counter()
+  boxes = vision.read_boxes(args.boxes)
+  try:
+    frames = vision.open_frames(args.video)
+  except ImportError as e:
+    raise ValueError(str(e)) from e
+  if frames.count is not None and frames.count != len(boxes):
+    raise ValueError(
+      f"{frames.source} has {frames.count} frames but {args.boxes} has {len(boxes)} boxes "
+      "(one box per frame)"
+    )
+  model, variables = vision.import_hrnet(args.weights)
+  progress = train.Progress(len(boxes), label="features")
+  features = vision.extract_features(
+    frames,
+    boxes,
+    model,
+    variables,
+    batch_size=args.batch,
+    progress=progress.update,
+    source=frames.source,
+  )
+  progress.close()
+  vision.save_features(args.out, features)
+  print(
+    f"wrote {args.out}: {features.shape[0]} x {features.shape[1]} float32 features of "
+    f"{frames.source} ({time.perf_counter() - t0:.1f} s)"
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -340,6 +372,22 @@ def build_parser() -> argparse.ArgumentParser:
     help="prepare even when the data were made with another body model (labelled)",
   )
   p.set_defaults(fn=cmd_prepare)
+  p = sub.add_parser(
+    "features", help="per-frame HRNet image features of a recording (feature_hrnet.npy)"
+  )
+  p.add_argument("--video", required=True, help="a video file (needs PyAV) or a folder of images")
+  p.add_argument(
+    "--boxes",
+    required=True,
+    help="(T, 4) .npy person boxes x1, y1, x2, y2 per frame (NaN rows: repeat the last box), "
+    "or the release's bbox.npy",
+  )
+  p.add_argument(
+    "--weights", required=True, help="CLIFF's hr48-PA43.0_MJE69.0_MVE81.2_3dpw.pt (or an HRNet)"
+  )
+  p.add_argument("--out", required=True, help="the (T, 2048) float32 .npy (written atomically)")
+  p.add_argument("--batch", type=int, default=16, help="frames per network call")
+  p.set_defaults(fn=cmd_features)
   return parser
 
 

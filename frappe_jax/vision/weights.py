@@ -16,6 +16,7 @@ so), plus the leaf: convolution ``weight`` (torch ``(O, I, kh, kw)``, Flax ``(kh
 mean nothing to inference and are dropped.
 """
 
+import functools
 import os
 import re
 
@@ -52,9 +53,14 @@ _LEAVES = {
 def torch_layout(model: HRNet) -> dict[str, tuple[tuple[str, ...], tuple[int, ...]]]:
   """The torch state dict ``model`` corresponds to: ``{key: (flax path, torch shape)}``.
 
-  The flax path starts with the collection (``"params"`` or ``"batch_stats"``); keys come in
-  the model's order. Only shapes are traced (``jax.eval_shape``): nothing is allocated.
+  The flax path starts with the collection (``"params"`` or ``"batch_stats"``). Only shapes are
+  traced (``jax.eval_shape``, once per configuration): nothing is allocated.
   """
+  return dict(_layout(model))
+
+
+@functools.lru_cache(maxsize=8)
+def _layout(model: HRNet):
   shapes = jax.eval_shape(
     model.init, jax.random.key(0), jax.ShapeDtypeStruct((1, 32, 32, 3), jnp.float32)
   )
@@ -65,7 +71,7 @@ def torch_layout(model: HRNet) -> dict[str, tuple[tuple[str, ...], tuple[int, ..
     if len(shape) == 4:  # HWIO -> OIHW
       shape = (shape[3], shape[2], shape[0], shape[1])
     layout[".".join((*path[1:-1], name))] = (path, tuple(shape))
-  return layout
+  return tuple(layout.items())
 
 
 def _state_dict(obj, source: str) -> dict[str, np.ndarray]:
@@ -161,15 +167,27 @@ def import_hrnet(path, model: HRNet | None = None) -> tuple[HRNet, dict]:
 
   Raises:
     UnsafePickleError: the file's pickle names something other than tensors and containers.
-    ValueError: naming the file: not a torch zip checkpoint, not a state dict, keys the model
-      needs that the file lacks or keys it has that the model does not (the first of each are
-      named; a checkpoint of another network fails here), or a tensor of the wrong shape.
+    ValueError: naming the file: not a torch zip checkpoint, and what ``hrnet_variables``
+      refuses.
   """
   source = os.fspath(path)
-  weights = _backbone(_state_dict(load_pth(path), source), source)
+  return hrnet_variables(load_pth(path), model, source=source)
+
+
+def hrnet_variables(
+  state, model: HRNet | None = None, *, source: str = "state dict"
+) -> tuple[HRNet, dict]:
+  """``import_hrnet`` for a checkpoint already loaded: ``{name: array}`` (or CLIFF's wrapper).
+
+  Raises:
+    ValueError: naming ``source`` and the keys: not a state dict, keys the model needs that it
+      lacks or keys it has that the model does not (the first of each are named; a checkpoint
+      of another network fails here), a tensor of the wrong shape or a non-float dtype.
+  """
+  weights = _backbone(_state_dict(state, source), source)
   if model is None:
     model = infer_config({k: v.shape for k, (_, v) in weights.items()}) or HRNet()
-  layout = torch_layout(model)
+  layout = dict(_layout(model))
   missing = [k for k in layout if k not in weights]
   unknown = [full for k, (full, _) in weights.items() if k not in layout]
   if missing or unknown:
@@ -180,7 +198,7 @@ def import_hrnet(path, model: HRNet | None = None) -> tuple[HRNet, dict]:
       parts.append(f"it has {len(unknown)} keys the network does not: {_quote(unknown)}")
     raise ValueError(
       f"{source}: not the weights of {_describe(model)}: {'; '.join(parts)}"
-      + (" (a checkpoint of another network?)" if len(missing) == len(layout) else "")
+      + (" (a checkpoint of another network?)" if 2 * len(missing) > len(layout) else "")
     )
   flat = {}
   for key, (flax_path, shape) in layout.items():
