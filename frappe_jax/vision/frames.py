@@ -145,10 +145,12 @@ def fill_missing_boxes(boxes, source: str = "boxes") -> np.ndarray:
     ``(T, 4)`` float32 boxes.
 
   Raises:
-    ValueError: naming ``source``: every row missing, a row partly NaN or infinite, or a box with
-      ``x2 <= x1`` or ``y2 <= y1``.
+    ValueError: naming ``source``: not ``(T, 4)``, every row missing, a row partly NaN or
+      infinite, or a box with ``x2 <= x1`` or ``y2 <= y1``.
   """
   boxes = np.asarray(boxes, np.float64)
+  if boxes.ndim != 2 or boxes.shape[1] != 4:
+    raise ValueError(f"{source}: field 'boxes' has shape {boxes.shape}, expected (T, 4)")
   missing = np.isnan(boxes).all(axis=1)
   if missing.all():
     raise ValueError(f"{source}: field 'boxes' has no box at all (every row is NaN)")
