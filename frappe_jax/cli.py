@@ -27,6 +27,7 @@ from frappe_jax.apps import body_report, quickstart  # noqa: E402
 from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
 from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
+from frappe_jax.train.logs import Progress  # noqa: E402
 
 
 def cmd_quickstart(args):
@@ -163,7 +164,7 @@ def cmd_features(args):
       "(one box per frame)"
     )
   model, variables = vision.import_hrnet(args.weights)
-  progress = train.Progress(len(boxes), label="features")
+  progress = Progress(len(boxes), label="features")
   features = vision.extract_features(
     frames,
     boxes,
