@@ -16,7 +16,10 @@ Fields (a ``ml_collections.ConfigDict``):
     (the cosine's end, a fraction of the peak), reduce-on-plateau ``plateau_factor`` /
     ``plateau_patience`` (evaluations) / ``plateau_rtol``, ``freeze`` (top-level parameter
     blocks that get no update, e.g. ``("pressure_encoder",)``).
-  train: ``num_steps``, ``eval_every`` / ``log_every`` (steps), ``seed`` (init and dropout),
+  train: ``num_steps``, ``eval_every`` / ``log_every`` / ``checkpoint_every`` (steps; a
+    checkpoint is also written at every evaluation and when a run is interrupted by SIGINT or
+    SIGTERM), ``seed`` (init and dropout), ``max_skipped_fraction`` (a run whose steps with a
+    non-finite loss, gradient or update exceed this fraction of ``num_steps`` fails),
     ``best_metric`` (an eval-log key, e.g. ``"val/loss"`` or ``"val/mpjpe"``, lower is better),
     ``keep_best`` (best checkpoints kept besides the latest), ``eval_tables`` (tables computed at
     each evaluation during training; the final evaluation computes every table).
@@ -77,7 +80,9 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       num_steps=100_000,
       eval_every=1_000,
       log_every=50,
+      checkpoint_every=250,
       seed=0,
+      max_skipped_fraction=0.05,
       best_metric="val/loss",
       keep_best=1,
       eval_tables=("pressure_only",),

@@ -6,6 +6,8 @@ import copy
 import importlib
 import importlib.util
 import json
+import math
+import numbers
 import os
 
 import jax
@@ -121,6 +123,76 @@ def set_field(config: ml_collections.ConfigDict, key: str, value, *, where: str)
     raise ValueError(
       f"{where}: {key} must be a {kind.__name__}, got {type(value).__name__} {value!r}"
     ) from None
+
+
+# Fields that count something: (key, smallest value).
+_COUNTS = (
+  ("train.num_steps", 1),
+  ("train.eval_every", 1),
+  ("train.log_every", 1),
+  ("train.checkpoint_every", 1),
+  ("train.keep_best", 1),
+  ("data.window", 1),
+  ("data.stride", 1),
+  ("data.batch_size", 1),
+  ("data.eval_stride", 1),
+  ("data.eval_batch_size", 1),
+  ("data.read_threads", 1),
+  ("data.worker_count", 0),
+  ("optim.warmup_steps", 0),
+  ("optim.plateau_patience", 0),
+)
+# Real-valued fields: (key, low, high, whether low itself is allowed, whether None is allowed).
+_REALS = (
+  ("optim.learning_rate", 0.0, math.inf, False, False),
+  ("optim.weight_decay", 0.0, math.inf, True, False),
+  ("optim.clip_norm", 0.0, math.inf, False, True),
+  ("optim.final_lr_factor", 0.0, math.inf, True, False),
+  ("optim.plateau_factor", 0.0, 1.0, False, False),
+  ("optim.plateau_rtol", 0.0, math.inf, True, False),
+  ("train.max_skipped_fraction", 0.0, 1.0, True, False),
+)
+
+
+def validate_config(config: ml_collections.ConfigDict) -> None:
+  """Refuse values no run can train with, before anything expensive starts.
+
+  Counts (steps, intervals, batch and window sizes) must be ints of at least 1 (0 where zero
+  means none: ``worker_count``, ``warmup_steps``, ``plateau_patience``); the learning rate a
+  finite float > 0; weight decay, ``final_lr_factor``, ``plateau_rtol`` and every loss weight
+  finite and >= 0; ``clip_norm`` None or finite > 0; ``plateau_factor`` in (0, 1];
+  ``max_skipped_fraction`` in [0, 1]. (Names and types are ``set_field``'s job; which strings a
+  field takes, the code that reads it.)
+
+  Raises:
+    ValueError: naming the first bad field, what it must be and what it holds.
+  """
+  for key, low in _COUNTS:
+    value = _get(config, key)
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+      raise ValueError(f"config: {key} must be an int >= {low}, got {value!r}")
+  reals = [
+    *_REALS,
+    *((f"loss.weights.{t}", 0.0, math.inf, True, False) for t in config.loss.weights),
+  ]
+  for key, low, high, closed, nullable in reals:
+    value = _get(config, key)
+    if value is None and nullable:
+      continue
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (low <= value <= high) or (value == low and not closed):
+      bound = f"{'>=' if closed else '>'} {low:g}" + (
+        f" and <= {high:g}" if high < math.inf else ""
+      )
+      none = " (or None)" if nullable else ""
+      raise ValueError(f"config: {key} must be a finite number {bound}{none}, got {value!r}")
+
+
+def _get(config, key):
+  node = config
+  for part in key.split("."):
+    node = node.get(part) if isinstance(node, ml_collections.ConfigDict) else None
+  return node
 
 
 def _as_tuples(x):
