@@ -196,9 +196,11 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
   """``train_step(state, batch, rng, body_model) -> (state, metrics)``, jitted, state donated.
 
   ``rng`` is the run's dropout key: each step folds in ``state.step``, so a resumed run draws
-  the same dropout masks as an uninterrupted one. A non-finite loss or gradient norm leaves
-  params, optimizer state and batch statistics unchanged and counts in ``state.nonfinite``
-  (``optax.apply_if_finite`` semantics; ``step`` still advances). ``metrics``: ``loss``,
+  the same dropout masks as an uninterrupted one. A non-finite loss or gradient norm, or an
+  update that would make a parameter, an optimizer moment or a running statistic non-finite
+  (a learning rate past float32's range, a damaged optimizer state), leaves params, optimizer
+  state and batch statistics unchanged and counts in ``state.nonfinite`` (``step`` still
+  advances). ``metrics``: ``loss``,
   ``loss/<term>`` for every term of ``losses.TERMS``, ``grad_norm`` (before clipping, frozen
   blocks excluded), ``lr`` (the schedule at the updates applied so far times the plateau scale)
   and ``finite``.
@@ -227,14 +229,21 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
     lr = optimizer.schedule(state.step - state.nonfinite) * scale
     updates, opt_state = optimizer.tx.update(grads, state.opt_state, state.params)
     updates = jax.tree.map(lambda u: (u * scale).astype(u.dtype), updates)
-    finite = jnp.isfinite(total) & jnp.isfinite(grad_norm)
+    params = optax.apply_updates(state.params, updates)
+    finite = (
+      jnp.isfinite(total)
+      & jnp.isfinite(grad_norm)
+      & tree_finite(params)
+      & tree_finite(opt_state)
+      & tree_finite(batch_stats)
+    )
 
     def keep(new, old):
       return jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
 
     state = state.replace(
       step=state.step + 1,
-      params=keep(optax.apply_updates(state.params, updates), state.params),
+      params=keep(params, state.params),
       opt_state=keep(opt_state, state.opt_state),
       batch_stats=keep(batch_stats, state.batch_stats),
       nonfinite=state.nonfinite + (~finite).astype(jnp.int32),
@@ -256,6 +265,14 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
     donate_argnums=(0,),
     in_shardings=(repl, data, repl, repl),
     out_shardings=(repl, repl),
+  )
+
+
+def tree_finite(tree) -> jax.Array:
+  """Whether every float leaf of ``tree`` is finite everywhere (a bool scalar; jit-safe)."""
+  leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+  return (
+    jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(True)
   )
 
 
