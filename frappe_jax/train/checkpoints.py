@@ -3,17 +3,35 @@
 Each checkpoint holds the ``TrainState`` and the Grain iterator's position, so a resumed run draws
 the same next batches. Saves are synchronous: a save returns once its step is complete on disk (an
 orbax save killed half-way leaves a temporary folder that is ignored and cleaned up).
+
+After each save a manifest of the step's files (sizes and SHA-256), ``<step>/frappe_manifest.json``,
+is written atomically, last. A checkpoint is restored only when its files match it; a damaged one
+(a truncated or altered file, an emptied folder, a save that never wrote its manifest) is skipped
+with a warning for the next one in order, and ``train`` moves the ones it skipped to
+``<workdir>/checkpoints.damaged/`` (the resumed run redoes their steps).
 """
 
+import hashlib
+import json
 import math
 import os
+import time
 
 import grain
 import jax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers
 
+from frappe_jax import _files
+
 from .step import TrainState
+
+MANIFEST = "frappe_manifest.json"
+
+
+class DamagedCheckpoint(ValueError):
+  """No checkpoint asked for could be verified and read (the message names each and why)."""
 
 
 class Checkpoints:
@@ -26,29 +44,41 @@ class Checkpoints:
     keep_best: how many best checkpoints are kept besides the latest.
   """
 
-  def __init__(self, workdir, best_metric: str, keep_best: int = 1):
-    self.directory = os.path.join(os.path.abspath(workdir), "checkpoints")
+  def __init__(self, workdir, best_metric: str, keep_best: int = 1, *, out=print):
+    self.workdir = os.path.abspath(workdir)
+    self.directory = os.path.join(self.workdir, "checkpoints")
     self.best_metric = best_metric
-
-    def rank(m):
-      value = m.get(best_metric)
-      return math.inf if value is None or not math.isfinite(value) else value
-
+    self.out = out
     options = ocp.CheckpointManagerOptions(
       enable_async_checkpointing=False,
       cleanup_tmp_directories=True,
-      best_fn=rank,
+      best_fn=self._rank,
       best_mode="min",
       preservation_policy=checkpoint_managers.AnyPreservationPolicy(
         [
           checkpoint_managers.LatestN(n=1),
-          checkpoint_managers.BestN(get_metric_fn=rank, reverse=True, n=keep_best),
+          checkpoint_managers.BestN(get_metric_fn=self._rank, reverse=True, n=keep_best),
         ]
       ),
     )
-    self._manager = ocp.CheckpointManager(
-      self.directory, options=options, item_names=("state", "data")
-    )
+
+    def manager():
+      return ocp.CheckpointManager(self.directory, options=options, item_names=("state", "data"))
+
+    try:
+      self._manager = manager()
+    except Exception:
+      # Orbax reads every step's metrics on opening: a damaged one makes the whole directory
+      # unreadable. Set the steps that fail their manifest aside and open the rest.
+      damaged = {step: why for step in _step_folders(self.directory) if (why := self.verify(step))}
+      if not damaged:
+        raise
+      self.set_aside(damaged)
+      self._manager = manager()
+
+  def _rank(self, metrics) -> float:
+    value = (metrics or {}).get(self.best_metric)
+    return math.inf if value is None or not math.isfinite(value) else value
 
   def __enter__(self):
     return self
@@ -71,24 +101,130 @@ class Checkpoints:
 
   def save(self, step: int, state: TrainState, iterator=None, value=None) -> None:
     """Save ``state`` (and ``iterator``'s position, when given) as ``step``, ranked by ``value``
-    (the eval-log value of ``best_metric``; None: not evaluated)."""
+    (the eval-log value of ``best_metric``; None: not evaluated), then its manifest."""
     items = {"state": ocp.args.StandardSave(state)}
     if iterator is not None:
       items["data"] = grain.checkpoint.CheckpointSave(iterator)
-    self._manager.save(
+    saved = self._manager.save(
       step,
       args=ocp.args.Composite(**items),
       metrics={self.best_metric: math.inf if value is None else value},
     )
     self._manager.wait_until_finished()
+    if not saved:
+      raise ValueError(
+        f"checkpoint {step} was not written to {self.directory}: it holds steps {self.steps()}"
+      )
+    if jax.process_index() == 0:
+      folder = self._folder(step)
+      files = {
+        rel: {"size": os.path.getsize(path), "sha256": _sha256(path)}
+        for rel, path in _files_below(folder)
+      }
+      data = json.dumps({"step": step, "files": files}, indent=1).encode()
+      _files.atomic_write_bytes(os.path.join(folder, MANIFEST), data)
 
-  def restore(self, step: int, abstract_state: TrainState, iterator=None) -> TrainState:
-    """The state saved at ``step`` (``abstract_state``: its shapes, dtypes and shardings); with
-    ``iterator``, its position is restored in place too."""
-    items = {"state": ocp.args.StandardRestore(abstract_state)}
-    if iterator is not None:
-      items["data"] = grain.checkpoint.CheckpointRestore(iterator)
-    return self._manager.restore(step, args=ocp.args.Composite(**items))["state"]
+  def verify(self, step: int) -> str | None:
+    """Why checkpoint ``step`` cannot be trusted (None: its files match its manifest)."""
+    folder = self._folder(step)
+    try:
+      with open(os.path.join(folder, MANIFEST), "rb") as f:
+        files = json.load(f)["files"]
+      entries = [(rel, int(e["size"]), str(e["sha256"])) for rel, e in files.items()]
+    except FileNotFoundError:
+      return f"it has no {MANIFEST} (its save did not complete)"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+      return f"its {MANIFEST} cannot be read ({type(e).__name__}: {e})"
+    paths = []
+    for rel, size, _ in entries:
+      path = os.path.normpath(os.path.join(folder, rel))
+      inside = os.path.relpath(path, folder)
+      if os.path.isabs(rel) or inside == MANIFEST or inside.split(os.sep)[0] == "..":
+        return f"its {MANIFEST} names {rel!r}, which is not a file of the checkpoint"
+      try:
+        found = os.path.getsize(path)
+      except OSError:
+        return f"{rel} is missing"
+      if found != size:
+        return f"{rel} has {found} bytes, its manifest says {size}"
+      paths.append(path)
+    for (rel, _, digest), path in zip(entries, paths):
+      try:
+        if _sha256(path) != digest:
+          return f"{rel} does not match its SHA-256 in the manifest"
+      except OSError as e:
+        return f"{rel} cannot be read ({e.strerror})"
+    return None
+
+  def candidates(self, checkpoint="best") -> list[int]:
+    """The steps to try for ``checkpoint``, in order: ``"latest"`` newest first, ``"best"`` by
+    ``best_metric`` (ties newest first), a step number alone (see ``select``)."""
+    step = self.select(checkpoint)
+    steps = sorted(self.steps(), reverse=True)
+    if checkpoint == "latest":
+      return steps
+    if checkpoint == "best":
+      return sorted(steps, key=lambda s: (s != step, self._rank(self._manager.metrics(s))))
+    return [step]
+
+  def restore(self, steps, abstract_state: TrainState, iterator=None) -> tuple[TrainState, int]:
+    """The state of the first of ``steps`` (an int or a list of them) that verifies and reads.
+
+    ``abstract_state``: its shapes, dtypes and shardings; with ``iterator``, its position is
+    restored in place too. Each checkpoint skipped is reported through ``out`` with the reason.
+
+    Returns:
+      ``(state, step)``.
+
+    Raises:
+      DamagedCheckpoint: none of ``steps`` verifies and reads (naming the directory and, for
+        each, why).
+    """
+    steps = [steps] if isinstance(steps, int) else list(steps)
+    reasons = []
+    for step in steps:
+      why = self.verify(step)
+      if why is None:
+        items = {"state": ocp.args.StandardRestore(abstract_state)}
+        if iterator is not None:
+          items["data"] = grain.checkpoint.CheckpointRestore(iterator)
+        try:
+          state = self._manager.restore(step, args=ocp.args.Composite(**items))["state"]
+          return state, step
+        except Exception as e:  # orbax and TensorStore raise plain Exceptions for unreadable data
+          why = f"it cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+      reasons.append(f"checkpoint {step}: {why}")
+      if step != steps[-1]:
+        self.out(f"WARNING: skipping checkpoint {step} of {self.directory}: {why}")
+    raise DamagedCheckpoint(
+      f"{self.directory}: no usable checkpoint among steps {steps}: " + "; ".join(reasons)
+    )
+
+  def set_aside(self, steps) -> None:
+    """Move damaged ``steps`` (a mapping step -> reason, or steps) out of the checkpoints folder,
+    into ``<workdir>/checkpoints.damaged/`` (kept for inspection; orbax no longer sees them)."""
+    if not steps:
+      return
+    target = os.path.join(self.workdir, "checkpoints.damaged")
+    if jax.process_index() == 0:
+      os.makedirs(target, exist_ok=True)
+      for step in steps:
+        name = str(step)
+        if os.path.exists(os.path.join(target, name)):
+          name = f"{step}-{time.strftime('%Y%m%d-%H%M%S')}"
+        os.replace(self._folder(step), os.path.join(target, name))
+      self.out(f"moved damaged checkpoint(s) {sorted(steps)} to {target}")
+    if jax.process_count() > 1:
+      multihost_utils.sync_global_devices("frappe_jax checkpoints set aside")
+    if hasattr(self, "_manager"):
+      self._manager.reload()
+
+  def set_aside_newer(self, step: int) -> None:
+    """Set aside every checkpoint after ``step`` (the damaged ones a resume skipped)."""
+    self.set_aside([s for s in self.steps() if s > step])
+
+  def _folder(self, step: int) -> str:
+    return os.path.join(self.directory, str(step))
 
   def select(self, checkpoint="best") -> int:
     """The step of checkpoint ``"best"``, ``"latest"`` or a step number (int or digits)."""
@@ -107,26 +243,57 @@ class Checkpoints:
     return step
 
 
+def _step_folders(directory) -> list[int]:
+  """The step numbers of the folders in ``directory`` (orbax's temporary ones excluded)."""
+  try:
+    names = os.listdir(directory)
+  except FileNotFoundError:
+    return []
+  return sorted(int(n) for n in names if n.isdigit() and os.path.isdir(os.path.join(directory, n)))
+
+
+def _files_below(folder):
+  """``(relative path, path)`` of every file below ``folder`` (the manifest excluded), sorted."""
+  found = []
+  for root, _, names in os.walk(folder):
+    for name in names:
+      path = os.path.join(root, name)
+      rel = os.path.relpath(path, folder)
+      if rel != MANIFEST:
+        found.append((rel, path))
+  return sorted(found)
+
+
+def _sha256(path) -> str:
+  digest = hashlib.sha256()
+  with open(path, "rb") as f:
+    while chunk := f.read(1 << 20):
+      digest.update(chunk)
+  return digest.hexdigest()
+
+
 def abstract_state(run) -> TrainState:
   """The shapes, dtypes and shardings of ``run``'s state, for ``Checkpoints.restore``."""
   return jax.tree.map(ocp.utils.to_shape_dtype_struct, run.fresh_state())
 
 
-def open_checkpoints(run) -> Checkpoints:
+def open_checkpoints(run, out=print) -> Checkpoints:
   """The checkpoints of ``run``'s work directory, ranked by its ``train.best_metric``."""
   tr = run.config.train
-  return Checkpoints(run.workdir, tr.best_metric, tr.keep_best)
+  return Checkpoints(run.workdir, tr.best_metric, tr.keep_best, out=out)
 
 
-def restore_variables(run, checkpoint="best") -> tuple[dict, int]:
+def restore_variables(run, checkpoint="best", out=print) -> tuple[dict, int]:
   """The variables of checkpoint ``"best"``, ``"latest"`` or a step number of ``run``.
+
+  A damaged ``"best"`` or ``"latest"`` falls back to the next checkpoint in its order (the next
+  best, the next newest), saying so through ``out``; a damaged step number is an error.
 
   Returns:
     ``({"params", "batch_stats"}, step)``.
   """
-  with open_checkpoints(run) as checkpoints:
-    step = checkpoints.select(checkpoint)
-    state = checkpoints.restore(step, abstract_state(run))
+  with open_checkpoints(run, out) as checkpoints:
+    state, step = checkpoints.restore(checkpoints.candidates(checkpoint), abstract_state(run))
   return variables_of(state), step
 
 

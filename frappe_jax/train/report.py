@@ -194,7 +194,7 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
   workdir = os.path.abspath(workdir)
   config = stored_config(workdir)
   run = build_run(config, workdir, data=data, out=out)
-  variables, step = restore_variables(run, checkpoint)
+  variables, step = restore_variables(run, checkpoint, out=out)
   label = f"{config.model.kind} ({config.model.size}, step {step})"
   reports, preds = compare(run, {label: variables})
   markdown = metrics.markdown_tables(list(reports.values()))
