@@ -11,9 +11,16 @@ Subcommands:
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
+
+Exit status: 0 done; 2 a bad argument, input or state (one line on stderr says which); 3 a
+training run failed (its parameters or too many of its steps were not finite); 130 / 143
+``train`` stopped by SIGINT / SIGTERM after saving a checkpoint of its current step
+(``--resume`` continues it).
 """
 
 import argparse
+import math
+import signal
 import sys
 import time
 
@@ -22,12 +29,13 @@ from frappe_jax import _env
 _env.apply_speed_settings()
 
 
-from frappe_jax import body, data, mat, train, vision  # noqa: E402
+from frappe_jax import _files, body, data, mat, train, vision  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
 from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
 from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
 from frappe_jax.train.logs import Progress  # noqa: E402
+from frappe_jax.train.loop import workdir_lock  # noqa: E402
 
 
 def cmd_quickstart(args):
@@ -52,9 +60,11 @@ def cmd_train(args):
   else:
     config = train.load_config(args.config)
   config = train.apply_overrides(config, args.set)
+  train.validate_config(config)
   train.initialize_distributed(config)
-  data = _prepared(args.data, args.workdir, config)
-  result = train.train(config, args.workdir, data=data, resume=args.resume)
+  with workdir_lock(args.workdir):  # from before a raw root is prepared into it
+    data = _prepared(args.data, args.workdir, config)
+    result = train.train(config, args.workdir, data=data, resume=args.resume)
   final = result.final or {}
   shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
   print(
@@ -101,6 +111,11 @@ def parse_geometry(text):
 
 def cmd_synth(args):
   t0 = time.perf_counter()
+  if not (math.isfinite(args.seconds) and args.seconds > 0):
+    raise ValueError(
+      f"--seconds must be a finite number > 0 (the length of each sequence, s), "
+      f"got {args.seconds:g}"
+    )
   motions = (
     None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
   )
@@ -124,14 +139,15 @@ def cmd_synth(args):
 
 def cmd_prepare(args):
   model = train.load_body(args.model)
-  summary = data.prepare(
-    args.data,
-    args.out,
-    body_model=model,
-    geometry=parse_geometry(args.geometry),
-    repair=args.repair,
-    allow_model_mismatch=args.allow_model_mismatch,
-  )
+  with _files.exclusive(args.out, what="prepare --out", hint="wait for it to finish"):
+    summary = data.prepare(
+      args.data,
+      args.out,
+      body_model=model,
+      geometry=parse_geometry(args.geometry),
+      repair=args.repair,
+      allow_model_mismatch=args.allow_model_mismatch,
+    )
   label = " (SYNTHETIC)" if summary["synthetic"] else ""
   print(
     f"prepared {summary['frames']} frames in {summary['sequences']} sequences{label} -> {args.out}"
@@ -302,6 +318,15 @@ def main(argv=None) -> int:
       return 2
   try:
     args.fn(args)
+  except train.TrainingInterrupted as e:
+    print(f"frappe-jax: {e}", file=sys.stderr)
+    return 128 + e.signum
+  except KeyboardInterrupt:
+    print("frappe-jax: interrupted", file=sys.stderr)
+    return 128 + signal.SIGINT
+  except train.TrainingFailed as e:
+    print(f"frappe-jax: error: {e}", file=sys.stderr)
+    return 3
   except (ValueError, OSError) as e:
     print(f"frappe-jax: error: {e}", file=sys.stderr)
     return 2

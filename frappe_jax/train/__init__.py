@@ -18,10 +18,17 @@ sharded over a one-axis mesh, parameters are replicated) and on several hosts
 (``config.distributed``).
 """
 
-from .checkpoints import Checkpoints, restore_variables, variables_of
-from .config import apply_overrides, config_names, load_config, save_config, stored_config
+from .checkpoints import Checkpoints, DamagedCheckpoint, restore_variables, variables_of
+from .config import (
+  apply_overrides,
+  config_names,
+  load_config,
+  save_config,
+  stored_config,
+  validate_config,
+)
 from .logs import RunLog
-from .loop import TrainResult, train
+from .loop import TrainingFailed, TrainingInterrupted, TrainResult, train
 from .report import (
   BASELINE_LABELS,
   baseline_predictions,
@@ -49,11 +56,14 @@ from .stitch import SequencePredictions, owner_starts, predict_split
 __all__ = [
   "BASELINE_LABELS",
   "Checkpoints",
+  "DamagedCheckpoint",
   "Run",
   "RunLog",
   "SequencePredictions",
   "TrainResult",
   "TrainState",
+  "TrainingFailed",
+  "TrainingInterrupted",
   "apply_overrides",
   "baseline_predictions",
   "baseline_reports",
@@ -82,5 +92,6 @@ __all__ = [
   "stored_config",
   "targets",
   "train",
+  "validate_config",
   "variables_of",
 ]

@@ -4,27 +4,59 @@ checkpoints and exact resume.
 A run's work directory::
 
   config.json          the resolved config (``--resume`` and ``eval`` read it back)
-  checkpoints/<step>/  orbax: the TrainState and the Grain iterator state, latest + best
+  .lock                held (``fcntl.flock``) by the one process that trains here; its pid
+  checkpoints/<step>/  orbax: the TrainState and the Grain iterator state, latest + best, each
+                       with its manifest (``checkpoints``)
+  checkpoints.damaged/ checkpoints that failed their manifest, set aside by a resume
   log.jsonl            one JSON object per line (schema: ``logs.RunLog``)
   tensorboard/         TensorBoard event files (the same scalars)
   eval/                ``frappe-jax eval``: report.json, report.md and the figures of ``viz``
 """
 
+import contextlib
 import dataclasses
 import json
 import os
+import signal
+import sys
+import threading
 import time
 
 import jax
 
+from frappe_jax import _files
 from frappe_jax.models import param_counts
 
 from .checkpoints import Checkpoints, abstract_state, open_checkpoints, variables_of
-from .config import save_config, stored_config
+from .config import save_config, stored_config, validate_config
 from .logs import Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
-from .step import TrainState, plateau_update, shard_batch
+from .step import TrainState, plateau_update, shard_batch, tree_finite
+
+# Every step of this long a stretch skipped: the parameters (unchanged by skipped steps) fail on
+# every batch, so the run cannot recover.
+HOPELESS_STREAK = 100
+
+
+class TrainingFailed(RuntimeError):
+  """The run cannot give a usable model: too many skipped steps, or non-finite parameters."""
+
+
+class TrainingInterrupted(Exception):
+  """SIGINT or SIGTERM stopped the run after a checkpoint of its current step.
+
+  Attributes:
+    signum: the signal's number; step: the step saved; workdir: the run's directory.
+  """
+
+  def __init__(self, signum: int, step: int, workdir: str):
+    name = signal.Signals(signum).name
+    super().__init__(
+      f"{name}: stopped at step {step}, checkpoint saved; continue with "
+      f"frappe-jax train --workdir {workdir} --resume"
+    )
+    self.signum, self.step, self.workdir = signum, step, workdir
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,12 +88,14 @@ def train(
   """Train ``config`` in ``workdir`` (created if needed): checkpoints, logs, ``config.json``.
 
   Args:
-    config: an experiment config (``configs/``, ``load_config``).
-    workdir: the run's directory (see the module docstring).
+    config: an experiment config (``configs/``, ``load_config``); ``validate_config`` checks it.
+    workdir: the run's directory (see the module docstring); one process at a time trains in
+      it (``W/.lock``).
     data: a prepared dataset's path, overriding ``config.data.path`` (a raw root must be
       prepared first: ``run.prepare_if_raw``; the CLI does it).
-    resume: continue from the latest complete checkpoint in ``workdir``: the same next batches,
-      dropout masks and parameters as an uninterrupted run. Without it, a ``workdir`` that holds
+    resume: continue from the latest complete checkpoint in ``workdir`` that matches its
+      manifest (damaged newer ones are reported and set aside): the same next batches, dropout
+      masks and parameters as an uninterrupted run. Without it, a ``workdir`` that holds
       checkpoints is refused.
     out: where progress lines go (``print``).
     progress: draw a progress bar on stderr (``"lines"``: a line every 15 s even on a terminal,
@@ -69,33 +103,31 @@ def train(
     stop_after: stop (after checkpointing) once this many steps are done, as an interruption
       would (tests; None: run to ``config.train.num_steps``).
 
+  Checkpoints are written every ``train.checkpoint_every`` steps and at every evaluation. In the
+  main thread, SIGINT (Ctrl-C) and SIGTERM (preemption) stop the run after the current step with
+  a checkpoint of it (a second signal aborts at once).
+
   A multi-host run (``config.distributed``) initialises ``jax.distributed`` first.
+
+  Raises:
+    TrainingFailed: more than ``train.max_skipped_fraction`` of ``num_steps`` steps had a
+      non-finite loss, gradient or update (raised as soon as that is certain, or after
+      ``HOPELESS_STREAK`` skipped steps in a row), or the final parameters are not finite.
+    TrainingInterrupted: SIGINT or SIGTERM, after the checkpoint.
+    DirectoryBusy: another process trains in ``workdir``.
   """
   t0 = time.perf_counter()
+  validate_config(config)
   initialize_distributed(config)
   workdir = os.path.abspath(workdir)
   os.makedirs(workdir, exist_ok=True)
-  run = build_run(config, workdir, data=data, out=out)
-  with open_checkpoints(run) as checkpoints:
-    latest = checkpoints.latest_step()
-    if latest is not None:
-      if not resume:
-        raise ValueError(
-          f"{workdir} already holds checkpoints (latest step {latest}); pass "
-          f"--resume to continue, or use another --workdir"
-        )
-      _check_resumable(stored_config(workdir), run.config, workdir, out)
-    # Only now: a refused run must not overwrite the stored config of the run it was refused.
-    save_config(run.config, workdir)
-    iterator = run.iterator()
-    if latest is None:
-      state = run.fresh_state()
-    else:
-      state = checkpoints.restore(latest, abstract_state(run), iterator)
-      out(f"resumed {workdir} at step {int(state.step)}")
-    state, last_eval = _loop(run, checkpoints, iterator, state, progress, stop_after)
-    best = checkpoints.best_step()
-  return TrainResult(
+  with workdir_lock(workdir):
+    run = build_run(config, workdir, data=data, out=out)
+    with open_checkpoints(run, out) as checkpoints:
+      state, iterator = _start(run, checkpoints, resume, out)
+      state, last_eval = _loop(run, checkpoints, iterator, state, progress, stop_after)
+      best = checkpoints.best_step()
+  result = TrainResult(
     workdir=workdir,
     steps=int(state.step),
     best_step=best,
@@ -104,6 +136,45 @@ def train(
     params=param_counts(state.params)["total"],
     nonfinite=int(state.nonfinite),
   )
+  if not bool(tree_finite(state.params)):
+    raise TrainingFailed(
+      f"training failed: the parameters are not finite after step {result.steps} "
+      f"({workdir}); lower optim.learning_rate or set optim.clip_norm"
+    )
+  return result
+
+
+def workdir_lock(workdir):
+  """The work directory's one-writer lock (process 0 of a multi-host run takes it)."""
+  if jax.process_index() != 0:
+    return contextlib.nullcontext()
+  return _files.exclusive(
+    workdir, what="work directory", hint="wait for it to finish, or use another --workdir"
+  )
+
+
+def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
+  """The state to train from (fresh, or the newest checkpoint that verifies) and the iterator;
+  writes ``config.json`` once the run is accepted."""
+  workdir = run.workdir
+  latest = checkpoints.latest_step()
+  if latest is not None:
+    if not resume:
+      raise ValueError(
+        f"{workdir} already holds checkpoints (latest step {latest}); pass "
+        f"--resume to continue, or use another --workdir"
+      )
+    _check_resumable(stored_config(workdir), run.config, workdir, out)
+  # Only now: a refused run must not overwrite the stored config of the run it was refused.
+  save_config(run.config, workdir)
+  iterator = run.iterator()
+  if latest is None:
+    return run.fresh_state(), iterator
+  state, step = checkpoints.restore(checkpoints.candidates("latest"), abstract_state(run), iterator)
+  # The damaged newer ones go: orbax writes no step at or below its latest one.
+  checkpoints.set_aside_newer(step)
+  out(f"resumed {workdir} at step {int(state.step)}")
+  return state, iterator
 
 
 def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progress, stop_after):
@@ -117,34 +188,100 @@ def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progr
     if progress
     else None
   )
+  health = _Health(tr, start, int(state.nonfinite))
   last_eval = None
   end = tr.num_steps if stop_after is None else min(tr.num_steps, stop_after)
   tick, tick_step = time.perf_counter(), start
   try:
-    for step in range(start + 1, end + 1):
-      batch = shard_batch(next(iterator), run.mesh, run.batch_keys)
-      state, m = run.train_step(state, batch, dropout, run.body_model)
-      if step % tr.log_every == 0 or step == end:
-        m = jax.device_get(m)
-        now = time.perf_counter()
-        rate = (step - tick_step) / max(now - tick, 1e-9)
-        tick, tick_step = now, step
-        rec = {k: v for k, v in m.items() if k != "finite"}
-        log.write("train", step, {**rec, "nonfinite": int(state.nonfinite), "steps_per_s": rate})
-        if bar:
-          bar.update(step, f"loss {float(m['loss']):.4f}")
-      if step % tr.eval_every == 0 or step == tr.num_steps:
-        last_eval, state = _evaluate(run, state, log, step)
-        checkpoints.save(step, state, iterator, value=last_eval.get(tr.best_metric))
-    if start < end < tr.num_steps and end % tr.eval_every:
-      # Stopped between evaluations, as an interruption would: keep the work, evaluate nothing
-      # (an extra evaluation would move the plateau rule off the uninterrupted schedule).
-      checkpoints.save(end, state, iterator)
+    with _signals_stop() as stop:
+      for step in range(start + 1, end + 1):
+        batch = shard_batch(next(iterator), run.mesh, run.batch_keys)
+        state, m = run.train_step(state, batch, dropout, run.body_model)
+        if step % tr.log_every == 0 or step == end:
+          m = jax.device_get(m)
+          now = time.perf_counter()
+          rate = (step - tick_step) / max(now - tick, 1e-9)
+          tick, tick_step = now, step
+          rec = {k: v for k, v in m.items() if k != "finite"}
+          skipped = int(state.nonfinite)
+          log.write("train", step, {**rec, "nonfinite": skipped, "steps_per_s": rate})
+          if bar:
+            bar.update(step, f"loss {float(m['loss']):.4f}")
+          health.check(step, skipped, run.workdir)
+        if step % tr.eval_every == 0 or step == tr.num_steps:
+          last_eval, state = _evaluate(run, state, log, step)
+          checkpoints.save(step, state, iterator, value=last_eval.get(tr.best_metric))
+        elif step % tr.checkpoint_every == 0 or step == end or stop:
+          # Between evaluations (on schedule, at stop_after, or interrupted): keep the work,
+          # evaluate nothing (an extra evaluation would move the plateau rule off the
+          # uninterrupted schedule).
+          checkpoints.save(step, state, iterator)
+        if stop and step < end:
+          raise TrainingInterrupted(stop[0], step, run.workdir)
   finally:
     if bar:
       bar.close()
     log.close()
   return state, last_eval
+
+
+class _Health:
+  """Stops a run once it cannot end within ``train.max_skipped_fraction`` of skipped steps."""
+
+  def __init__(self, tr, start_step: int, start_skipped: int):
+    self.limit = tr.max_skipped_fraction * tr.num_steps
+    self.fraction, self.num_steps = tr.max_skipped_fraction, tr.num_steps
+    self.streak_from = None  # (step, skipped) where the current all-skipped stretch began
+    self.last = (start_step, start_skipped)
+
+  def check(self, step: int, skipped: int, workdir) -> None:
+    last_step, last_skipped = self.last
+    self.last = (step, skipped)
+    if skipped - last_skipped < step - last_step:
+      self.streak_from = None
+    elif self.streak_from is None:
+      self.streak_from = (last_step, last_skipped)
+    streak = step - self.streak_from[0] if self.streak_from else 0
+    if skipped > self.limit or streak >= HOPELESS_STREAK:
+      why = (
+        f"every one of the last {streak} steps"
+        if skipped <= self.limit
+        else f"{skipped} of the {step} steps so far (more than train.max_skipped_fraction = "
+        f"{self.fraction:g} of {self.num_steps})"
+      )
+      raise TrainingFailed(
+        f"training failed at step {step} ({workdir}): {why} had a non-finite loss, gradient "
+        f"or update and were skipped; lower optim.learning_rate, set optim.clip_norm or check "
+        f"the data"
+      )
+
+
+@contextlib.contextmanager
+def _signals_stop():
+  """A list that holds the signal's number once SIGINT or SIGTERM arrived (main thread only;
+  elsewhere signals keep their handlers). A second signal raises ``KeyboardInterrupt``."""
+  stop = []
+  if threading.current_thread() is not threading.main_thread():
+    yield stop
+    return
+
+  def handler(signum, frame):
+    if stop:
+      raise KeyboardInterrupt
+    stop.append(signum)
+    print(
+      f"\n{signal.Signals(signum).name}: saving a checkpoint after the current step "
+      f"(send it again to abort without one)",
+      file=sys.stderr,
+      flush=True,
+    )
+
+  previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+  try:
+    yield stop
+  finally:
+    for s, h in previous.items():
+      signal.signal(s, h)
 
 
 def _evaluate(run: Run, state: TrainState, log: RunLog, step: int):
@@ -176,6 +313,8 @@ RESUME_FIXED = (
   "optim.freeze",
   "optim.clip_norm",
   "train.seed",
+  # Ranks the kept checkpoints: another metric would make orbax delete the earlier best one.
+  "train.best_metric",
 )
 
 
