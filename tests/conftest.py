@@ -19,3 +19,27 @@ def builtin_model():
 @pytest.fixture(scope="session")
 def rng():
   return jax.random.key(0)
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, builtin_model):
+  """A SYNTHETIC dataset, raw (``<root>/raw``) and prepared: 6 subjects x (stand, walk) of 0.5 s
+  on a 16 x 12 mat of 12.5 cm cells, image features, no frames. Made once per test worker (the
+  training tests share it)."""
+  from frappe_jax import mat
+  from frappe_jax.data import pipeline, prepare
+  from frappe_jax.data.synthetic import generate_dataset
+
+  root = tmp_path_factory.mktemp("tiny_data")
+  generate_dataset(
+    root / "raw",
+    num_subjects=6,
+    seconds=0.5,
+    motions=["stand", "walk"],
+    geometry=mat.centered_geometry(16, 12, 0.125, name="test_16x12"),
+    body_model=builtin_model,
+    frames=False,
+    features=True,
+  )
+  prepare(root / "raw", root / "prepared", body_model=builtin_model)
+  return pipeline.PreparedDataset(root / "prepared")

@@ -16,28 +16,13 @@ import pytest
 
 from frappe_jax import body, mat, train
 from frappe_jax._log import read_log
-from frappe_jax.data import pipeline, prepare
-from frappe_jax.data.synthetic import generate_dataset
+from frappe_jax.data import pipeline
 from frappe_jax.train import checkpoints
-
-GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory, builtin_model):
-  root = tmp_path_factory.mktemp("train_data")
-  generate_dataset(
-    root / "raw",
-    num_subjects=6,
-    seconds=0.5,
-    motions=["stand", "walk"],
-    geometry=GEOMETRY,
-    body_model=builtin_model,
-    frames=False,
-    features=True,
-  )
-  prepare(root / "raw", root / "prepared", body_model=builtin_model)
-  return pipeline.PreparedDataset(root / "prepared")
+def dataset(tiny_dataset):
+  return tiny_dataset
 
 
 def _config(**train_fields):
@@ -266,13 +251,15 @@ def test_baselines_put_the_pelvis_where_the_design_says(run, dataset, builtin_mo
     p1 = np.asarray(
       body.joints_only(builtin_model, betas, jnp.asarray(b1.rotmat[k]), jnp.asarray(b1.transl[k]))
     )[:, 0]
-    centre = np.broadcast_to(np.array(GEOMETRY.center), (info.length, 2))
+    centre = np.broadcast_to(np.array(dataset.geometry.center), (info.length, 2))
     np.testing.assert_allclose(p1[:, :2], centre, atol=1e-5)
     press = dataset.array("pressure")[info.offset : info.offset + info.length].astype(np.float64)
-    centres = np.asarray(mat.cell_centers(GEOMETRY))[..., :2]  # (H, W, 2) world xy of each cell
+    centres = np.asarray(mat.cell_centers(dataset.geometry))[
+      ..., :2
+    ]  # (H, W, 2) world xy of each cell
     total = press.sum((1, 2))
     cop = np.einsum("thw,hwc->tc", press, centres) / np.maximum(total, 1e-12)[:, None]
-    cop = np.where(total[:, None] > 0, cop, np.array(GEOMETRY.center))
+    cop = np.where(total[:, None] > 0, cop, np.array(dataset.geometry.center))
     p3 = np.asarray(
       body.joints_only(builtin_model, betas, jnp.asarray(b3.rotmat[k]), jnp.asarray(b3.transl[k]))
     )[:, 0]
@@ -290,7 +277,8 @@ def _final_state(workdir):
   """The full TrainState of a work directory's latest checkpoint."""
   run = train.build_run(train.stored_config(workdir), workdir)
   with checkpoints.open_checkpoints(run) as c:
-    return jax.device_get(c.restore(c.latest_step(), checkpoints.abstract_state(run)))
+    state, _ = c.restore(c.latest_step(), checkpoints.abstract_state(run))
+    return jax.device_get(state)
 
 
 def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset, tmp_path):
