@@ -138,8 +138,8 @@ def cmd_synth(args):
 
 
 def cmd_prepare(args):
-  model = train.load_body(args.model)
   with _files.exclusive(args.out, what="prepare --out", hint="wait for it to finish"):
+    model = train.load_body(args.model)
     summary = data.prepare(
       args.data,
       args.out,

@@ -203,17 +203,22 @@ class Checkpoints:
   def set_aside(self, steps) -> None:
     """Move damaged ``steps`` (a mapping step -> reason, or steps) out of the checkpoints folder,
     into ``<workdir>/checkpoints.damaged/`` (kept for inspection; orbax no longer sees them)."""
-    if not steps:
+    reasons = steps if isinstance(steps, dict) else dict.fromkeys(steps)
+    if not reasons:
       return
     target = os.path.join(self.workdir, "checkpoints.damaged")
     if jax.process_index() == 0:
       os.makedirs(target, exist_ok=True)
-      for step in steps:
+      for step, why in sorted(reasons.items()):
         name = str(step)
         if os.path.exists(os.path.join(target, name)):
           name = f"{step}-{time.strftime('%Y%m%d-%H%M%S')}"
         os.replace(self._folder(step), os.path.join(target, name))
-      self.out(f"moved damaged checkpoint(s) {sorted(steps)} to {target}")
+        because = f": {why}" if why else ""
+        self.out(
+          f"WARNING: checkpoint {step} of {self.directory}{because}; moved to "
+          f"{os.path.join(target, name)}"
+        )
     if jax.process_count() > 1:
       multihost_utils.sync_global_devices("frappe_jax checkpoints set aside")
     if hasattr(self, "_manager"):

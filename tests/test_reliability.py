@@ -1,0 +1,410 @@
+"""Reliability of a run (issues 14 and 19): config values refused at the edge, the non-finite
+guard and a failing run's exit, damaged checkpoints skipped, one writer per work directory,
+interruption by a signal, resume checks, the CLI's clear errors.
+
+Everything trains the ``smoke`` config on the session's tiny dataset (``conftest.tiny_dataset``);
+one trained work directory (checkpoints at steps 2 and 4) is shared and copied by the tests that
+damage it. Subprocesses only where a real second process or a real signal is the point.
+"""
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from frappe_jax import _files, cli, train
+from frappe_jax._log import read_log
+from frappe_jax.train import checkpoints as ckpt
+from frappe_jax.train.loop import _Health
+from frappe_jax.train.step import tree_finite
+
+
+def _config(**train_fields):
+  config = train.load_config("smoke")
+  config.train.update(train_fields)
+  return config
+
+
+def _trained_config():
+  return _config(num_steps=4, eval_every=2, log_every=1, keep_best=2)
+
+
+def _leaves_equal(a, b):
+  la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+  return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+  """A finished 4-step run with checkpoints at steps 2 and 4 (both kept)."""
+  workdir = tmp_path_factory.mktemp("trained") / "w"
+  train.train(_trained_config(), workdir, data=tiny_dataset.path, progress=False)
+  return workdir
+
+
+@pytest.fixture(scope="module")
+def run(trained):
+  return train.build_run(train.stored_config(trained), trained)
+
+
+@pytest.fixture(scope="module")
+def states(run):
+  """The trained run's saved states by step."""
+  with ckpt.open_checkpoints(run) as c:
+    assert c.steps() == [2, 4]
+    return {s: jax.device_get(c.restore(s, ckpt.abstract_state(run))[0]) for s in (2, 4)}
+
+
+def _copy(trained, tmp_path):
+  target = tmp_path / "w"
+  shutil.copytree(trained, target)
+  return target
+
+
+def _step_files(workdir, step):
+  folder = workdir / "checkpoints" / str(step)
+  return sorted(
+    (p for p in folder.rglob("*") if p.is_file() and p.name != ckpt.MANIFEST),
+    key=lambda p: p.stat().st_size,
+  )
+
+
+def _cli(capsys, *args):
+  code = cli.main([str(a) for a in args])
+  out, err = capsys.readouterr()
+  return code, out, err
+
+
+# --------------------------------------------------------------------------- 14.1 NaN models
+
+
+def test_config_values_no_run_can_use_are_refused():
+  for name in train.config_names():
+    train.validate_config(train.load_config(name))
+  bad = {
+    "optim.learning_rate=nan": "optim.learning_rate",  # --set parses "nan" into a float
+    "optim.learning_rate=1e999": "optim.learning_rate",  # inf
+    "optim.learning_rate=0": "optim.learning_rate",
+    "optim.learning_rate=-1e-3": "optim.learning_rate",
+    "train.eval_every=0": "train.eval_every",
+    "train.log_every=0": "train.log_every",
+    "train.num_steps=0": "train.num_steps",
+    "train.checkpoint_every=-5": "train.checkpoint_every",
+    "train.max_skipped_fraction=1.5": "train.max_skipped_fraction",
+    "optim.clip_norm=0.0": "optim.clip_norm",
+    "optim.weight_decay=inf": "optim.weight_decay",
+    "loss.weights.pose=nan": "loss.weights.pose",
+    "data.batch_size=0": "data.batch_size",
+  }
+  for override, field in bad.items():
+    config = train.apply_overrides(train.load_config("smoke"), [override])
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+      train.validate_config(config)
+  train.validate_config(train.apply_overrides(train.load_config("smoke"), ["optim.clip_norm=1"]))
+
+
+def test_an_update_that_makes_the_state_non_finite_is_skipped(run):
+  """Loss and gradient finite, the update not: a damaged second moment (negative, so its root
+  is NaN) must not reach the parameters."""
+  batch = train.shard_batch(next(run.iterator()), run.mesh, run.batch_keys)
+  state, _ = run.train_step(run.fresh_state(), batch, jax.random.key(0), run.body_model)
+  path_leaves, treedef = jax.tree_util.tree_flatten_with_path(state.opt_state)
+  damaged = [-jnp.ones_like(x) if "nu" in jax.tree_util.keystr(p) else x for p, x in path_leaves]
+  assert any("nu" in jax.tree_util.keystr(p) for p, _ in path_leaves)
+  state = state.replace(opt_state=jax.tree_util.tree_unflatten(treedef, damaged))
+  before = jax.device_get(state)
+  state, m = run.train_step(state, batch, jax.random.key(0), run.body_model)
+  assert np.isfinite(float(m["loss"])) and np.isfinite(float(m["grad_norm"]))
+  assert not bool(m["finite"]) and int(state.nonfinite) == 1 and int(state.step) == 2
+  after = jax.device_get(state)
+  for field in ("params", "opt_state", "batch_stats"):
+    assert _leaves_equal(getattr(before, field), getattr(after, field)), field
+  assert bool(tree_finite(after.params))
+  assert not bool(tree_finite({"a": jnp.array([1.0, jnp.nan])}))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+def test_a_run_whose_steps_are_all_skipped_exits_non_zero(tiny_dataset, tmp_path, capsys):
+  # 1e39 passes as a finite float but overflows float32: every update is non-finite.
+  args = ["train", "--config", "smoke", "--data", tiny_dataset.path, "--workdir", tmp_path / "w"]
+  code, out, err = _cli(capsys, *args, "--set", "optim.learning_rate=1e39")
+  last = err.strip().splitlines()[-1]
+  assert code == 3, err
+  assert last.startswith("frappe-jax: error: training failed at step 1")
+  assert "train.max_skipped_fraction" in last and "trained" not in out
+  args[-1] = tmp_path / "w2"
+  code, out, err = _cli(capsys, *args, "--set", "optim.learning_rate=nan")
+  assert code == 2 and "optim.learning_rate must be a finite number > 0, got nan" in err
+  assert not (tmp_path / "w2").exists()  # refused before anything was made
+  # The rule itself: certain failure (more than the fraction of num_steps) or a hopeless streak.
+  health = _Health(_config(num_steps=1000, max_skipped_fraction=0.5).train, 0, 0)
+  health.check(40, 40, "W")  # 40 of 40 skipped: the run can still end at 40 / 1000
+  health.check(60, 45, "W")  # the streak is broken
+  with pytest.raises(train.TrainingFailed, match="every one of the last 100 steps"):
+    health.check(160, 145, "W")
+  health = _Health(_config(num_steps=1000, max_skipped_fraction=0.05).train, 0, 0)
+  with pytest.raises(train.TrainingFailed, match="51 of the 300 steps"):
+    health.check(300, 51, "W")
+
+
+# --------------------------------------------------------------------------- 14.2 checkpoints
+
+
+def _truncate(workdir):
+  path = _step_files(workdir, 4)[-1]
+  os.truncate(path, path.stat().st_size // 2)
+  return "bytes, its manifest says"
+
+
+def _empty(workdir):
+  folder = workdir / "checkpoints" / "4"
+  shutil.rmtree(folder)
+  folder.mkdir()
+  return f"no {ckpt.MANIFEST}"
+
+
+def _flip(workdir):
+  path = _step_files(workdir, 4)[-1]
+  with open(path, "r+b") as f:
+    f.seek(path.stat().st_size // 2)
+    chunk = f.read(8)
+    f.seek(path.stat().st_size // 2)
+    f.write(bytes(b ^ 0xFF for b in chunk))
+  return "does not match its SHA-256"
+
+
+def _bad_metrics(workdir):
+  # Orbax reads every step's metrics on opening: the whole directory would be unreadable.
+  (workdir / "checkpoints" / "4" / "metrics" / "metrics").write_text("{")
+  return "has 1 bytes, its manifest says"
+
+
+@pytest.mark.parametrize("damage", [_truncate, _empty, _flip, _bad_metrics])
+def test_a_damaged_latest_checkpoint_is_skipped_for_the_earlier_one(
+  damage, trained, run, states, tmp_path
+):
+  workdir = _copy(trained, tmp_path)
+  reason = damage(workdir)
+  lines = []
+  copy = dataclasses.replace(run, workdir=str(workdir))
+  with ckpt.open_checkpoints(copy, lines.append) as c:
+    state, step = c.restore(c.candidates("latest"), ckpt.abstract_state(run))
+  assert step == 2 and _leaves_equal(jax.device_get(state), states[2])
+  assert any(f"checkpoint 4 of {workdir / 'checkpoints'}" in x and reason in x for x in lines), (
+    lines
+  )
+  # eval: the best is step 2 or 4; either way the variables are a verified checkpoint's.
+  lines.clear()
+  variables, step = train.restore_variables(copy, "latest", out=lines.append)
+  assert step == 2 and _leaves_equal(jax.device_get(variables["params"]), states[2].params)
+
+
+def test_no_usable_checkpoint_is_one_clear_error(trained, run, tmp_path):
+  workdir = _copy(trained, tmp_path)
+  for step in (2, 4):
+    (workdir / "checkpoints" / str(step) / ckpt.MANIFEST).unlink()
+  copy = dataclasses.replace(run, workdir=str(workdir))
+  with pytest.raises(train.DamagedCheckpoint) as e:
+    train.restore_variables(copy, "best", out=lambda line: None)
+  assert str(workdir / "checkpoints") in str(e.value) and "checkpoint 2:" in str(e.value)
+  with ckpt.open_checkpoints(copy) as c, pytest.raises(train.DamagedCheckpoint, match="step"):
+    c.restore(4, ckpt.abstract_state(run))  # a step asked for by number never falls back
+
+
+def test_resume_from_a_damaged_latest_checkpoint_redoes_its_steps_exactly(
+  trained, states, tiny_dataset, tmp_path
+):
+  workdir = _copy(trained, tmp_path)
+  _truncate(workdir)
+  lines = []
+  result = train.train(
+    _trained_config(),
+    workdir,
+    data=tiny_dataset.path,
+    resume=True,
+    progress=False,
+    out=lines.append,
+  )
+  assert result.steps == 4
+  assert any("skipping checkpoint 4" in x for x in lines), lines
+  assert any("resumed" in x and "at step 2" in x for x in lines), lines
+  assert (workdir / "checkpoints.damaged" / "4").is_dir()
+  run = train.build_run(train.stored_config(workdir), workdir)
+  with ckpt.open_checkpoints(run) as c:
+    assert c.steps() == [2, 4] and c.verify(4) is None
+    state, _ = c.restore(4, ckpt.abstract_state(run))
+  assert _leaves_equal(jax.device_get(state), states[4])
+
+
+# --------------------------------------------------------------------------- 14.3 lock
+
+
+def _cli_process(*args, cwd):
+  return subprocess.run(
+    [sys.executable, "-m", "frappe_jax.cli", *map(str, args)],
+    capture_output=True,
+    text=True,
+    cwd=cwd,
+    timeout=300,
+  )
+
+
+def test_one_writer_per_work_directory(tiny_dataset, tmp_path):
+  work, out = tmp_path / "w", tmp_path / "prepared"
+  holder = subprocess.Popen(
+    [
+      sys.executable,
+      "-c",
+      "import sys\nfrom frappe_jax import _files\n"
+      f"with _files.exclusive({str(work)!r}), _files.exclusive({str(out)!r}):\n"
+      "  print('held', flush=True)\n  sys.stdin.read()\n",
+    ],
+    stdin=subprocess.PIPE,
+    stdout=subprocess.PIPE,
+    text=True,
+  )
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    r = _cli_process(
+      "train", "--config", "smoke", "--workdir", work, "--data", tiny_dataset.path, cwd=tmp_path
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"work directory {work} is in use by another process (pid {holder.pid})" in r.stderr
+    assert not (work / "config.json").exists()
+    raw = os.path.dirname(tiny_dataset.path) + "/raw"
+    r = _cli_process("prepare", "--data", raw, "--out", out, cwd=tmp_path)
+    assert r.returncode == 2 and f"(pid {holder.pid})" in r.stderr, r.stderr
+    assert not (out / "index.json").exists()
+  finally:
+    holder.kill()  # SIGKILL: no cleanup runs; the OS drops the lock
+    holder.wait()
+  with _files.exclusive(work), _files.exclusive(work):  # free again, and re-entrant
+    assert (work / ".lock").read_text().strip() == str(os.getpid())
+
+
+# --------------------------------------------------------------------------- 14.5, 14.9, 14.10
+
+
+def test_eval_on_other_raw_data_evaluates_that_data(trained, tiny_dataset, tmp_path, capsys):
+  from frappe_jax.data.synthetic import generate_dataset
+
+  workdir = _copy(trained, tmp_path)
+  raw_a = os.path.dirname(tiny_dataset.path) + "/raw"
+  body_model = train.load_body(train.stored_config(workdir).body_model)
+  prepared = train.prepare_if_raw(raw_a, workdir, body_model=body_model, out=lambda line: None)
+  assert prepared == str(workdir / "prepared")
+  raw_b = tmp_path / "other"  # 2 subjects standing: one validation sequence of 15 frames
+  generate_dataset(
+    raw_b,
+    num_subjects=2,
+    seconds=0.5,
+    motions=["stand"],
+    geometry=tiny_dataset.geometry,
+    frames=False,
+  )
+  code, out, err = _cli(capsys, "eval", "--workdir", workdir, "--data", raw_b, "--no-figures")
+  assert code == 0, err
+  assert f"preparing {raw_b}" in out
+  report = json.loads((workdir / "eval" / "report.json").read_text())
+  counts = {
+    label: r["tables"]["pressure_only"]["MPJPE"]["count"] for label, r in report["reports"].items()
+  }
+  index = json.loads((workdir / "prepared" / "index.json").read_text())
+  assert index["source"] == raw_a  # the training data's prepared form is left as it was
+  val_a = sum(s["length"] for s in tiny_dataset.index["sequences"] if s["split"] == "val")
+  assert val_a == 30 and set(counts.values()) == {15}, counts  # B's frames, not A's
+
+
+def test_changing_best_metric_on_resume_is_refused(trained, tiny_dataset, tmp_path):
+  workdir = _copy(trained, tmp_path)
+  config = _trained_config()
+  config.train.best_metric = "val/mpjpe"
+  with pytest.raises(ValueError, match=r"train\.best_metric differ"):
+    train.train(config, workdir, data=tiny_dataset.path, resume=True, progress=False)
+  assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["2", "4"]
+
+
+def test_cli_names_the_bad_argument(trained, tmp_path, capsys):
+  code, _, err = _cli(
+    capsys, "train", "--config", "smoke", "--workdir", tmp_path, "--set", "model=3"
+  )
+  assert code == 2 and "'model' is a section" in err
+  code, _, err = _cli(capsys, "eval", "--workdir", trained, "--checkpoint", "abc", "--no-figures")
+  assert code == 2 and "--checkpoint must be best, latest or a step number, got 'abc'" in err
+  for seconds in ("inf", "nan", "-1", "0"):
+    code, _, err = _cli(capsys, "synth", "--out", tmp_path / "s", "--seconds", seconds)
+    assert code == 2 and "--seconds must be a finite number > 0" in err, (seconds, err)
+  assert not (tmp_path / "s").exists()
+
+
+# --------------------------------------------------------------------------- 19.2 signals
+
+
+def _wait_for_step(log, step, proc, timeout=300):
+  deadline = time.monotonic() + timeout
+  while time.monotonic() < deadline and proc.poll() is None:
+    try:
+      if any(r["kind"] == "train" and r["step"] >= step for r in read_log(log)):
+        return
+    except ValueError:  # not written yet, or a line being written
+      pass
+    time.sleep(0.02)
+  raise AssertionError(f"the run ended or stalled before step {step}")
+
+
+def test_a_signal_saves_the_current_step_and_resume_equals_the_uninterrupted_run(
+  tiny_dataset, tmp_path
+):
+  steps = 200
+  sets = [f"train.num_steps={steps}", "train.eval_every=100", "train.checkpoint_every=60"]
+  config = train.apply_overrides(_config(log_every=1), sets)
+  straight = train.train(config, tmp_path / "straight", data=tiny_dataset.path, progress=False)
+  work = tmp_path / "parted"
+  args = ["train", "--workdir", work, "--data", tiny_dataset.path]
+  options = [a for s in (*sets, "train.log_every=1") for a in ("--set", s)]
+  stopped = []
+  for signum, launch in (
+    (signal.SIGINT, [*args, "--config", "smoke", *options]),
+    (signal.SIGTERM, [*args, "--resume"]),
+  ):
+    proc = subprocess.Popen(
+      [sys.executable, "-m", "frappe_jax.cli", *map(str, launch)],
+      cwd=tmp_path,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE,
+      text=True,
+    )
+    try:
+      _wait_for_step(work / "log.jsonl", (stopped[-1] if stopped else 0) + 5, proc)
+      proc.send_signal(signum)
+      _, err = proc.communicate(timeout=300)
+    finally:
+      proc.kill()
+      proc.wait()
+    assert proc.returncode == 128 + signum, err
+    assert "Traceback" not in err and "--resume" in err, err
+    line = next(x for x in err.splitlines() if x.startswith(f"frappe-jax: {signum.name}"))
+    stopped.append(int(line.split("stopped at step ")[1].split(",")[0]))
+  assert stopped[0] < stopped[1] < steps
+  resumed = train.train(config, work, data=tiny_dataset.path, resume=True, progress=False)
+  assert resumed.steps == straight.steps == steps
+  a, b = _latest_state(work), _latest_state(tmp_path / "straight")
+  for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
+    assert _leaves_equal(getattr(a, field), getattr(b, field)), field
+  kinds = [(r["kind"], r["step"]) for r in read_log(work / "log.jsonl")]
+  assert kinds == [(r["kind"], r["step"]) for r in read_log(tmp_path / "straight" / "log.jsonl")]
+
+
+def _latest_state(workdir):
+  run = train.build_run(train.stored_config(workdir), workdir)
+  with ckpt.open_checkpoints(run) as c:
+    return jax.device_get(c.restore(c.latest_step(), ckpt.abstract_state(run))[0])
