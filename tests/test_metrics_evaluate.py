@@ -9,7 +9,7 @@ import pytest
 
 import frappe_jax.metrics as M
 from frappe_jax import body, mat
-from frappe_jax.metrics import evaluation as ev
+from frappe_jax.metrics import dataset as ev
 
 LENGTHS = (40, 60)  # both in the 64-frame bucket; 2 chunks of 32 frames each
 CHUNK = 32

@@ -7,6 +7,7 @@ the interleaved layout; arrays take arbitrary leading dims.
 
 from .alignment import align, kabsch_rotation, similarity_transform
 from .builtin import builtin_body_model
+from .frames import map_frames
 from .io import body_model_sha256, load_body_model, save_body_model
 from .mass import (
   BODY_DENSITY,

@@ -9,7 +9,8 @@ padding, joints out of contact) are 0 and invalid; undefined entries are NaN and
 
 Modules: ``joints`` (MPJPE, PA-MPJPE, lower-body variants, PVE, Accel), ``trajectory`` (GTraj,
 GMPJPE, W-/WA-MPJPE, RTE, Jitter), ``contact`` (WBCE, FS, contact P/R/F1), ``humanoid`` (Fréchet,
-E_com, E_cop, completeness), ``accumulate`` (pooling), ``evaluation`` (``evaluate``: the tables).
+E_com, E_cop, completeness), ``accumulate`` (pooling), ``tables`` (the paper's tables,
+``EvalReport``, Markdown), ``dataset`` (``evaluate``: whole sequences -> the tables).
 """
 
 from frappe_jax.body import CONTACT_JOINTS
@@ -17,18 +18,10 @@ from frappe_jax.body import CONTACT_JOINTS
 from ._common import FOOT_JOINTS, FPS, HIP_MIDPOINT, LOWER_BODY
 from .accumulate import MetricAccumulator, MetricResult
 from .contact import ContactPRF, contact_prf, foot_sliding, prf_from_counts, wbce
-from .evaluation import (
-  TABLES,
-  UNITS,
-  EvalReport,
-  bucket_length,
-  evaluate,
-  joint_metrics,
-  markdown_tables,
-  pad_frames,
-)
+from .dataset import bucket_length, evaluate, joint_metrics, pad_frames
 from .humanoid import com_support_error, completeness, cop_support_error, frechet
 from .joints import accel_error, lower_body_mpjpe, lower_body_pa_mpjpe, mpjpe, pa_mpjpe, pve
+from .tables import TABLES, UNITS, EvalReport, markdown_tables, report_from
 from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
 
 __all__ = [
@@ -63,6 +56,7 @@ __all__ = [
   "pa_mpjpe",
   "pad_frames",
   "prf_from_counts",
+  "report_from",
   "pve",
   "rte",
   "wampjpe",
