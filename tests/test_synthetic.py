@@ -15,7 +15,8 @@ import pytest
 
 from frappe_jax import body, mat
 from frappe_jax.body.builtin import part_of_vertex
-from frappe_jax.data import motions, physics, synthetic
+from frappe_jax.data import synthetic
+from frappe_jax.data.synthetic import motions, physics
 
 G = 9.81
 DT = 1.0 / synthetic.FPS
@@ -265,7 +266,7 @@ def test_contact_labels_follow_the_rule(sequences):
   ys, xs = (np.asarray(a) for a in mat._axis_centers(GEOM))
   for name in ("walk", "jump", "leg_raise"):
     s = sequences[name]
-    joints = s["keypoints"][:, list(synthetic.CONTACT_JOINTS)].astype(np.float64)
+    joints = s["keypoints"][:, list(body.CONTACT_JOINTS)].astype(np.float64)
     p = s["pressure"].astype(np.float64)
     # NumPy reference: cells whose centres lie in the n-cell square around the projection.
     half = n * GEOM.cell / 2

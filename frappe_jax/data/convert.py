@@ -32,7 +32,6 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import mat
@@ -43,6 +42,7 @@ from ..body import (
   axis_angle_to_matrix,
   body_model_sha256,
   joints_only,
+  map_frames,
   mesh_volume,
 )
 from ..body.builtin import NAME as BUILTIN_NAME
@@ -98,15 +98,9 @@ def _save_npy(path: pathlib.Path, array: np.ndarray) -> None:
 
 
 @jax.jit
-def _chunk_stats(model, betas, theta, transl, weight):
-  """Joints ``(C, 24, 3)`` of a chunk of frames and the ``weight``-ed sum of its rotations.
-
-  ``weight`` ``(C,)`` is 1 on training frames and 0 on validation and padding frames; the sum is
-  ``(24, 3, 3)``.
-  """
-  joints = joints_only(model, betas, theta, transl)
-  rot_sum = jnp.einsum("c,cjab->jab", weight, axis_angle_to_matrix(theta))
-  return joints, rot_sum
+def _joints_and_rotations(model, theta, transl, *, betas):
+  """Ground-truth joints ``(C, 24, 3)`` and joint rotations ``(C, 24, 3, 3)`` of ``C`` frames."""
+  return joints_only(model, betas, theta, transl), axis_angle_to_matrix(theta)
 
 
 _volume = jax.jit(mesh_volume)
@@ -209,157 +203,201 @@ def prepare(
   if not sequences:
     raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
   meta = _read_meta(root)
-  if geometry is None and meta is not None and "geometry" in meta:
-    try:
-      geometry = mat.get_geometry(meta["geometry"])
-    except (TypeError, ValueError) as e:
-      raise ValueError(f"{root / 'frappe_synthetic.json'}: field 'geometry': {e}") from None
-  geometry = mat.get_geometry(mat.DEFAULT_GEOMETRY if geometry is None else geometry)
+  geometry = _resolve_geometry(root, meta, geometry)
   used = {"name": body_model.name, "sha256": body_model_sha256(body_model)}
   mismatch = _check_model(root, meta, used, allow_model_mismatch)
   split = split_subjects([s.subject for s in sequences], val_every)
 
   out.mkdir(parents=True, exist_ok=True)
   tmp = pathlib.Path(tempfile.mkdtemp(prefix=".prepare-", dir=out))
-  writers = {}
+  writer = _DatasetWriter(tmp, geometry)
   try:
-    for key, dtype, row_shape in (
-      ("pressure", np.uint8, geometry.shape),
-      ("theta", np.float32, (24, 3)),
-      ("transl", np.float32, (3,)),
-      ("joints", np.float32, (24, 3)),
-      ("contact", np.uint8, (10,)),
-    ):
-      writers[key] = _RowWriter(tmp / f"{key}.npy", dtype, row_shape)
-    per_seq = {"betas": [], "mass": [], "cam_R": [], "cam_T": []}
-    records = []
-    rot_sum = np.zeros((24, 3, 3))
-    transl_sum = np.zeros(3)
-    train_count = 0
-    worst = (-1.0, None)
-    offset = 0
-    for i, path in enumerate(sequences):
+    for path in sequences:
       seq = read_sequence(path, geometry=geometry, repair=repair)
-      optional = {"image_features": seq.image_features, "frames": seq.frames}
-      for key, value in optional.items():
-        if i == 0 and value is not None:
-          dtype = np.float32 if key == "image_features" else np.uint8
-          writers[key] = _RowWriter(tmp / f"{key}.npy", dtype, value.shape[1:])
-        if (value is None) != (key not in writers) or (
-          value is not None and value.shape[1:] != writers[key].row_shape
-        ):
-          have = "none" if value is None else f"rows of {value.shape[1:]}"
-          want = f"rows of {writers[key].row_shape}" if key in writers else "none"
-          raise ValueError(
-            f"{seq.path.path}: {key} are {have} but {sequences[0].path} has {want}; every "
-            "sequence must carry the same optional streams"
-          )
-      is_train = split[path.subject] == "train"
-      n = seq.num_frames
-      joints = np.empty((n, 24, 3), np.float32)
-      for s in range(0, n, chunk_frames):
-        e = min(s + chunk_frames, n)
-        pad = ((0, chunk_frames - (e - s)),)
-        weight = np.pad(np.full(e - s, float(is_train), np.float32), pad)
-        theta = np.pad(seq.theta[s:e], pad + ((0, 0), (0, 0)))
-        transl = np.pad(seq.transl[s:e], pad + ((0, 0),))
-        j, r = _chunk_stats(body_model, seq.betas, theta, transl, weight)
-        joints[s:e] = np.asarray(j)[: e - s]
-        rot_sum += np.asarray(r, np.float64)
-      if is_train:
-        transl_sum += seq.transl.sum(0, dtype=np.float64)
-        train_count += n
-      nk = 24 if seq.keypoints.shape[1] >= 24 else 22
-      deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
-      if deviation > worst[0]:
-        worst = (deviation, path.name)
-      for key, block in (
-        ("pressure", seq.pressure),
-        ("theta", seq.theta),
-        ("transl", seq.transl),
-        ("joints", joints),
-        ("contact", seq.contact),
-        *((k, v) for k, v in optional.items() if v is not None),
-      ):
-        writers[key].append(block)
-      info = seq.subject_info or {}
-      if "mass" in info:
-        mass = float(info["mass"])
-      else:
-        mass = BODY_DENSITY * float(_volume(body_model, seq.betas))
-      per_seq["betas"].append(seq.betas)
-      per_seq["mass"].append(mass)
-      per_seq["cam_R"].append(np.asarray(seq.camera.R, np.float32))
-      per_seq["cam_T"].append(np.asarray(seq.camera.T, np.float32))
-      records.append(
-        {
-          "name": path.name,
-          "subject": path.subject,
-          "motion": path.motion,
-          "split": split[path.subject],
-          "offset": offset,
-          "length": n,
-        }
+      joints, rot = map_frames(
+        _joints_and_rotations,
+        body_model,
+        seq.theta,
+        seq.transl,
+        chunk=chunk_frames,
+        betas=seq.betas,
       )
-      offset += n
-    for w in writers.values():
-      w.finish()
-    for key, values in per_seq.items():
-      _save_npy(tmp / f"{key}.npy", np.asarray(np.stack(values), np.float32))
-    with open(tmp / "mean_pose.npz", "xb") as f:
-      pose6d = _chordal_mean(rot_sum, train_count)[..., :, :2].reshape(24, 6)
-      np.savez(
-        f, pose6d=pose6d.astype(np.float32), transl=(transl_sum / train_count).astype(np.float32)
-      )
-      f.flush()
-      os.fsync(f.fileno())
-    fsync_dir(tmp)
-    # From here on the directory mixes old and new arrays until the new index lands: without an
-    # index it is not a dataset, so no reader can pair the old index with new arrays.
-    (out / "index.json").unlink(missing_ok=True)
-    for produced in sorted(tmp.iterdir()):
-      os.replace(produced, out / produced.name)
-    for key in _OPTIONAL:  # a stale optional stream of an earlier run would mislead readers
-      if key not in writers:
-        (out / f"{key}.npy").unlink(missing_ok=True)
-    index = {
-      "format": FORMAT,
-      "version": VERSION,
-      "num_frames": offset,
-      "sequences": records,
-      "geometry": geometry.to_dict(),
-      "body_model": used,
-      "synthetic": meta is not None,
-      "model_mismatch": mismatch,
-      "feature_dim": writers["image_features"].row_shape[0]
-      if "image_features" in writers
-      else None,
-      "frame_shape": list(writers["frames"].row_shape) if "frames" in writers else None,
-      "max_keypoint_deviation_m": worst[0],
-      "source": os.path.abspath(root),
-    }
-    with open(tmp / "index.json", "x") as f:
-      json.dump(index, f, indent=1)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp / "index.json", out / "index.json")
-    fsync_dir(out)
+      writer.add(seq, joints, rot, split[path.subject], body_model)
+    index = writer.finish(
+      {
+        "format": FORMAT,
+        "version": VERSION,
+        "geometry": geometry.to_dict(),
+        "body_model": used,
+        "synthetic": meta is not None,
+        "model_mismatch": mismatch,
+        "source": os.path.abspath(root),
+      }
+    )
+    _commit(tmp, out, index)
   finally:
-    for w in writers.values():
-      w.file.close()
+    writer.close()
     shutil.rmtree(tmp, ignore_errors=True)
-  splits = [r["split"] for r in records]
   return {
-    "frames": offset,
-    "sequences": len(records),
-    "train_sequences": splits.count("train"),
-    "val_sequences": splits.count("val"),
-    "train_frames": train_count,
-    "val_frames": offset - train_count,
-    "max_keypoint_deviation_m": worst[0],
-    "worst_sequence": worst[1],
+    "frames": index["num_frames"],
+    "sequences": len(index["sequences"]),
+    "train_sequences": writer.sequence_count("train"),
+    "val_sequences": writer.sequence_count("val"),
+    "train_frames": writer.train_frames,
+    "val_frames": index["num_frames"] - writer.train_frames,
+    "max_keypoint_deviation_m": writer.worst[0],
+    "worst_sequence": writer.worst[1],
     "model_mismatch": mismatch,
     "synthetic": meta is not None,
     "out_dir": str(out),
     "seconds": time.perf_counter() - start,
   }
+
+
+def _resolve_geometry(root: pathlib.Path, meta: dict | None, geometry) -> mat.MatGeometry:
+  """``geometry`` given, else the one ``frappe_synthetic.json`` records, else the default."""
+  if geometry is None and meta is not None and "geometry" in meta:
+    try:
+      geometry = mat.get_geometry(meta["geometry"])
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{root / 'frappe_synthetic.json'}: field 'geometry': {e}") from None
+  return mat.get_geometry(mat.DEFAULT_GEOMETRY if geometry is None else geometry)
+
+
+class _DatasetWriter:
+  """Streams sequences into the prepared arrays in ``tmp``: per-frame rows, per-sequence values,
+  the training split's mean pose and translation, the index records."""
+
+  def __init__(self, tmp: pathlib.Path, geometry: mat.MatGeometry):
+    self.tmp = tmp
+    self.rows = {
+      key: _RowWriter(tmp / f"{key}.npy", dtype, row_shape)
+      for key, dtype, row_shape in (
+        ("pressure", np.uint8, geometry.shape),
+        ("theta", np.float32, (24, 3)),
+        ("transl", np.float32, (3,)),
+        ("joints", np.float32, (24, 3)),
+        ("contact", np.uint8, (10,)),
+      )
+    }
+    self.per_seq = {"betas": [], "mass": [], "cam_R": [], "cam_T": []}
+    self.records = []
+    self.rot_sum, self.transl_sum, self.train_frames = np.zeros((24, 3, 3)), np.zeros(3), 0
+    self.worst = (-1.0, None)  # the largest deviation from keypoints.npy, and where
+    self.first = None
+
+  def add(self, seq, joints, rot, split: str, body_model) -> None:
+    self._check_optional(seq)
+    n = seq.num_frames
+    if split == "train":
+      self.rot_sum += rot.sum(0, dtype=np.float64)
+      self.transl_sum += seq.transl.sum(0, dtype=np.float64)
+      self.train_frames += n
+    nk = 24 if seq.keypoints.shape[1] >= 24 else 22
+    deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
+    if deviation > self.worst[0]:
+      self.worst = (deviation, seq.path.name)
+    for key, block in (
+      ("pressure", seq.pressure),
+      ("theta", seq.theta),
+      ("transl", seq.transl),
+      ("joints", joints),
+      ("contact", seq.contact),
+      *((k, v) for k, v in _optional(seq).items() if v is not None),
+    ):
+      self.rows[key].append(block)
+    info = seq.subject_info or {}
+    mass = (
+      float(info["mass"])
+      if "mass" in info
+      else BODY_DENSITY * float(_volume(body_model, seq.betas))
+    )
+    self.per_seq["betas"].append(seq.betas)
+    self.per_seq["mass"].append(mass)
+    self.per_seq["cam_R"].append(np.asarray(seq.camera.R, np.float32))
+    self.per_seq["cam_T"].append(np.asarray(seq.camera.T, np.float32))
+    offset = sum(r["length"] for r in self.records)
+    path = seq.path
+    self.records.append(
+      {
+        "name": path.name,
+        "subject": path.subject,
+        "motion": path.motion,
+        "split": split,
+        "offset": offset,
+        "length": n,
+      }
+    )
+
+  def _check_optional(self, seq) -> None:
+    """Every sequence carries the first one's optional streams (features, frames), same rows."""
+    optional = _optional(seq)
+    if self.first is None:
+      self.first = seq.path.path
+      for key, value in optional.items():
+        if value is not None:
+          dtype = np.float32 if key == "image_features" else np.uint8
+          self.rows[key] = _RowWriter(self.tmp / f"{key}.npy", dtype, value.shape[1:])
+    for key, value in optional.items():
+      if (value is None) != (key not in self.rows) or (
+        value is not None and value.shape[1:] != self.rows[key].row_shape
+      ):
+        have = "none" if value is None else f"rows of {value.shape[1:]}"
+        want = f"rows of {self.rows[key].row_shape}" if key in self.rows else "none"
+        raise ValueError(
+          f"{seq.path.path}: {key} are {have} but {self.first} has {want}; every "
+          "sequence must carry the same optional streams"
+        )
+
+  def sequence_count(self, split: str) -> int:
+    return sum(r["split"] == split for r in self.records)
+
+  def finish(self, fields: dict) -> dict:
+    """Complete every file in ``tmp`` and return the index (``fields`` plus the counts)."""
+    for w in self.rows.values():
+      w.finish()
+    for key, values in self.per_seq.items():
+      _save_npy(self.tmp / f"{key}.npy", np.asarray(np.stack(values), np.float32))
+    with open(self.tmp / "mean_pose.npz", "xb") as f:
+      pose6d = _chordal_mean(self.rot_sum, self.train_frames)[..., :, :2].reshape(24, 6)
+      transl = self.transl_sum / self.train_frames
+      np.savez(f, pose6d=pose6d.astype(np.float32), transl=transl.astype(np.float32))
+      f.flush()
+      os.fsync(f.fileno())
+    features, frames = self.rows.get("image_features"), self.rows.get("frames")
+    return {
+      **fields,
+      "num_frames": sum(r["length"] for r in self.records),
+      "sequences": self.records,
+      "feature_dim": None if features is None else features.row_shape[0],
+      "frame_shape": None if frames is None else list(frames.row_shape),
+      "max_keypoint_deviation_m": self.worst[0],
+    }
+
+  def close(self) -> None:
+    for w in self.rows.values():
+      w.file.close()
+
+
+def _optional(seq) -> dict:
+  return {"image_features": seq.image_features, "frames": seq.frames}
+
+
+def _commit(tmp: pathlib.Path, out: pathlib.Path, index: dict) -> None:
+  """Move the finished files of ``tmp`` into ``out``, the index last."""
+  fsync_dir(tmp)
+  # From here on the directory mixes old and new arrays until the new index lands: without an
+  # index it is not a dataset, so no reader can pair the old index with new arrays.
+  (out / "index.json").unlink(missing_ok=True)
+  for produced in sorted(tmp.iterdir()):
+    os.replace(produced, out / produced.name)
+  present = {"image_features": index["feature_dim"], "frames": index["frame_shape"]}
+  for key in _OPTIONAL:  # a stale optional stream of an earlier run would mislead readers
+    if present[key] is None:
+      (out / f"{key}.npy").unlink(missing_ok=True)
+  with open(tmp / "index.json", "x") as f:
+    json.dump(index, f, indent=1)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp / "index.json", out / "index.json")
+  fsync_dir(out)

@@ -37,18 +37,19 @@ import numpy as np
 
 from frappe_jax import body, mat
 from frappe_jax._files import atomic_write_bytes
-from frappe_jax.data import physics
 from frappe_jax.data.motionpro import CONTACT_JOINTS
-from frappe_jax.data.motions import FREE, MOTIONS
 from frappe_jax.render import camera as camera_lib
 from frappe_jax.render import encode, encoder_params, rasterize
+
+from . import physics
+from .motions import FREE, MOTIONS
 
 GENERATOR_VERSION = "1.0"
 FPS = 30
 STATURE_RANGE = (1.57, 1.85)  # m (the paper's participants)
 BMI_RANGE = (18.5, 31.5)  # kg/m^2
 MASS_RANGE = (44.0, 108.0)  # kg
-CHUNK = 64  # frames per compiled step; sequences are padded to a multiple
+CHUNK = 64  # frames per compiled call of each pass (body.map_frames)
 DATE = "synth"  # the <date> level of the release layout
 _PIN_JOINTS = ((7, 10), (8, 11))  # ankle and foot joint of the left / right leg
 
@@ -127,7 +128,7 @@ def sample_subject(rng: np.random.Generator, body_model=None) -> Subject:
 
 
 @jax.jit
-def _pass_a(model, betas, masses, rot):
+def _body_at_origin(model, rot, *, betas, masses):
   """Body at the origin: ``(lowest z (C,), CoM (C, 3), joints (C, 24, 3), xy min (C, 2), max)``;
   ``masses (16,)`` are the segment mass fractions."""
   out = body.forward(model, betas, rot)
@@ -142,10 +143,15 @@ def _pass_a(model, betas, masses, rot):
 
 
 @functools.partial(jax.jit, static_argnames=("geometry", "render_fn"))
-def _pass_b(model, betas, rot, transl, force, zmp, key, dead, areas, geometry, render_fn):
+def _placed_body(
+  model, rot, transl, force, zmp, frame, *, betas, key, dead, areas, geometry, render_fn
+):
   """Placed body: ``(readings (C, H, W) uint8, joints (C, 24, 3), pose (C, 24, 3), lowest z (C,),
-  contact (C, 10) bool, frames or None)``; contact by the paper's rule on these readings."""
+  contact (C, 10) bool, frames or None)``; contact by the paper's rule on these readings. The
+  sensor noise of each chunk draws from ``key`` folded with the chunk's index (``frame[0]``, the
+  chunk's first frame, over ``CHUNK``)."""
   out = body.forward(model, betas, rot, transl)
+  key = jax.random.fold_in(key, frame[0] // CHUNK)
   readings = physics.pressure_frames(out.vertices, areas, force, zmp, key, dead, geometry)
   contact = mat.contact_labels(readings, out.joints[:, list(CONTACT_JOINTS)], geometry)
   frames = None if render_fn is None else render_fn(out.vertices)
@@ -157,16 +163,6 @@ def _pass_b(model, betas, rot, transl, force, zmp, key, dead, areas, geometry, r
     contact,
     frames,
   )
-
-
-def _chunks(n):
-  return range(0, n, CHUNK)
-
-
-def _pad(x, n_pad):
-  """Pad axis 0 to ``n_pad`` by repeating the last entry."""
-  x = np.asarray(x)
-  return np.concatenate([x, np.repeat(x[-1:], n_pad - len(x), 0)]) if n_pad > len(x) else x
 
 
 # --------------------------------------------------------------------------- placement
@@ -249,14 +245,13 @@ def generate_sequence(
   betas = jnp.asarray(subject.betas, jnp.float32)
   rest = np.asarray(body.rest_joints(model, betas), np.float64)
   traj = motion.build(np.arange(n) / FPS, params, rest)
-  n_pad = -(-n // CHUNK) * CHUNK
-  rot = _pad(traj["rot"].astype(np.float32), n_pad)
+  rot = traj["rot"].astype(np.float32)
 
   # Pass A: at the origin.
   masses = body.segment_masses(model, betas, 1.0)
-  parts = [_pass_a(model, betas, masses, rot[i : i + CHUNK]) for i in _chunks(n_pad)]
   low, com_rel, joints_rel, lo_xy, hi_xy = (
-    np.concatenate([np.asarray(p[k]) for p in parts])[:n].astype(np.float64) for k in range(5)
+    np.asarray(x, np.float64)
+    for x in body.map_frames(_body_at_origin, model, rot, chunk=CHUNK, betas=betas, masses=masses)
   )
 
   # Placement.
@@ -278,27 +273,21 @@ def generate_sequence(
   if frames:
     cam = _default_camera() if camera is None else camera
     render_fn = _Renderer(cam, faces, rasterize.render)
-  key = jax.random.key(seed)
-  pads = [_pad(x.astype(np.float32), n_pad) for x in (transl, force, zmp)]
-  outs = [
-    _pass_b(
-      model,
-      betas,
-      rot[i : i + CHUNK],
-      pads[0][i : i + CHUNK],
-      pads[1][i : i + CHUNK],
-      pads[2][i : i + CHUNK],
-      jax.random.fold_in(key, i // CHUNK),
-      dead,
-      areas,
-      geometry,
-      render_fn,
-    )
-    for i in _chunks(n_pad)
-  ]
-  pressure, joints, pose, lowest, contact = (
-    np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(5)
+  outs = body.map_frames(
+    _placed_body,
+    model,
+    rot,
+    *(x.astype(np.float32) for x in (transl, force, zmp)),
+    np.arange(n),
+    chunk=CHUNK,
+    betas=betas,
+    key=jax.random.key(seed),
+    dead=dead,
+    areas=areas,
+    geometry=geometry,
+    render_fn=render_fn,
   )
+  pressure, joints, pose, lowest, contact = outs[:5]
   pose = pose.astype(np.float32)
   result = {
     "pressure": pressure,
@@ -316,7 +305,7 @@ def generate_sequence(
     "stance": traj["stance"],
   }
   if frames:
-    result["frames"] = np.concatenate([np.asarray(o[5]) for o in outs])[:n]
+    result["frames"] = outs[5]
   return result
 
 

@@ -4,7 +4,7 @@ A motion maps frame times and sampled parameters to local joint rotations in SMP
 frame (y-up, facing +z, body left = +x) for a body with rest joints ``J``: the root rotation is the
 body's world orientation (``Rz(heading) Rx(+90 deg)`` standing, ``Rz(heading)`` lying on the back,
 ``Rz(heading) Ry(180 deg)`` lying on the front), every other joint is relative to its parent. The
-generator (``synthetic.py``) places the body: the root height puts the lowest vertex on the floor
+generator (``generate.py``) places the body: the root height puts the lowest vertex on the floor
 (or follows ballistic flight) and the horizontal root motion keeps the planted foot (``stance``)
 fixed, or follows ``root_xy`` when no foot is planted (lying).
 
@@ -14,8 +14,9 @@ frame, relative to the pelvis, gives the hip and knee rotations, and the ankle k
 fixed on the floor however the pelvis moves; walking places footprints along a circle and swings
 each foot between them.
 
-Every motion has at least three continuous parameters, sampled per sequence from ``Motion.params``
-(uniform in ``[low, high]``).
+Each motion is a ``build`` function registered with ``@motion(name, category, **ranges)``: its
+continuous parameters (at least three) sit next to its code and are sampled per sequence uniformly
+in ``[low, high]`` (``Motion.sample``).
 """
 
 import dataclasses
@@ -221,9 +222,41 @@ def _half_gap(J, width):
 _DROP = 0.012  # standing pelvis drop (m) so the knees are never exactly straight
 
 
-# --------------------------------------------------------------------------- daily
+# --------------------------------------------------------------------------- the registry
+
+MOTIONS: dict[str, Motion] = {}
 
 
+def motion(name: str, category: str, *, lying=False, jumping=False, locomotion=False, **params):
+  """Register the decorated ``build`` function as the motion ``name``.
+
+  ``params`` give each continuous parameter's ``(low, high)`` range, next to the code that uses
+  them; ``MOTIONS`` keeps the registration order (the generator's order of motion types).
+  """
+
+  def register(build):
+    if name in MOTIONS:
+      raise ValueError(f"motion {name!r} is registered twice")
+    MOTIONS[name] = Motion(name, category, params, build, lying, jumping, locomotion)
+    return build
+
+  return register
+
+
+_HEADING = (-np.pi, np.pi)
+_LYING_HEADING = (-0.2, 0.2)  # a lying body is 1.7 m long: it fits the mat along its 2 m side
+# Arms spread sideways span up to 1.9 m: those bodies face +-x so the span lies along the 2 m side.
+_SIDEWAYS_HEADING = (np.pi / 2 - 0.35, np.pi / 2 + 0.35)
+
+
+@motion(
+  "stand",
+  "daily",
+  period=(3.0, 6.0),
+  amplitude=(0.005, 0.02),
+  heading=_HEADING,
+  stance_width=(0.0, 0.08),
+)
 def _stand(t, p, J):
   rot = _pose(t)
   w = 2 * np.pi * t / p["period"]
@@ -236,6 +269,14 @@ def _stand(t, p, J):
   return _out(rot, LEFT)
 
 
+@motion(
+  "weight_shift",
+  "daily",
+  period=(4.0, 7.0),
+  amplitude=(0.4, 0.7),
+  heading=_HEADING,
+  stance_width=(0.08, 0.2),
+)
 def _weight_shift(t, p, J):
   rot = _pose(t)
   gap = _half_gap(J, p["stance_width"])
@@ -249,18 +290,17 @@ def _weight_shift(t, p, J):
   return _out(rot, LEFT)
 
 
-def _squat(t, p, J):
-  rot = _pose(t)
-  u = 0.5 * (1 - np.cos(2 * np.pi * t / p["period"]))
-  depth = p["depth"] * u
-  pelvis = _vec(0.0, -_DROP - depth, -0.55 * depth, n=len(t))
-  rot[:, 0] = _standing_root(np.full(len(t), p["heading"]))
-  _planted_legs(rot, J, pelvis, p["stance_width"])
-  _spine(rot, flex=1.6 * depth)
-  _arms(rot, swing=np.stack([2.8 * depth] * 2), down=1.35)
-  return _out(rot, LEFT)
-
-
+@motion(
+  "walk",
+  "daily",
+  step_time=(0.5, 0.65),
+  speed=(0.35, 0.5),
+  radius=(0.3, 0.36),
+  heading=_HEADING,
+  turn=(-1.0, 1.0),
+  lift=(0.04, 0.07),
+  locomotion=True,
+)
 def _walk(t, p, J):
   """Walking on a circle of radius ``radius``: footprints on both sides of the pelvis path, each
   foot swinging between consecutive footprints (quintic ease, lifted by ``lift``)."""
@@ -325,9 +365,29 @@ def _walk(t, p, J):
   return _out(rot, stance)
 
 
-# --------------------------------------------------------------------------- robot
+@motion(
+  "squat",
+  "daily",
+  period=(2.5, 4.0),
+  depth=(0.12, 0.3),
+  heading=_HEADING,
+  stance_width=(0.05, 0.15),
+)
+def _squat(t, p, J):
+  rot = _pose(t)
+  u = 0.5 * (1 - np.cos(2 * np.pi * t / p["period"]))
+  depth = p["depth"] * u
+  pelvis = _vec(0.0, -_DROP - depth, -0.55 * depth, n=len(t))
+  rot[:, 0] = _standing_root(np.full(len(t), p["heading"]))
+  _planted_legs(rot, J, pelvis, p["stance_width"])
+  _spine(rot, flex=1.6 * depth)
+  _arms(rot, swing=np.stack([2.8 * depth] * 2), down=1.35)
+  return _out(rot, LEFT)
 
 
+@motion(
+  "march", "robot", period=(1.2, 2.0), lift=(0.08, 0.15), heading=_HEADING, stance_width=(0.02, 0.1)
+)
 def _march(t, p, J):
   """Mechanical marching in place: shift over one foot, raise the other, hold, lower, switch."""
   rot = _pose(t)
@@ -352,6 +412,14 @@ def _march(t, p, J):
   return _out(rot, np.where(lifted == RIGHT, LEFT, RIGHT))
 
 
+@motion(
+  "robot_arms",
+  "robot",
+  period=(2.0, 4.0),
+  amplitude=(0.8, 1.4),
+  heading=_SIDEWAYS_HEADING,
+  stance_width=(0.0, 0.1),
+)
 def _robot_arms(t, p, J):
   """Standing still, the arms snapping through fixed poses (eased holds), a little torso twist."""
   rot = _pose(t)
@@ -369,9 +437,14 @@ def _robot_arms(t, p, J):
   return _out(rot, LEFT)
 
 
-# --------------------------------------------------------------------------- flexibility
-
-
+@motion(
+  "forward_bend",
+  "flexibility",
+  period=(4.0, 7.0),
+  amplitude=(0.5, 1.1),
+  heading=_HEADING,
+  stance_width=(0.0, 0.1),
+)
 def _forward_bend(t, p, J):
   rot = _pose(t)
   n = len(t)
@@ -386,6 +459,15 @@ def _forward_bend(t, p, J):
   return _out(rot, LEFT)
 
 
+@motion(
+  "leg_raise",
+  "flexibility",
+  period=(2.5, 4.5),
+  amplitude=(0.5, 1.3),
+  heading=_LYING_HEADING,
+  arm_spread=(0.15, 0.35),
+  lying=True,
+)
 def _leg_raise(t, p, J):
   """Lying on the back, alternating straight-leg raises."""
   rot = _pose(t)
@@ -399,6 +481,15 @@ def _leg_raise(t, p, J):
   return _out(rot, FREE)
 
 
+@motion(
+  "prone_swim",
+  "flexibility",
+  period=(2.0, 3.5),
+  amplitude=(0.2, 0.45),
+  heading=_LYING_HEADING,
+  arm_spread=(0.15, 0.35),
+  lying=True,
+)
 def _prone_swim(t, p, J):
   """Lying on the front, lifting opposite arm and leg in turn."""
   rot = _pose(t)
@@ -413,9 +504,6 @@ def _prone_swim(t, p, J):
     sign = 1.0 if other == 0 else -1.0
     rot[:, _SHOULDER[other]] = rx(0.8 * lift) @ rz(-sign * (np.pi / 2 - p["arm_spread"]))
   return _out(rot, FREE)
-
-
-# --------------------------------------------------------------------------- aerobic
 
 
 def _jump_profile(t, p):
@@ -441,6 +529,16 @@ def _jump_profile(t, p):
   return out, lean, (ph - (0.6 + push)), (t // period).astype(int)
 
 
+@motion(
+  "jump",
+  "aerobic",
+  period=(2.1, 2.6),
+  depth=(0.26, 0.3),
+  push_time=(0.22, 0.26),
+  heading=_HEADING,
+  stance_width=(0.0, 0.1),
+  jumping=True,
+)
 def _jump(t, p, J):
   rot = _pose(t)
   n = len(t)
@@ -452,6 +550,17 @@ def _jump(t, p, J):
   return _out(rot, LEFT)
 
 
+@motion(
+  "jumping_jack",
+  "aerobic",
+  period=(2.1, 2.6),
+  depth=(0.26, 0.3),
+  push_time=(0.22, 0.26),
+  heading=_SIDEWAYS_HEADING,
+  stance_width=(0.0, 0.05),
+  spread=(0.2, 0.35),
+  jumping=True,
+)
 def _jumping_jack(t, p, J):
   """Jumps whose feet spread and close while airborne, arms rising and falling with them."""
   rot = _pose(t)
@@ -485,9 +594,14 @@ def _jumping_jack(t, p, J):
   return _out(rot, LEFT)
 
 
-# --------------------------------------------------------------------------- traditional
-
-
+@motion(
+  "crane",
+  "traditional",
+  period=(6.0, 9.0),
+  lift=(0.2, 0.32),
+  heading=_HEADING,
+  stance_width=(0.0, 0.08),
+)
 def _crane(t, p, J):
   """Slow single-leg balance: shift over one foot, raise the other knee, hold, lower, shift back;
   the sides alternate."""
@@ -513,6 +627,15 @@ def _crane(t, p, J):
   return _out(rot, np.where(lifted == RIGHT, LEFT, RIGHT))
 
 
+@motion(
+  "taiji_sway",
+  "traditional",
+  period=(4.0, 7.0),
+  amplitude=(0.3, 0.6),
+  depth=(0.04, 0.1),
+  heading=_HEADING,
+  stance_width=(0.15, 0.3),
+)
 def _taiji_sway(t, p, J):
   """Wide, bent-knee stance; the weight flows from side to side while the arms circle."""
   rot = _pose(t)
@@ -530,164 +653,3 @@ def _taiji_sway(t, p, J):
     elbow=0.5 + 0.3 * np.cos(w),
   )
   return _out(rot, LEFT)
-
-
-_HEADING = (-np.pi, np.pi)
-_LYING_HEADING = (-0.2, 0.2)  # a lying body is 1.7 m long: it fits the mat along its 2 m side
-# Arms spread sideways span up to 1.9 m: those bodies face +-x so the span lies along the 2 m side.
-_SIDEWAYS_HEADING = (np.pi / 2 - 0.35, np.pi / 2 + 0.35)
-
-MOTIONS = {
-  m.name: m
-  for m in (
-    Motion(
-      "stand",
-      "daily",
-      {
-        "period": (3.0, 6.0),
-        "amplitude": (0.005, 0.02),
-        "heading": _HEADING,
-        "stance_width": (0.0, 0.08),
-      },
-      _stand,
-    ),
-    Motion(
-      "weight_shift",
-      "daily",
-      {
-        "period": (4.0, 7.0),
-        "amplitude": (0.4, 0.7),
-        "heading": _HEADING,
-        "stance_width": (0.08, 0.2),
-      },
-      _weight_shift,
-    ),
-    Motion(
-      "walk",
-      "daily",
-      {
-        "step_time": (0.5, 0.65),
-        "speed": (0.35, 0.5),
-        "radius": (0.3, 0.36),
-        "heading": _HEADING,
-        "turn": (-1.0, 1.0),
-        "lift": (0.04, 0.07),
-      },
-      _walk,
-      locomotion=True,
-    ),
-    Motion(
-      "squat",
-      "daily",
-      {
-        "period": (2.5, 4.0),
-        "depth": (0.12, 0.3),
-        "heading": _HEADING,
-        "stance_width": (0.05, 0.15),
-      },
-      _squat,
-    ),
-    Motion(
-      "march",
-      "robot",
-      {
-        "period": (1.2, 2.0),
-        "lift": (0.08, 0.15),
-        "heading": _HEADING,
-        "stance_width": (0.02, 0.1),
-      },
-      _march,
-    ),
-    Motion(
-      "robot_arms",
-      "robot",
-      {
-        "period": (2.0, 4.0),
-        "amplitude": (0.8, 1.4),
-        "heading": _SIDEWAYS_HEADING,
-        "stance_width": (0.0, 0.1),
-      },
-      _robot_arms,
-    ),
-    Motion(
-      "forward_bend",
-      "flexibility",
-      {
-        "period": (4.0, 7.0),
-        "amplitude": (0.5, 1.1),
-        "heading": _HEADING,
-        "stance_width": (0.0, 0.1),
-      },
-      _forward_bend,
-    ),
-    Motion(
-      "leg_raise",
-      "flexibility",
-      {
-        "period": (2.5, 4.5),
-        "amplitude": (0.5, 1.3),
-        "heading": _LYING_HEADING,
-        "arm_spread": (0.15, 0.35),
-      },
-      _leg_raise,
-      lying=True,
-    ),
-    Motion(
-      "prone_swim",
-      "flexibility",
-      {
-        "period": (2.0, 3.5),
-        "amplitude": (0.2, 0.45),
-        "heading": _LYING_HEADING,
-        "arm_spread": (0.15, 0.35),
-      },
-      _prone_swim,
-      lying=True,
-    ),
-    Motion(
-      "jump",
-      "aerobic",
-      {
-        "period": (2.1, 2.6),
-        "depth": (0.26, 0.3),
-        "push_time": (0.22, 0.26),
-        "heading": _HEADING,
-        "stance_width": (0.0, 0.1),
-      },
-      _jump,
-      jumping=True,
-    ),
-    Motion(
-      "jumping_jack",
-      "aerobic",
-      {
-        "period": (2.1, 2.6),
-        "depth": (0.26, 0.3),
-        "push_time": (0.22, 0.26),
-        "heading": _SIDEWAYS_HEADING,
-        "stance_width": (0.0, 0.05),
-        "spread": (0.2, 0.35),
-      },
-      _jumping_jack,
-      jumping=True,
-    ),
-    Motion(
-      "crane",
-      "traditional",
-      {"period": (6.0, 9.0), "lift": (0.2, 0.32), "heading": _HEADING, "stance_width": (0.0, 0.08)},
-      _crane,
-    ),
-    Motion(
-      "taiji_sway",
-      "traditional",
-      {
-        "period": (4.0, 7.0),
-        "amplitude": (0.3, 0.6),
-        "depth": (0.04, 0.1),
-        "heading": _HEADING,
-        "stance_width": (0.15, 0.3),
-      },
-      _taiji_sway,
-    ),
-  )
-}
