@@ -1,4 +1,4 @@
-"""Restricted unpickling (frappe_jax._pickle) and body-model files (frappe_jax.body.io).
+"""Restricted unpickling and bounded readers (frappe_jax._pickle), body-model files (body.io).
 
 SMPL ``.pkl`` files are imitated without chumpy: stand-in classes that pickle under chumpy's names
 (registered in ``sys.modules`` only while dumping), real scipy sparse matrices, and a Python-2 style
@@ -10,9 +10,14 @@ import contextlib
 import io
 import os
 import pickle
+import re
 import struct
+import subprocess
 import sys
+import tracemalloc
 import types
+import zipfile
+import zlib
 from collections import OrderedDict
 
 import numpy as np
@@ -21,9 +26,12 @@ import scipy.sparse as sp
 
 from frappe_jax._pickle import (
   ChumpyStub,
+  NpzArchive,
+  OversizeError,
   SparseMatrixStub,
   UnsafePickleError,
   load_pickled_npy,
+  load_pth,
   safe_load_pickle,
 )
 from frappe_jax.body.io import load_body_model, save_body_model
@@ -589,3 +597,339 @@ def test_newer_format_version_is_refused(tmp_path):
   np.savez(path, **{**arrays, "frappe_body_model_version": np.array(99)})
   with pytest.raises(ValueError, match=r"m\.npz: body-model format version 99"):
     load_body_model(path)
+
+
+# --------------------------------------------------------------------------- bounded readers
+
+BIG = 400_000_000  # bytes the files below ask for; no reader may allocate that much
+SMALL = 32 << 20  # the most a reader may allocate (traced peak) while refusing them
+
+
+def _traced_peak(fn):
+  """``(exception, peak)``: what ``fn()`` raised (None if nothing) and the peak of the memory
+  Python and numpy allocated meanwhile (tracemalloc traces both, touched or not)."""
+  assert not tracemalloc.is_tracing()
+  tracemalloc.start()
+  try:
+    fn()
+  except Exception as e:  # MemoryError included: a clean error is expected instead
+    error = e
+  else:
+    error = None
+  finally:
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+  return error, peak
+
+
+def _assert_refused(fn, error, match):
+  e, peak = _traced_peak(fn)
+  assert isinstance(e, error) and re.search(match, str(e)), repr(e)
+  assert peak < SMALL, f"{peak:,} bytes allocated before {e!r}"
+
+
+class _Reduce:
+  """Pickles as ``fn(*args)`` (plus a BUILD of ``state``) without calling anything at dump time."""
+
+  def __init__(self, fn, args, state=None):
+    self.fn, self.args, self.state = fn, args, state
+
+  def __reduce__(self):
+    return (self.fn, self.args) if self.state is None else (self.fn, self.args, self.state)
+
+
+_RECONSTRUCT = np.empty(0).__reduce__()[0]
+_FROMBUFFER = np.empty(1).__reduce_ex__(5)[0]
+
+
+_GREEDY_PICKLES = [
+  ("bytearray", pickle.dumps(_Reduce(bytearray, (BIG,)), 2), OversizeError, r"bytearray\(400"),
+  ("bytes", pickle.dumps(_Reduce(bytes, (BIG,)), 3), OversizeError, r"bytes\(400000000\)"),
+  # BYTEARRAY8 with its length and no data; LONG_BINPUT to memo slot 2**25 (the C unpickler
+  # grows its memo array to 2**26 pointers).
+  ("bytearray8", b"\x80\x05\x96" + struct.pack("<Q", BIG) + b".", OversizeError, "bytearray"),
+  ("memo", b"\x80\x02K\x01r" + struct.pack("<I", 1 << 25) + b".", None, None),
+  ("ndarray", pickle.dumps(_Reduce(np.ndarray, ((BIG // 8,),)), 2), UnsafePickleError, "call"),
+  (
+    "reconstruct",
+    pickle.dumps(_Reduce(_RECONSTRUCT, (np.ndarray, (BIG,), b"b")), 2),
+    UnsafePickleError,
+    r"_reconstruct\(",
+  ),
+  (
+    "list of a zero-byte array",  # 0 bytes of data, 4e6 rows: list() makes 4e6 views (480 MB)
+    pickle.dumps(
+      _Reduce(list, (_Reduce(_FROMBUFFER, (b"", np.dtype("f8"), (4 * 10**6, 0), "C")),)), 2
+    ),
+    UnsafePickleError,
+    r"list\(\) of a ndarray",
+  ),
+  (
+    "dict of a zero-byte array",  # dict() makes a list of each item to unpack it
+    pickle.dumps(
+      _Reduce(dict, ([_Reduce(_FROMBUFFER, (b"", np.dtype("f8"), (4 * 10**6, 0), "C"))],)), 2
+    ),
+    UnsafePickleError,
+    r"dict\(\) with arguments",
+  ),
+  (
+    "sparse",  # an empty 8000 x 8000 coo matrix: 512 MB dense
+    pickle.dumps(sp.coo_matrix((8000, 8000)), 2),
+    OversizeError,
+    r"coo matrix of shape \(8000, 8000\) needs 512,000,000 bytes dense",
+  ),
+]
+
+
+@pytest.mark.parametrize(
+  "name, data, error, match", _GREEDY_PICKLES, ids=[c[0] for c in _GREEDY_PICKLES]
+)
+def test_pickles_cannot_make_the_unpickler_allocate(name, data, error, match):
+  assert len(data) < 500
+  if name == "sparse":
+    stub = safe_load_pickle(data, source="m.pkl")
+    _assert_refused(lambda: np.asarray(stub), error, rf"m\.pkl: a pickled {match}")
+    return
+  e, peak = _traced_peak(lambda: safe_load_pickle(data, source="m.pkl"))
+  if error is None:
+    assert e is None  # a valid pickle, but it must not cost 512 MB
+  else:
+    assert isinstance(e, error) and re.search(rf"^m\.pkl: .*{match}", str(e)), repr(e)
+  assert peak < SMALL, f"{peak:,} bytes allocated"
+
+
+def test_forged_numpy_states_are_refused_without_a_crash(tmp_path):
+  # numpy trusts these states and crashes (or reads object pointers from the file's bytes); a
+  # subprocess keeps a regression from taking the test session down.
+  forged_object_dtype = _Reduce(
+    np.dtype, ("O8", False, True), (3, "|", None, None, None, -1, -1, 0)
+  )
+  forged_subarray = _Reduce(
+    np.dtype, ("V8", False, True), (3, "|", (np.dtype("O"), (1,)), None, None, 8, 1, 0)
+  )
+  cases = {
+    "short_list": _Reduce(
+      _RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (5,), np.dtype("O"), False, [1])
+    ),
+    "flags": _Reduce(_FROMBUFFER, (b"A" * 8, forged_object_dtype, (1,), "C")),
+    "subarray": _Reduce(_FROMBUFFER, (b"A" * 8, forged_subarray, (1,), "C")),
+  }
+  for name, obj in cases.items():
+    (tmp_path / f"{name}.pkl").write_bytes(pickle.dumps(obj, 2))
+  script = (
+    "import sys, numpy as np\n"
+    "from frappe_jax._pickle import safe_load_pickle\n"
+    "for path in sys.argv[1:]:\n"
+    "  try:\n"
+    "    a = safe_load_pickle(open(path, 'rb').read(), source=path)\n"
+    "    print('loaded', np.asarray(a).tolist(), flush=True)\n"
+    "  except ValueError as e:\n"
+    "    print('refused', type(e).__name__, e, flush=True)\n"
+  )
+  paths = [str(tmp_path / f"{name}.pkl") for name in cases]
+  run = subprocess.run([sys.executable, "-c", script, *paths], capture_output=True, text=True)
+  assert run.returncode == 0, (run.returncode, run.stdout, run.stderr)
+  lines = run.stdout.splitlines()
+  assert len(lines) == 3 and all(line.startswith("refused") for line in lines), lines
+  assert (
+    "short_list.pkl: not a readable pickle: a object array of shape (5,) holds 1 of its 5"
+    in lines[0]
+  )
+  assert all("UnsafePickleError" in line and "dtype state" in line for line in lines[1:]), lines
+
+
+def test_npy_headers_must_fit_the_file(tmp_path):
+  def npy(name, shape, descr="<f8", payload=b"\0" * 100):
+    with open(tmp_path / name, "wb") as f:
+      np.lib.format.write_array_header_1_0(
+        f, {"descr": descr, "fortran_order": False, "shape": shape}
+      )
+      f.write(payload)
+    return tmp_path / name
+
+  huge = npy("keypoints.npy", (10**12, 24, 3))
+  _assert_refused(
+    lambda: load_pickled_npy(huge, field="keypoints"),
+    ValueError,
+    r"keypoints\.npy: field 'keypoints': not a readable \.npy file: its header declares a float64 "
+    r"array of shape \(1000000000000, 24, 3\) \(576,000,000,000,000 bytes\) but only 100 bytes",
+  )
+  big = npy("big.npy", (BIG // 8,))
+  _assert_refused(lambda: load_pickled_npy(big), ValueError, r"big\.npy: .*but only 100 bytes")
+  # smpl.npy: a 0-d object array whose pickle calls bytearray(BIG).
+  np.save(tmp_path / "smpl.npy", {"betas": _Reduce(bytearray, (BIG,))}, allow_pickle=True)
+  assert (tmp_path / "smpl.npy").stat().st_size < 400
+  _assert_refused(
+    lambda: load_pickled_npy(tmp_path / "smpl.npy"), OversizeError, r"smpl\.npy: bytearray"
+  )
+  # A Fortran-order array and a big-endian one still read back exactly.
+  for a in (np.asfortranarray(np.arange(12.0).reshape(3, 4)), np.arange(5, dtype=">i4")):
+    np.save(tmp_path / "ok.npy", a)
+    np.testing.assert_array_equal(load_pickled_npy(tmp_path / "ok.npy"), a)
+
+
+def _deflated_zeros(prefix: bytes, mebibytes: int):
+  """``(raw deflate stream, size)`` of ``prefix`` then ``mebibytes`` MiB of zeros, cheaply: after a
+  full flush over zeros the compressor's window is all zeros again, so one block repeats."""
+  c = zlib.compressobj(9, zlib.DEFLATED, -15)
+  chunk = bytes(1 << 20)
+  head = c.compress(prefix) + c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH)
+  block = c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH)
+  assert c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH) == block
+  return head + block * (mebibytes - 1) + c.flush(), len(prefix) + mebibytes * len(chunk)
+
+
+def _write_zip(path, members):
+  """A zip written by hand from ``(name, method, stored bytes, declared size)`` members, so that
+  the stored bytes can be a ready deflate stream and the declared size a lie. The CRC is that of
+  the stored bytes (right for stored members; the deflated ones here are refused unread)."""
+  out, central = bytearray(), bytearray()
+  for name, method, payload, size in members:
+    n, crc = name.encode(), zlib.crc32(payload)
+    fields = (method, 0, 0x21, crc, len(payload), size, len(n), 0)
+    central += struct.pack(
+      "<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, *fields, 0, 0, 0, 0, len(out)
+    )
+    out += struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, *fields) + n + payload
+    central += n
+  count = len(members)
+  out += central + struct.pack(
+    "<IHHHHIIH", 0x06054B50, 0, 0, count, count, len(central), len(out), 0
+  )
+  path.write_bytes(bytes(out))
+  return path
+
+
+def _npy_header(shape, descr="|u1"):
+  buf = io.BytesIO()
+  np.lib.format.write_array_header_1_0(
+    buf, {"descr": descr, "fortran_order": False, "shape": shape}
+  )
+  return buf.getvalue()
+
+
+def test_npz_members_are_checked_before_they_are_read(tmp_path):
+  bomb, size = _deflated_zeros(_npy_header((400 << 20,)), 400)  # 400 MiB of zeros in ~400 KB
+  path = _write_zip(tmp_path / "pressure.npz", [("pressure.npy", 8, bomb, size)])
+  assert path.stat().st_size < 500_000
+  archive = NpzArchive(path)
+  assert archive.files == ["pressure"]
+  _assert_refused(
+    lambda: archive["pressure"],
+    OversizeError,
+    r"pressure\.npz: member 'pressure\.npy' needs 419,430,\d+ bytes, more than an archive of ",
+  )
+  # A header claiming more than its (stored, small) member holds; a declared size that deflate
+  # could not reach; a compression method that is not read.
+  header = _npy_header((BIG,), "<f8") + b"\0" * 64
+  lying = zlib.compressobj(9, zlib.DEFLATED, -15)
+  lying = lying.compress(header) + lying.flush()
+  cases = [
+    ("stored", 0, header, len(header), ValueError, r"its header declares a float64 array of shape"),
+    ("ratio", 8, lying, 2**32 - 1, OversizeError, r"beyond deflate's 1032:1"),
+    ("bzip2", 12, header, len(header), ValueError, r"compression method 12"),
+  ]
+  for name, method, payload, declared, error, match in cases:
+    path = _write_zip(tmp_path / f"{name}.npz", [("a.npy", method, payload, declared)])
+    with NpzArchive(path) as archive:
+      _assert_refused(
+        lambda: archive["a"], error, rf"{name}\.npz: (cannot read key 'a'|member).*{match}"
+      )
+  # What np.savez and np.savez_compressed write reads back exactly.
+  arrays = {"a": np.arange(6.0).reshape(2, 3), "b": np.array([True, False]), "c": np.zeros((0, 4))}
+  for save in (np.savez, np.savez_compressed):
+    save(tmp_path / "ok.npz", **arrays)
+    with NpzArchive(tmp_path / "ok.npz") as archive:
+      assert archive.files == ["a", "b", "c"]
+      for key, value in arrays.items():
+        assert archive[key].dtype == value.dtype
+        np.testing.assert_array_equal(archive[key], value)
+  np.save(tmp_path / "plain.npy", np.zeros(3))
+  with pytest.raises(ValueError, match=r"plain\.npy: a plain \.npy file, expected an \.npz"):
+    NpzArchive(tmp_path / "plain.npy")
+
+
+def test_body_model_files_cannot_make_the_loader_allocate(tmp_path):
+  arrays = _smpl_arrays()
+  with _fake_chumpy():
+    obj = _smpl_pkl_dict(arrays)
+    obj["J_regressor_prior"] = _Reduce(bytearray, (BIG,))  # a key the loader ignores
+    path = _write(tmp_path / "SMPL_BIG.pkl", pickle.dumps(obj, protocol=2))
+  _assert_refused(lambda: load_body_model(path), OversizeError, r"SMPL_BIG\.pkl: bytearray\(")
+  obj["J_regressor_prior"] = None
+  with _fake_chumpy():
+    obj["J_regressor"] = sp.coo_matrix((24, BIG // 192))  # 24 x 2083333 float64: 400 MB dense
+    path = _write(tmp_path / "SMPL_WIDE.pkl", pickle.dumps(obj, protocol=2))
+  _assert_refused(
+    lambda: load_body_model(path),
+    OversizeError,
+    r"SMPL_WIDE\.pkl: key 'J_regressor': a pickled coo",
+  )
+  # An .npz whose v_template is a zip bomb: refused before it is inflated.
+  np.savez(tmp_path / "m.npz", **arrays)
+  with zipfile.ZipFile(tmp_path / "m.npz") as z:
+    members = [(i.filename, 0, z.read(i), i.file_size) for i in z.infolist()]
+  bomb, size = _deflated_zeros(_npy_header((50 << 20, 1), "<f8"), 400)
+  members = [m if m[0] != "v_template.npy" else (m[0], 8, bomb, size) for m in members]
+  path = _write_zip(tmp_path / "bomb.npz", members)
+  _assert_refused(lambda: load_body_model(path), OversizeError, r"bomb\.npz: member 'v_template")
+
+
+def _pth(path, pickle_text: bytes, storage: bytes, method=0, declared=None):
+  declared = len(storage) if declared is None else declared
+  members = [
+    ("archive/data.pkl", 0, pickle_text, len(pickle_text)),
+    ("archive/byteorder", 0, b"little", 6),
+    ("archive/data/0", method, storage, declared),
+  ]
+  return _write_zip(path, members)
+
+
+def _views(numel, size, stride, count=1):
+  """data.pkl (protocol-0 text) of a list of ``count`` tensors of ``size`` and ``stride``, all
+  views of one FloatStorage of ``numel`` elements (the rebuild function, storage, size and stride
+  come from the memo after the first)."""
+  ints = lambda xs: b"(" + b"".join(b"I%d\n" % x for x in xs) + b"t"  # noqa: E731
+  first = (
+    b"ctorch._utils\n_rebuild_tensor_v2\np0\n("
+    + b"(S'storage'\nctorch\nFloatStorage\nS'0'\nS'cpu'\nI%d\ntQp1\n" % numel
+    + b"I0\n"
+    + ints(size)
+    + b"p2\n"
+    + ints(stride)
+    + b"p3\nI00\ntR"
+  )
+  return b"(" + first + b"g0\n(g1\nI0\ng2\ng3\nI00\ntR" * (count - 1) + b"l."
+
+
+def test_pth_tensors_and_storages_are_checked_before_they_are_read(tmp_path):
+  four = np.arange(4, dtype=np.float32).tobytes()
+  ok = _pth(tmp_path / "ok.pth", _views(4, (2, 2), (2, 1), count=3), four)
+  assert [a.tolist() for a in load_pth(ok)] == [[[0, 1], [2, 3]]] * 3
+  zero = _pth(tmp_path / "zero.pth", _views(4, (10_000, 10_000), (0, 0)), four)
+  assert zero.stat().st_size < 700
+  _assert_refused(
+    lambda: load_pth(zero),
+    ValueError,
+    r"zero\.pth: a tensor of size \(10000, 10000\), stride \(0, 0\) has 100,000,000 elements, "
+    r"more than its storage's 4",
+  )
+  # 400 views of one 1 MiB storage: 400 MiB of copies from a 10 KB pickle.
+  mib = bytes(1 << 20)
+  many = _pth(tmp_path / "many.pth", _views(1 << 18, (1 << 18,), (1,), count=400), mib)
+  _assert_refused(
+    lambda: load_pth(many), OversizeError, r"many\.pth: a tensor of size \(262144,\) needs"
+  )
+  # A storage whose id claims 10**8 elements but whose member holds 16 bytes; a storage that is a
+  # zip bomb.
+  short = _pth(tmp_path / "short.pth", _views(BIG // 4, (2,), (1,)), four)
+  _assert_refused(
+    lambda: load_pth(short),
+    ValueError,
+    r"short\.pth: storage '0' holds 16 bytes, expected 100000000 x 4",
+  )
+  bomb, size = _deflated_zeros(b"", 400)
+  boom = _pth(tmp_path / "boom.pth", _views(size // 4, (2,), (1,)), bomb, method=8, declared=size)
+  _assert_refused(
+    lambda: load_pth(boom), OversizeError, r"boom\.pth: member 'archive/data/0' needs"
+  )

@@ -1,11 +1,14 @@
 """Body-model files: SMPL ``.pkl`` (chumpy inside, chumpy not needed), smplx-style and our ``.npz``.
 
-Reading rules (DESIGN.md §2.1, SMPL.md §1): a pickle is untrusted and goes through the restricted
-unpickler of ``frappe_jax._pickle``; an ``.npz`` is read with ``allow_pickle=False``. Only the seven
-arrays smplx's SMPL consumes are read (``v_template``, ``shapedirs``, ``posedirs``,
-``J_regressor``, ``weights``, ``kintree_table``, ``f``); other keys (``J``, ``bs_style``, priors,
-strings stored as 0-d arrays) are ignored. Our own ``.npz`` (``save_body_model``) stores the same
-seven keys plus the model's name, landmark and foot vertex ids and a format version.
+Reading rules (DESIGN.md §2.1, SMPL.md §1): a file is untrusted. A pickle goes through the
+restricted unpickler of ``frappe_jax._pickle`` (which also bounds what it may allocate by the file's
+size); an ``.npz`` is read member by member without pickle, each header checked against its
+member's size before anything is allocated. Only the seven arrays smplx's SMPL consumes are
+materialised (``v_template``, ``shapedirs``, ``posedirs``, ``J_regressor``, ``weights``,
+``kintree_table``, ``f``); other keys (``J``, ``bs_style``, priors, strings stored as 0-d arrays)
+are ignored: never read from an ``.npz``, never densified from a pickle. Our own ``.npz``
+(``save_body_model``) stores the same seven keys plus the model's name, landmark and foot vertex
+ids and a format version.
 """
 
 import os
@@ -13,7 +16,7 @@ import os
 import numpy as np
 
 from .._files import atomic_write
-from .._pickle import UnsafePickleError, safe_load_pickle
+from .._pickle import BadFileError, NpzArchive, open_regular, safe_load_pickle
 from .model import BodyModel, make_body_model
 
 FORMAT_VERSION = 1
@@ -41,7 +44,7 @@ def _check_keys(source: str, keys) -> None:
 def _read_pickle(f, source: str) -> dict:
   try:
     obj = safe_load_pickle(f, source=source, encoding="latin1")
-  except UnsafePickleError:
+  except BadFileError:  # unsafe, oversized, or malformed inside: the message says so
     raise
   except ValueError as e:
     cause = e.__cause__ or e
@@ -59,28 +62,18 @@ def _read_pickle(f, source: str) -> dict:
 
 
 def _read_npz(source: str) -> dict:
-  # Zip and zlib errors come in many types (BadZipFile, zlib.error, EOFError, struct.error, ...).
-  try:
-    archive = np.load(source, allow_pickle=False)
-  except Exception as e:
-    raise ValueError(f"{source}: not a readable .npz archive ({type(e).__name__}: {e})") from e
-  with archive:
+  with NpzArchive(source) as archive:
     _check_keys(source, archive.files)
     wanted = _KEYS + ((_VERSION_KEY,) + _OWN_KEYS if _VERSION_KEY in archive.files else ())
-    data = {}
-    for key in wanted:
-      if key in archive.files:
-        try:
-          data[key] = archive[key]
-        except Exception as e:
-          raise ValueError(f"{source}: cannot read key {key!r} ({type(e).__name__}: {e})") from e
-  return data
+    return {key: archive[key] for key in wanted if key in archive.files}
 
 
 def _array(source: str, key: str, value) -> np.ndarray:
   # chumpy and scipy.sparse stubs convert through __array__, which raises for derived chumpy nodes.
   try:
     return np.asarray(value)
+  except BadFileError as e:  # e.g. a sparse matrix too large to densify: keep its type
+    raise type(e)(f"{source}: key {key!r}: {str(e).removeprefix(f'{source}: ')}") from e
   except Exception as e:
     raise ValueError(f"{source}: key {key!r} cannot be read as an array ({e})") from e
 
@@ -148,7 +141,10 @@ def load_body_model(path, num_betas: int | None = 10) -> BodyModel:
 
   Raises:
     UnsafePickleError: a pickle names code outside the restricted unpickler's allowlist.
-    ValueError: naming the file (and the key) when it is not a body model, is truncated or
+    OversizeError: the file asks for more memory than its size accounts for (a pickle calling
+      ``bytearray(10**9)``, a sparse matrix of a huge shape, a zip bomb).
+    ValueError: naming the file (and the key) when it is not a regular file, not a body model, is
+      truncated or
       corrupt, lacks a key, holds a non-numeric or wrongly shaped array, or has fewer than
       ``num_betas`` shape directions.
   """
@@ -157,7 +153,7 @@ def load_body_model(path, num_betas: int | None = 10) -> BodyModel:
   ):
     raise ValueError(f"num_betas must be a positive int or None, got {num_betas!r}")
   source = os.fspath(path)
-  with open(source, "rb") as f:
+  with open_regular(source) as f:
     is_zip = f.read(4) in _ZIP_MAGICS
     if not is_zip:
       f.seek(0)
