@@ -6,11 +6,13 @@ made unimportable.
 """
 
 import builtins
+import contextlib
 import json
 import os
 import pathlib
 import pickle
 import shutil
+import signal
 import sys
 import zipfile
 
@@ -19,8 +21,8 @@ import numpy as np
 import pytest
 
 from frappe_jax import mat
-from frappe_jax._pickle import UnsafePickleError, load_pth
-from frappe_jax.body import joints_only
+from frappe_jax._pickle import NpzArchive, UnsafePickleError, load_pickled_npy, load_pth
+from frappe_jax.body import joints_only, load_body_model
 from frappe_jax.data import (
   CONTACT_JOINTS,
   SequencePath,
@@ -28,6 +30,7 @@ from frappe_jax.data import (
   read_sequence,
   split_subjects,
 )
+from frappe_jax.data.motionpro import read_json_object
 from frappe_jax.render.camera import camera_to_json, default_camera, look_at
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"
@@ -434,3 +437,80 @@ def test_split_is_five_to_one_by_participant():
   assert split_subjects(["only"]) == {"only": "train"}
   with pytest.raises(ValueError, match="val_every"):
     split_subjects(subjects, val_every=1)
+
+
+def test_huge_npy_header_is_a_clean_error(seq_dir):
+  folder, _ = seq_dir
+  with open(folder / "keypoints.npy", "wb") as f:  # 576 TB claimed, 72 bytes held
+    header = {"descr": "<f8", "fortran_order": False, "shape": (10**12, 24, 3)}
+    np.lib.format.write_array_header_1_0(f, header)
+    f.write(np.zeros(9).tobytes())
+  with pytest.raises(
+    ValueError,
+    match=r"keypoints\.npy: field 'keypoints': not a readable \.npy file: its header declares a "
+    r"float64 array of shape \(1000000000000, 24, 3\) \(576,000,000,000,000 bytes\) but only 72",
+  ):
+    read_sequence(folder, geometry=GEOMETRY)
+
+
+@contextlib.contextmanager
+def _deadline(seconds):
+  """Raise TimeoutError in the block after ``seconds`` (a reader blocked on a FIFO would hang the
+  test session instead of failing it)."""
+
+  def expire(*_):
+    raise TimeoutError(f"still blocked after {seconds} s")
+
+  previous = signal.signal(signal.SIGALRM, expire)
+  signal.alarm(seconds)
+  try:
+    yield
+  finally:
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+def test_fifos_are_refused_not_read(seq_dir, tmp_path):
+  folder, _ = seq_dir
+  (folder / "feature_hrnet.pth").unlink()
+  os.mkfifo(folder / "feature_hrnet.pth")
+  with _deadline(20):
+    with pytest.raises(ValueError, match=r"feature_hrnet\.pth: not a regular file"):
+      read_sequence(folder, geometry=GEOMETRY)
+    fifo = folder / "feature_hrnet.pth"
+    for read in (load_pth, load_pickled_npy, NpzArchive, load_body_model, read_json_object):
+      with pytest.raises(ValueError, match=r"feature_hrnet\.pth: is a FIFO, not a regular file"):
+        read(fifo)
+    (folder / "feature_hrnet.pth").unlink()
+    os.mkfifo(folder / "contact.npy.fifo")
+    (folder / "contact.npy").unlink()
+    (folder / "contact.npy").symlink_to(folder / "contact.npy.fifo")
+    with pytest.raises(ValueError, match=r"contact\.npy: not a regular file"):
+      read_sequence(folder, geometry=GEOMETRY)
+  with pytest.raises(ValueError, match=r"is a directory, not a regular file"):
+    load_pickled_npy(tmp_path)
+
+
+def test_symlinked_folders_are_followed_once(tmp_path, builtin_model):
+  root, elsewhere = tmp_path / "root", tmp_path / "elsewhere"
+  write_sequence(root / "S1" / "day" / "a", builtin_model, features=None)
+  write_sequence(elsewhere / "S2" / "day" / "b", builtin_model, features=None)
+  (root / "S2").symlink_to(elsewhere / "S2", target_is_directory=True)  # a linked subject
+  (root / "S1" / "loop").symlink_to(root, target_is_directory=True)  # a link loop
+  (root / "S3").symlink_to(root / "S1", target_is_directory=True)  # a second name for S1
+  with pytest.warns(UserWarning) as caught:
+    found = find_sequences(root)
+  assert [s.name for s in found] == ["S1/day/a", "S2/day/b"]
+  assert found[1].path == root / "S2" / "day" / "b" and found[1].subject == "S2"
+  skipped = sorted(str(w.message).split(":")[0] for w in caught)
+  assert skipped == [str(root / "S1" / "loop"), str(root / "S3")]
+  assert all("the same folder as" in str(w.message) for w in caught)
+
+
+def test_deeply_nested_json_is_a_clean_error(tmp_path):
+  path = tmp_path / "frappe_synthetic.json"
+  path.write_text("[" * 200_000 + "]" * 200_000)
+  with pytest.raises(ValueError, match=r"frappe_synthetic\.json: JSON nested too deeply"):
+    read_json_object(path)
+  path.write_text('{"a": ' * 50 + "1" + "}" * 50)
+  assert read_json_object(path)["a"]["a"]["a"]["a"]

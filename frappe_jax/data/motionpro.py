@@ -13,12 +13,14 @@ One folder per sequence, ``<root>/<subject>/<date>/<motion>/``, 30 Hz:
 - optional ``frames.npy`` ``(T, h, w)`` uint8, ``camera.json`` (the default frontal camera when
   absent) and ``subject.json`` (stature, mass, betas, sex).
 
-Every file is untrusted: pickles build only arrays and containers, and every array is checked for
-dtype, shape, frame count and finiteness, with errors that name the file and the field. Frame
-counts: ``smpl.npy`` one frame shorter than ``pressure.npz`` is the release's known off-by-one; it
-is an error naming both files unless ``repair="duplicate-first"``, the published fix, duplicates
-frame 0 of every stream derived from the SMPL fit (``smpl.npy``, ``keypoints.npy``,
-``contact.npy``) that is one frame short. Any other mismatch is an error.
+Every file is untrusted: only regular files are read (a FIFO would block forever), pickles build
+only arrays and containers, array headers must fit the bytes their file holds before anything is
+allocated, and every array is checked for dtype, shape, frame count and finiteness, with errors that
+name the file and the field. Frame counts: ``smpl.npy`` one frame shorter than ``pressure.npz`` is
+the release's known off-by-one; it is an error naming both files unless
+``repair="duplicate-first"``, the published fix, duplicates frame 0 of every stream derived from the
+SMPL fit (``smpl.npy``, ``keypoints.npy``, ``contact.npy``) that is one frame short. Any other
+mismatch is an error.
 
 Split (``split_subjects``): 5 : 1 by participant, so no (participant, motion) pair is in both sets.
 """
@@ -32,7 +34,7 @@ import warnings
 import numpy as np
 
 from .. import body, mat
-from .._pickle import load_pickled_npy, load_pth
+from .._pickle import NpzArchive, load_pickled_npy, load_pth, open_regular
 from ..render.camera import Camera, camera_from_json, default_camera
 
 __all__ = [
@@ -126,6 +128,9 @@ def find_sequences(root) -> list[SequencePath]:
   """Every folder under ``root`` (``root`` included) that holds a ``pressure.npz``.
 
   Sorted by relative path, so the order is the same on every machine; hidden folders are skipped.
+  Symlinked folders are followed (a dataset assembled from links to subject folders) and named by
+  their path under ``root``; a folder reached a second time (a link loop, or a second link to the
+  same folder) is skipped with a warning, so no sequence is found twice.
 
   Raises:
     ValueError: ``root`` is not a directory.
@@ -133,8 +138,17 @@ def find_sequences(root) -> list[SequencePath]:
   root = pathlib.Path(root)
   if not root.is_dir():
     raise ValueError(f"{root}: dataset root is not a directory")
-  found = []
-  for folder, dirs, files in os.walk(root):
+  found, seen = [], {}
+  for folder, dirs, files in os.walk(root, followlinks=True):
+    info = os.stat(folder)
+    first = seen.setdefault((info.st_dev, info.st_ino), folder)
+    if first != folder:
+      warnings.warn(
+        f"{folder}: skipped, the same folder as {first} (a symlink loop or a second link to it)",
+        stacklevel=2,
+      )
+      dirs[:] = []
+      continue
     dirs[:] = sorted(d for d in dirs if not d.startswith("."))
     if "pressure.npz" in files:
       rel = pathlib.Path(folder).relative_to(root).parts
@@ -181,29 +195,19 @@ def _shape_error(source, field, shape, expected):
   return ValueError(f"{source}: field {field!r} has shape {tuple(shape)}, expected {expected}")
 
 
-def _read_npy(path: pathlib.Path) -> np.ndarray:
-  data = load_pickled_npy(path)
+def _read_npy(path: pathlib.Path, field: str) -> np.ndarray:
+  data = load_pickled_npy(path, field=field)
   if not isinstance(data, np.ndarray):
-    raise ValueError(f"{path}: expected an array, got a pickled {type(data).__name__}")
+    raise ValueError(f"{path}: field {field!r}: expected an array, got a {type(data).__name__}")
   return data
 
 
 def _read_pressure(path: pathlib.Path, geometry) -> np.ndarray:
-  # Zip and zlib errors of a truncated archive come in many types (BadZipFile, EOFError, ...).
-  try:
-    archive = np.load(path, allow_pickle=False)
-  except Exception as e:
-    raise ValueError(f"{path}: not a readable .npz archive ({type(e).__name__}: {e})") from e
-  if not isinstance(archive, np.lib.npyio.NpzFile):
-    raise ValueError(f"{path}: expected an .npz archive with key 'pressure', found a plain .npy")
-  with archive:
+  with NpzArchive(path) as archive:
     if "pressure" not in archive.files:
       found = ", ".join(archive.files) or "none"
       raise ValueError(f"{path}: missing key 'pressure' (found {found})")
-    try:
-      p = archive["pressure"]
-    except Exception as e:
-      raise ValueError(f"{path}: cannot read key 'pressure' ({type(e).__name__}: {e})") from e
+    p = archive["pressure"]
   p = _numeric(str(path), "pressure", p)
   if p.ndim != 3 or p.shape[0] == 0:
     raise _shape_error(path, "pressure", p.shape, "(T, H, W) with T >= 1")
@@ -262,14 +266,14 @@ def _read_smpl(path: pathlib.Path) -> dict:
 
 
 def _read_keypoints(path: pathlib.Path) -> np.ndarray:
-  k = _numeric(str(path), "keypoints", _read_npy(path))
+  k = _numeric(str(path), "keypoints", _read_npy(path, "keypoints"))
   if k.ndim != 3 or k.shape[1] < 22 or k.shape[2] != 3:
     raise _shape_error(path, "keypoints", k.shape, "(T, J, 3) with J >= 22")
   return k.astype(np.float32)
 
 
 def _read_contact(path: pathlib.Path) -> np.ndarray:
-  c = _numeric(str(path), "contact", _read_npy(path), floating=False)
+  c = _numeric(str(path), "contact", _read_npy(path, "contact"), floating=False)
   if c.ndim != 2 or c.shape[1] not in (10, 24):
     raise ValueError(
       f"{path}: field 'contact' has shape {c.shape}, expected (T, 10) (the contact joints "
@@ -291,8 +295,8 @@ def _read_contact(path: pathlib.Path) -> np.ndarray:
 def _read_features(folder: pathlib.Path) -> tuple[np.ndarray | None, pathlib.Path | None]:
   for name in ("feature_hrnet.pth", "feature_hrnet.npy"):
     path = folder / name
-    if path.exists():
-      data = load_pth(path) if name.endswith(".pth") else _read_npy(path)
+    if _present(path):
+      data = load_pth(path) if name.endswith(".pth") else _read_npy(path, "features")
       if not isinstance(data, np.ndarray):
         raise ValueError(f"{path}: expected one (T, F) tensor, got {type(data).__name__}")
       f = _numeric(str(path), "features", data)
@@ -303,18 +307,22 @@ def _read_features(folder: pathlib.Path) -> tuple[np.ndarray | None, pathlib.Pat
 
 
 def _read_frames(path: pathlib.Path) -> np.ndarray:
-  f = _numeric(str(path), "frames", _read_npy(path))
+  f = _numeric(str(path), "frames", _read_npy(path, "frames"))
   if f.dtype != np.uint8 or f.ndim != 3:
     raise ValueError(f"{path}: field 'frames' must be (T, h, w) uint8, got {f.shape} {f.dtype}")
   return f
 
 
 def read_json_object(path: pathlib.Path) -> dict:
-  """A JSON file that must hold an object; errors name the file."""
+  """A JSON file (a regular file, UTF-8) that must hold an object; errors name the file."""
+  with open_regular(path) as f:
+    raw = f.read()
   try:
-    info = json.loads(path.read_text())
+    info = json.loads(raw.decode("utf-8"))
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise ValueError(f"{path}: not valid JSON ({e})") from e
+  except RecursionError:  # the decoder recurses once per nesting level
+    raise ValueError(f"{path}: JSON nested too deeply to be read") from None
   if not isinstance(info, dict):
     raise ValueError(f"{path}: expected a JSON object, got {type(info).__name__}")
   return info
@@ -332,6 +340,16 @@ def _read_subject(path: pathlib.Path) -> dict:
 
 
 # --------------------------------------------------------------------------- the sequence
+
+
+def _present(path: pathlib.Path) -> bool:
+  """Whether ``path`` exists (symlinks followed); one that is not a regular file is an error (a
+  FIFO would block its reader forever, a folder cannot be read)."""
+  if not path.exists():
+    return False
+  if not path.is_file():
+    raise ValueError(f"{path}: not a regular file (only regular files are read)")
+  return True
 
 
 def _as_sequence_path(path) -> SequencePath:
@@ -356,7 +374,10 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
 
   Raises:
     UnsafePickleError: ``smpl.npy`` (or any other pickle) names code; nothing was called.
-    ValueError: naming the file and the field: a missing or unreadable file, a missing key, a
+    OversizeError: a file asks for more memory than its size accounts for (nothing that large is
+      allocated).
+    ValueError: naming the file and the field: a missing, unreadable or not regular file (a FIFO,
+      a folder), a header whose shape the file cannot hold, a missing key, a
       wrong dtype or shape, NaN or inf, contact values other than 0/1 or an unknown ``K``, or
       frame counts that disagree.
   """
@@ -367,7 +388,7 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
   if not folder.is_dir():
     raise ValueError(f"{folder}: sequence folder does not exist")
   for name in ("pressure.npz", "smpl.npy", "keypoints.npy", "contact.npy"):
-    if not (folder / name).is_file():
+    if not _present(folder / name):
       raise ValueError(f"{folder / name}: missing (every sequence folder needs it)")
   pressure = _read_pressure(folder / "pressure.npz", geometry)
   n = pressure.shape[0]
@@ -399,14 +420,14 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
   if features is not None:
     features = frames_of(feature_path.name, features, False)
   frames = None
-  if (folder / "frames.npy").is_file():
+  if _present(folder / "frames.npy"):
     frames = frames_of("frames.npy", _read_frames(folder / "frames.npy"), False)
-  if (folder / "camera.json").is_file():
+  if _present(folder / "camera.json"):
     camera = camera_from_json(folder / "camera.json")
   else:
     camera = default_camera()
   subject_info = None
-  if (folder / "subject.json").is_file():
+  if _present(folder / "subject.json"):
     subject_info = _read_subject(folder / "subject.json")
   return Sequence(
     path=seq,
