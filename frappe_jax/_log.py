@@ -7,6 +7,7 @@ The writer is ``frappe_jax.train.RunLog``, whose docstring (and the README) stat
 import json
 import os
 import pathlib
+import warnings
 from collections.abc import Iterable, Mapping
 
 KINDS = ("train", "eval")
@@ -33,19 +34,24 @@ def check_record(rec, where):
   return dict(rec)
 
 
-def read_log(log) -> list[dict]:
+def read_log(log, *, allow_empty: bool = False) -> list[dict]:
   """The records of a training log (JSON Lines of ``frappe_jax.train``), validated.
+
+  A last line that is not valid JSON and lacks its newline is a write cut short (the process was
+  killed mid-line): it is dropped with a warning. Any other bad line is an error.
 
   Args:
     log: a path to the ``.jsonl`` file, or a list of records (dicts).
+    allow_empty: return ``[]`` for a log without records instead of raising.
 
   Returns:
     The records in order. Each has ``kind`` (``"train"`` or ``"eval"``) and an int ``step``;
     losses, ``lr``, ``time`` and ``val/...`` values are numbers or None.
 
   Raises:
-    ValueError: naming the file and line (or list index): no record at all, a line that is not
-      a JSON object, a missing or bad ``kind`` / ``step``, a non-numeric value of a known key.
+    ValueError: naming the file and line (or list index): no record at all (unless
+      ``allow_empty``), a line that is not a JSON object, a missing or bad ``kind`` / ``step``, a
+      non-numeric value of a known key.
   """
   records = []
   if isinstance(log, (str, os.PathLike)):
@@ -54,13 +60,20 @@ def read_log(log) -> list[dict]:
       text = source.read_text()
     except OSError as e:
       raise ValueError(f"{source}: cannot read the training log ({e.strerror})") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
+    lines = text.split("\n")  # the writer ends every record with "\n"; the last item is the rest
+    for lineno, line in enumerate(lines, 1):
       if not line.strip():
         continue
       where = f"{source}:{lineno}"
       try:
         rec = json.loads(line)
       except json.JSONDecodeError as e:
+        if lineno == len(lines):
+          warnings.warn(
+            f"{where}: dropping a torn last line (a write cut short, e.g. by a kill; {e.msg})",
+            stacklevel=2,
+          )
+          continue
         raise ValueError(f"{where}: not valid JSON ({e.msg})") from None
       records.append(check_record(rec, where))
   elif isinstance(log, Iterable) and not isinstance(log, (bytes, Mapping)):
@@ -68,6 +81,6 @@ def read_log(log) -> list[dict]:
     records = [check_record(rec, f"log[{i}]") for i, rec in enumerate(log)]
   else:
     raise TypeError(f"log must be a path or a list of records, got {type(log).__name__}")
-  if not records:
+  if not records and not allow_empty:
     raise ValueError(f"{source}: the training log holds no record")
   return records

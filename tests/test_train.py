@@ -356,6 +356,28 @@ def test_log_schema(dataset, tmp_path):
     train.read_log(tmp_path / "bad.jsonl")
 
 
+def test_torn_last_log_line_is_dropped_on_resume(tmp_path):
+  records = [{"kind": "train", "step": s, "loss": 1.0 / s} for s in (1, 2, 3)]
+  lines = "".join(json.dumps(r) + "\n" for r in records)
+  path = tmp_path / "log.jsonl"
+  path.write_text(lines + '{"kind": "train", "step": 4, "lo')  # killed mid-write
+  with pytest.warns(UserWarning, match=r"log\.jsonl:4: dropping a torn last line"):
+    assert train.read_log(path) == records
+  with pytest.warns(UserWarning, match="torn last line"):
+    train.RunLog(tmp_path, start_step=2, tensorboard=False).close()
+  assert path.read_text() == lines[: lines.index('{"kind": "train", "step": 3')]
+  path.write_text('{"kind": "tr')  # killed during the first write
+  with pytest.warns(UserWarning, match=r"log\.jsonl:1: dropping a torn last line"):
+    train.RunLog(tmp_path, start_step=0, tensorboard=False).close()
+  assert path.read_text() == ""
+  # A bad line before the last, or a complete (newline-terminated) bad last line, is not a torn
+  # write: still an error.
+  for text, line in ((lines[:30] + "\n" + lines, 1), (lines + "{not json\n", 4)):
+    path.write_text(text)
+    with pytest.raises(ValueError, match=rf"log\.jsonl:{line}: not valid JSON"):
+      train.RunLog(tmp_path, start_step=3, tensorboard=False)
+
+
 def test_evaluation_settings_are_checked_before_training(dataset, tmp_path):
   with pytest.raises(ValueError, match="best_metric 'val/pve'"):
     train.build_run(_config(best_metric="val/pve"), tmp_path, data=dataset.path)  # fusion table

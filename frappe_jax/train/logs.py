@@ -23,7 +23,8 @@ class RunLog:
   ``grad_norm``, ``lr``, ``nonfinite`` (skipped steps so far) and ``steps_per_s``; eval lines add
   ``val/loss``, ``val/<term>``, ``val/<metric>`` in the units of ``metrics.UNITS`` (null when
   undefined) and ``lr_scale``. Resuming from step ``s`` first drops lines after ``s`` (they
-  belong to the interrupted tail that is about to be redone), atomically.
+  belong to the interrupted tail that is about to be redone), atomically, and a torn last line
+  left by a kill mid-write (with a warning).
   """
 
   def __init__(self, workdir, start_step: int = 0, *, tensorboard: bool = True):
@@ -34,7 +35,7 @@ class RunLog:
     if not self._lead:
       return
     if os.path.exists(self.path) and os.path.getsize(self.path):
-      kept = [r for r in read_log(self.path) if r["step"] <= start_step]
+      kept = [r for r in read_log(self.path, allow_empty=True) if r["step"] <= start_step]
       text = "".join(json.dumps(r) + "\n" for r in kept)
       _files.atomic_write_bytes(self.path, text.encode())
     if tensorboard:
