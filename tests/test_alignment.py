@@ -289,3 +289,22 @@ def test_bad_input_raises():
     alignment.align(x, x, np.ones((2, N, 1)))
   with pytest.raises(ValueError, match="do not broadcast"):
     alignment.align(x, np.zeros((3, N, 3)))
+
+
+def test_half_precision_rotation_is_decomposed_in_float32():
+  # LAPACK has no float16 / bfloat16 SVD: the rotation is found in float32 and returned rounded.
+  rng = np.random.default_rng(7)
+  x, y = noisy_pair(rng, (3,))
+  for dtype in (jnp.float16, jnp.bfloat16):
+    xh, yh = jnp.asarray(x, dtype), jnp.asarray(y, dtype)
+    s, r, t = alignment.similarity_transform(xh, yh)
+    assert r.dtype == s.dtype == t.dtype == dtype
+    c = jnp.asarray(rng.normal(size=(5, 3, 3)), dtype)
+    want = alignment.kabsch_rotation(c.astype(jnp.float32)).astype(dtype)
+    np.testing.assert_array_equal(
+      np.asarray(alignment.kabsch_rotation(c), np.float32), want.astype(jnp.float32)
+    )
+    _, ref, _ = np_batched(np.asarray(xh, np.float64), np.asarray(yh, np.float64))
+    np.testing.assert_allclose(np.asarray(r, np.float64), ref, atol=3 * float(jnp.finfo(dtype).eps))
+  grad = jax.grad(lambda c: jnp.sum(alignment.kabsch_rotation(c)[..., 0, 0]))(c)
+  assert grad.dtype == jnp.bfloat16 and np.all(np.isfinite(np.asarray(grad, np.float32)))

@@ -196,3 +196,18 @@ def test_bad_input():
     s3.kabsch_rotation3(jnp.zeros((2, 3, 4)))
   with pytest.raises(TypeError, match="floating"):
     s3.svd3(jnp.zeros((3, 3), jnp.int32))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16])
+def test_half_precision_is_computed_in_float32(dtype):
+  # Jacobi rotations in 8- or 11-bit mantissas lose several ulps: decomposed in float32 instead,
+  # the results are the float32 ones rounded to the input dtype.
+  a = jnp.asarray(np.random.default_rng(5).normal(size=(64, 3, 3)), dtype)
+  single = [x.astype(dtype) for x in s3.svd3(a.astype(jnp.float32))]
+  for got, want in zip(s3.svd3(a), single):
+    assert got.dtype == dtype
+    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(want, np.float32))
+  r = s3.kabsch_rotation3(a)
+  assert r.dtype == dtype
+  want = s3.kabsch_rotation3(a.astype(jnp.float32)).astype(dtype)
+  np.testing.assert_array_equal(np.asarray(r, np.float32), np.asarray(want, np.float32))

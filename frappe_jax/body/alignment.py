@@ -46,13 +46,13 @@ def _degenerate_rtol(dtype):
   return max(1e-6, 100.0 * float(jnp.finfo(dtype).eps))
 
 
-@jax.custom_jvp
 def kabsch_rotation(c):
   """The rotation ``R = U S Vh`` closest to a cross-covariance ``C`` (Kabsch with reflection fix).
 
   Args:
     c: ``(..., 3, 3)`` cross-covariance ``C = sum_i w_i y0_i x0_i^T / sum_i w_i`` of centred
-      target points ``y0`` and source points ``x0``.
+      target points ``y0`` and source points ``x0``. float16 and bfloat16 are decomposed in
+      float32 (there is no half-precision SVD) and the rotation is returned in their dtype.
 
   Returns:
     ``(..., 3, 3)`` proper rotation (``det = +1``) maximising ``trace(R^T C)``; ``R`` maps the
@@ -73,11 +73,19 @@ def kabsch_rotation(c):
     (``jax.grad``) works by transposition, and it holds under ``jit`` and ``vmap``. Second
     derivatives would differentiate the SVD inside the rule and are not supported.
   """
+  c = jnp.asarray(c)
+  if jnp.issubdtype(c.dtype, jnp.floating) and jnp.finfo(c.dtype).bits < 32:
+    return _kabsch_rotation(c.astype(jnp.float32)).astype(c.dtype)
+  return _kabsch_rotation(c)
+
+
+@jax.custom_jvp
+def _kabsch_rotation(c):
   u, _, vh, sign = _svd_with_sign(c)
   return _mm(u * sign[..., None, :], vh)
 
 
-@kabsch_rotation.defjvp
+@_kabsch_rotation.defjvp
 def _kabsch_rotation_jvp(primals, tangents):
   (c,), (dc,) = primals, tangents
   u, d, vh, sign = _svd_with_sign(c)

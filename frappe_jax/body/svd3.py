@@ -158,12 +158,14 @@ def _proper_svd(a, sweeps):
 
 
 def _check(name, a):
+  """``a`` as ``(..., 3, 3)`` floats of at least 32 bits, and its own dtype for the results (the
+  Jacobi rotations lose several ulps in an 8- or 11-bit mantissa)."""
   a = jnp.asarray(a)
   if a.ndim < 2 or a.shape[-2:] != (3, 3):
     raise ValueError(f"{name} must have shape (..., 3, 3), got {a.shape}")
   if not jnp.issubdtype(a.dtype, jnp.floating):
     raise TypeError(f"{name} must be a floating-point array, got dtype {a.dtype}")
-  return a
+  return (a.astype(jnp.float32) if jnp.finfo(a.dtype).bits < 32 else a), a.dtype
 
 
 def _blocked(fn, a, block_size):
@@ -191,7 +193,8 @@ def svd3(a, *, sweeps: int | None = None, block_size: int | None = None):
   """Singular value decomposition of ``(..., 3, 3)`` matrices, like ``jnp.linalg.svd``.
 
   Args:
-    a: ``(..., 3, 3)`` real matrices, any float dtype.
+    a: ``(..., 3, 3)`` real matrices, any float dtype (float16 and bfloat16 are decomposed in
+      float32 and the factors returned in their dtype).
     sweeps: Jacobi sweeps; the default (4 in float32, 5 in float64) reaches the dtype's rounding.
     block_size: matrices per block of a sequential loop over the flattened leading dims; ``None``
       picks 4096 on CPU (cache-sized) and one block elsewhere, 0 forces one block. Results agree
@@ -206,7 +209,7 @@ def svd3(a, *, sweeps: int | None = None, block_size: int | None = None):
   Raises:
     ValueError: if ``a`` is not ``(..., 3, 3)``.
   """
-  a = _check("a", a)
+  a, dtype = _check("a", a)
   sweeps = _sweeps(sweeps, a.dtype)
 
   def one(a):
@@ -216,7 +219,7 @@ def svd3(a, *, sweeps: int | None = None, block_size: int | None = None):
     vh = jnp.swapaxes(_columns_to_matrix(v), -1, -2)
     return u, jnp.stack([s0, s1, jnp.abs(s2)], axis=-1), vh
 
-  return _blocked(one, a, block_size)
+  return tuple(x.astype(dtype) for x in _blocked(one, a, block_size))
 
 
 def kabsch_rotation3(
@@ -229,7 +232,8 @@ def kabsch_rotation3(
   METRICS.md's ``U diag(1, 1, -1 if det(U) det(Vh) < 0 else 1) Vh``.
 
   Args:
-    c: ``(..., 3, 3)`` cross-covariance, any float dtype.
+    c: ``(..., 3, 3)`` cross-covariance, any float dtype (float16 and bfloat16 are decomposed in
+      float32 and the rotation returned in their dtype).
     allow_reflection: return the orthogonal maximiser instead (``det R = -1`` where ``det C < 0``).
     sweeps: Jacobi sweeps (see ``svd3``).
     block_size: see ``svd3``.
@@ -241,7 +245,7 @@ def kabsch_rotation3(
   Raises:
     ValueError: if ``c`` is not ``(..., 3, 3)``.
   """
-  c = _check("c", c)
+  c, dtype = _check("c", c)
   sweeps = _sweeps(sweeps, c.dtype)
 
   def one(c):
@@ -256,4 +260,4 @@ def kabsch_rotation3(
     ]
     return jnp.stack(rows, axis=-2)
 
-  return _blocked(one, c, block_size)
+  return _blocked(one, c, block_size).astype(dtype)
