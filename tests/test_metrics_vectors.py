@@ -263,3 +263,44 @@ def test_bad_input_messages():
     M.accel_error(x, x, unit="g")
   # Lists are accepted for index options (converted to static tuples).
   np.testing.assert_allclose(M.mpjpe(x + 1, x, root=[1, 2], joints=[0, 3]), 0.0)
+
+
+def test_bools_and_bad_frame_rates_are_refused():
+  # joints=True used to mean "the first joint" (the root: zero error), root=True joint 1,
+  # segment=True one-frame segments, fps=0 an all-zero error.
+  x, y = np.zeros((6, 24, 3)), np.ones((6, 24, 3))
+  for kwargs in ({"joints": True}, {"joints": np.ones(24, bool)}, {"root": True}, {"root": [True]}):
+    with pytest.raises(ValueError, match=r"(joints|root) .*bool"):
+      M.mpjpe(x, y, **kwargs)
+  with pytest.raises(ValueError, match="points .*bool"):
+    M.foot_sliding(x, y, points=False)
+  with pytest.raises(ValueError, match="segment must be a positive int, got True"):
+    M.wmpjpe(x, y, segment=True)
+  for fps in (0, -30.0, float("nan"), float("inf"), True):
+    with pytest.raises(ValueError, match=r"fps must be a positive finite frame rate"):
+      M.accel_error(x, y, fps=fps)
+    with pytest.raises(ValueError, match=r"fps must be a positive finite frame rate"):
+      M.jitter(x, fps=fps)
+  cubic = x.copy()
+  cubic[..., 0] = np.arange(6.0)[:, None] ** 3  # jerk 6 m/frame^3 along x: 0.6 in 10 m/s^3 at 1 fps
+  np.testing.assert_allclose(M.jitter(cubic, fps=1), 0.6)
+
+
+def test_half_precision_inputs_are_computed_in_float32():
+  # float16 has no LAPACK SVD (the Procrustes metrics failed), and mm errors overflow it past
+  # 65.5 m: such inputs are computed in float32, from the same (rounded) values.
+  rng = np.random.default_rng(3)
+  p, g = (rng.normal(size=(2, 4, 8, 24, 3)) * 0.3).astype(np.float16)
+  far = (g + np.float16(100.0)).astype(np.float16)  # 100 m away: 1e5 mm
+  for fn, args in (
+    (M.pa_mpjpe, (p, g)),
+    (M.wmpjpe, (p, g)),
+    (M.wampjpe, (p, g)),
+    (M.rte, (p[..., 0, :], g[..., 0, :])),
+    (M.gtraj, (far, g)),
+    (M.mpjpe, (p, g)),
+  ):
+    half, single = fn(*args), fn(*(a.astype(np.float32) for a in args))
+    assert half.dtype == np.float32, fn.__name__
+    np.testing.assert_allclose(half, single, rtol=1e-5, atol=1e-3, err_msg=fn.__name__)
+  assert np.all(np.isfinite(M.gtraj(far, g))) and float(M.gtraj(far, g)[0, 0]) > 1e5

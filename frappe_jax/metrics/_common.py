@@ -1,10 +1,11 @@
 """Shared pieces of the metrics: constants, input checks, masks, moment-based similarity fits.
 
-Every metric returns entries in its reported unit and, with ``return_valid=True``, a bool mask of
-the entries that enter the mean. Entries outside the metric's support (padding, frames whose
-neighbours are padding, joints not in contact, ...) are 0 and invalid; undefined entries (a
-degenerate fit, a static ground truth for RTE %, an empty support polygon) are NaN and invalid,
-so ``MetricAccumulator`` excludes both and counts the NaN ones.
+Every metric computes in float32 or wider (half-precision inputs are promoted), returns entries in
+its reported unit and, with ``return_valid=True``, a bool mask of the entries that enter the mean.
+Entries outside the metric's support (padding, frames whose neighbours are padding, joints not in
+contact, ...) are 0 and invalid; undefined entries (a degenerate fit, a static ground truth for
+RTE %, an empty support polygon) are NaN and invalid, so ``MetricAccumulator`` excludes both and
+counts the NaN ones.
 
 Internally points are *component-major*: ``(..., N, 3)`` becomes ``(3, ..., N)`` (``components``)
 and every vector operation is written per component. XLA's CPU backend vectorises along the long
@@ -56,10 +57,26 @@ def jitted(*static):
 
 
 def float_array(name, x):
+  """``x`` as a floating array, float16 and bfloat16 promoted to float32: errors in mm overflow
+  float16 beyond 65.5 m, and there is no half-precision SVD for the Procrustes fits."""
   x = jnp.asarray(x)
   if not jnp.issubdtype(x.dtype, jnp.floating):
     raise TypeError(f"{name} must be a floating-point array, got dtype {x.dtype}")
-  return x
+  return x.astype(jnp.float32) if jnp.finfo(x.dtype).bits < 32 else x
+
+
+def frame_rate(fps, name="fps"):
+  """``fps`` as a float, refused unless a positive finite number (0 made every error 0)."""
+  ok = isinstance(fps, (int, float, np.integer, np.floating)) and not isinstance(fps, bool)
+  if not (ok and math.isfinite(fps) and fps > 0):
+    raise ValueError(f"{name} must be a positive finite frame rate, got {fps!r}")
+  return float(fps)
+
+
+def _no_bools(name, value, what):
+  # True is an int to Python and a mask to NumPy: neither is what a bool option could mean here.
+  if isinstance(value, (bool, np.bool_)) or np.asarray(value).dtype == bool:
+    raise ValueError(f"{name} must be {what}, got {value!r} (a bool or boolean mask is neither)")
 
 
 def points(name, x, dim=3, what="(..., T, J, 3)"):
@@ -100,6 +117,7 @@ def joint_ids(joints, count, name="joints"):
   """Static joint indices from None (all), an int n (the first n) or a sequence of indices."""
   if joints is None:
     return None
+  _no_bools(name, joints, "None, a joint count or joint indices")
   if isinstance(joints, (int, np.integer)):
     if not 1 <= joints <= count:
       raise ValueError(f"{name}={joints} must be in [1, {count}]")
@@ -139,6 +157,7 @@ def joint_mean(values, ids):
 def root_point(x, root):
   """The root ``(3, ..., T)`` of component-major joints ``(3, ..., T, J)``: joint ``root`` or the
   mean of several (e.g. ``(1, 2)``, WHAM's hip midpoint)."""
+  _no_bools("root", root, "a joint index or a sequence of them")
   if isinstance(root, (int, np.integer)):
     ids = np.asarray([int(root)])
   elif isinstance(root, Sequence) and len(root) > 0:

@@ -1,8 +1,8 @@
 """Pose metrics: MPJPE, PA-MPJPE, their lower-body variants, PVE and acceleration error.
 
-All take ``(..., T, J, 3)`` joints (or ``(..., T, V, 3)`` vertices) in metres, an optional frame
-mask ``(..., T)`` (1 = a real frame, 0 = padding), and return per-frame entries in the reported
-unit (METRICS.md §3, "Project defaults"). The MotionPRO tables evaluate these in the world (mat)
+All take ``(..., T, J, 3)`` joints (or ``(..., T, V, 3)`` vertices) in metres (float16 and bfloat16
+are computed in float32), an optional frame mask ``(..., T)`` (1 = a real frame, 0 = padding), and
+return per-frame entries in the reported unit (METRICS.md §3, "Project defaults"). The MotionPRO tables evaluate these in the world (mat)
 frame after subtracting each body's own root, without rotation, so heading errors count; fed with
 camera-frame joints of both bodies they give the camera-frame numbers of WHAM (the computation
 does not depend on the frame, only on which coordinates are passed).
@@ -156,7 +156,7 @@ def accel_error(
     root: root joint(s) subtracted first (see ``mpjpe``); None for none.
     trim_ends: drop the first and last entry (WHAM / TRAM, default): ``T - 4`` entries, the
       ``k``-th centred on frame ``k + 2``. False (GVHMR): ``T - 2`` entries centred on ``k + 1``.
-    fps: frame rate for ``unit="m/s^2"``.
+    fps: frame rate for ``unit="m/s^2"``, a positive finite number (checked for either unit).
     unit: ``"m/s^2"`` or ``"mm/frame^2"``.
     joints: joints that enter the mean (see ``mpjpe``).
     return_valid: also return the validity mask.
@@ -168,6 +168,7 @@ def accel_error(
   ids = c.joint_ids(joints, p.shape[-1])
   if unit not in ("m/s^2", "mm/frame^2"):
     raise ValueError(f"unit must be 'm/s^2' or 'mm/frame^2', got {unit!r}")
+  fps = c.frame_rate(fps)
   if root is not None:
     p = p - c.root_point(p, root)[..., None]
     g = g - c.root_point(g, root)[..., None]

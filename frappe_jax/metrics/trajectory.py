@@ -1,7 +1,8 @@
 """World-frame metrics: GTraj, GMPJPE, W-MPJPE, WA-MPJPE, RTE and jitter (METRICS.md §4, §5.4).
 
 Inputs are ``(..., T, J, 3)`` world joints (or ``(..., T, 3)`` root trajectories for RTE) in metres,
-with an optional frame mask ``(..., T)``. Outputs are per-frame entries in the reported unit.
+with an optional frame mask ``(..., T)``; float16 and bfloat16 are computed in float32. Outputs are
+per-frame entries in the reported unit.
 """
 
 import math
@@ -103,7 +104,7 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
   ids = c.joint_ids(joints, p.shape[-2])
   if chunking not in ("wham", "tram"):
     raise ValueError(f"chunking must be 'wham' or 'tram', got {chunking!r}")
-  if not isinstance(segment, int) or segment < 1:
+  if isinstance(segment, bool) or not isinstance(segment, int) or segment < 1:
     raise ValueError(f"segment must be a positive int, got {segment!r}")
   p, g = c.select(c.components(p), ids), c.select(c.components(g), ids)  # (3, ..., T, J)
   lead, t, j = p.shape[1:-2], p.shape[-2], p.shape[-1]
@@ -273,7 +274,7 @@ def jitter(pred, mask=None, *, fps=c.FPS, joints=None, return_valid=False):
   Args:
     pred: ``(..., T, J, 3)`` predicted world joints, metres.
     mask: optional ``(..., T)`` frame mask; an entry counts only if its 4 frames are real.
-    fps: frame rate.
+    fps: frame rate, a positive finite number.
     joints: joints that enter the mean (None: all).
     return_valid: also return the validity mask.
 
@@ -281,6 +282,7 @@ def jitter(pred, mask=None, *, fps=c.FPS, joints=None, return_valid=False):
     ``(..., T - 3)`` values in 10 m/s^3.
   """
   x = c.points("pred", pred)
+  fps = c.frame_rate(fps)
   frames = c.frame_mask(mask, x.shape[:-2])
   ids = c.joint_ids(joints, x.shape[-2])
   x = c.components(x)
