@@ -542,18 +542,21 @@ class _RestrictedUnpickler(pickle._Unpickler):
     self._budget.charge(nbytes, f"a {dtype} array of shape {shape}")
 
   def _check_dtype_state(self, dtype, state):
-    # dtype.__setstate__ takes flags, fields and subarrays on trust: a forged state gets numpy to
-    # read object pointers from raw bytes. Only numpy's own states of plain dtypes pass: no
-    # subarray, names or fields, and the flags its type code has.
+    # dtype.__setstate__ takes flags, fields, subarrays and sizes on trust: forged states get numpy
+    # to read object pointers from raw bytes, or 4-byte characters from 3-byte items. Only numpy's
+    # own states of plain dtypes pass: no subarray, names or fields, and the item size, alignment
+    # and flags that the type code already gave (-1: keep).
     plain = (
       isinstance(state, tuple)
       and len(state) in (8, 9)
       and all(part is None for part in state[2:5])
-      and type(state[7]) is int
+      and all(type(part) is int for part in state[5:8])
+      and state[5] in (-1, dtype.itemsize)
+      and state[6] in (-1, dtype.alignment)
       and state[7] == dtype.flags
     )
     if not plain:
-      self._refuse("a numpy dtype state with fields, a subarray or foreign flags")
+      self._refuse("a numpy dtype state with fields, a subarray, or another size or flags")
 
 
 def _unpickle(

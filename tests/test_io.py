@@ -707,12 +707,14 @@ def test_forged_numpy_states_are_refused_without_a_crash(tmp_path):
   forged_subarray = _Reduce(
     np.dtype, ("V8", False, True), (3, "|", (np.dtype("O"), (1,)), None, None, 8, 1, 0)
   )
+  forged_itemsize = _Reduce(np.dtype, ("U1", False, True), (3, "<", None, None, None, 3, 4, 8))
   cases = {
     "short_list": _Reduce(
       _RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (5,), np.dtype("O"), False, [1])
     ),
     "flags": _Reduce(_FROMBUFFER, (b"A" * 8, forged_object_dtype, (1,), "C")),
     "subarray": _Reduce(_FROMBUFFER, (b"A" * 8, forged_subarray, (1,), "C")),
+    "itemsize": _Reduce(_FROMBUFFER, (b"abc", forged_itemsize, (1,), "C")),
   }
   for name, obj in cases.items():
     (tmp_path / f"{name}.pkl").write_bytes(pickle.dumps(obj, 2))
@@ -730,12 +732,26 @@ def test_forged_numpy_states_are_refused_without_a_crash(tmp_path):
   run = subprocess.run([sys.executable, "-c", script, *paths], capture_output=True, text=True)
   assert run.returncode == 0, (run.returncode, run.stdout, run.stderr)
   lines = run.stdout.splitlines()
-  assert len(lines) == 3 and all(line.startswith("refused") for line in lines), lines
+  assert len(lines) == 4 and all(line.startswith("refused") for line in lines), lines
   assert (
     "short_list.pkl: not a readable pickle: a object array of shape (5,) holds 1 of its 5"
     in lines[0]
   )
   assert all("UnsafePickleError" in line and "dtype state" in line for line in lines[1:]), lines
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 5])
+def test_every_plain_dtype_round_trips_through_the_checks(protocol):
+  arrays = [
+    np.arange(4).astype(dt)
+    for dt in ("<f2", ">f4", "<f8", "c16", "i1", ">i4", "<u8", "?", "M8[s]", "m8[ms]")
+  ]
+  arrays += [np.array(["ab", "cde"]), np.array([b"x", b"yz"]), np.zeros(2, "V3")]
+  data = pickle.dumps(arrays, protocol=protocol)
+  out = safe_load_pickle(data, source="d.pkl")
+  for a, b, ref in zip(arrays, out, pickle.loads(data)):  # numpy itself drops '>' below protocol 5
+    assert b.dtype.str == ref.dtype.str
+    np.testing.assert_array_equal(a, b)
 
 
 def test_npy_headers_must_fit_the_file(tmp_path):
