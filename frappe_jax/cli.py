@@ -8,6 +8,7 @@ Subcommands:
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
+  humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 """
@@ -247,6 +248,18 @@ def cmd_prepare(args):
   print(f"  {summary['seconds']:.1f} s")
 
 
+def cmd_humanoid(args):
+  from frappe_jax import humanoid
+
+  try:
+    humanoid.mujoco_module()
+  except ImportError as e:
+    raise ValueError(str(e)) from None
+  humanoid.humanoid_workdir(
+    args.workdir, data=args.data, checkpoint=args.checkpoint, support_mode=args.support_mode
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -340,6 +353,19 @@ def build_parser() -> argparse.ArgumentParser:
     help="prepare even when the data were made with another body model (labelled)",
   )
   p.set_defaults(fn=cmd_prepare)
+  p = sub.add_parser(
+    "humanoid", help="the humanoid table (MuJoCo; extra [humanoid]) of a trained work directory"
+  )
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--data", default=None, help="the dataset (default: the one it was trained on)")
+  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--support-mode",
+    choices=["centroid", "outside"],
+    default="centroid",
+    help="E_com / E_cop: distance to the support polygon's centroid, or outside it",
+  )
+  p.set_defaults(fn=cmd_humanoid)
   return parser
 
 

@@ -16,7 +16,9 @@ ALLOWED = {
   **{leaf: set() for leaf in LEAVES},
   **{mid: set(LEAVES) for mid in MIDDLE},
   "train": LEAVES | MIDDLE | {"configs"},
-  "cli": LEAVES | MIDDLE | {"train", "configs"},
+  # The simulated humanoid sits beside train; its workdir command reads trained runs through it.
+  "humanoid": LEAVES | MIDDLE | {"train"},
+  "cli": LEAVES | MIDDLE | {"train", "humanoid", "configs"},
   # Configs name the models' and losses' defaults; they never reach data, metrics or training.
   "configs": LEAVES | {"models", "losses"},
 }
