@@ -260,6 +260,7 @@ def build_humanoid(
     raise ValueError(f"mass must be a positive number of kg, got {mass!r}")
   if segment_masses is None:
     seg_mass = np.asarray(body.segment_masses(model, jnp.asarray(betas), mass), np.float64)
+    seg_mass *= mass / seg_mass.sum()  # float32 rounding off: the total is the body mass
   else:
     seg_mass = check_body_masses(segment_masses, "segment_masses")
   joints = np.asarray(body.rest_joints(model, jnp.asarray(betas)), np.float64)
