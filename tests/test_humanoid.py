@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("mujoco", reason="the [humanoid] extra (part of [test]) installs MuJoCo")
 
-from frappe_jax import body, humanoid, metrics
+from frappe_jax import body, humanoid, mat, metrics
 from frappe_jax.data import motions
 from frappe_jax.humanoid import _mujoco, tracking
 
@@ -226,3 +226,21 @@ def test_cli_has_the_humanoid_command():
 
   args = cli.build_parser().parse_args(["humanoid", "--workdir", "w"])
   assert args.fn is cli.cmd_humanoid and args.support_mode == "centroid"
+
+
+def test_zmp_outside_support(model, betas):
+  geometry = mat.centered_geometry(40, 30, 0.05)
+  pressure = np.zeros((120,) + geometry.shape, np.float32)
+  centers = np.asarray(mat.cell_centers(geometry))[..., :2]
+  under = np.all(np.abs(centers) <= 0.15, axis=-1)  # a 30 cm square of loaded cells at the origin
+  pressure[:, under] = 10.0
+  still = _still(_arms_down)
+  d = humanoid.zmp_outside_support(still, betas, pressure, geometry, model=model)
+  assert d.shape == (120,) and np.all(d[1:-1] == 0.0)  # static: the ZMP is the CoM projection
+  # Shaking sideways at 2 Hz by 5 cm: the ZMP swings by A (1 + z w^2 / g) ~ 0.7 m, far outside.
+  t = np.arange(120) / 30
+  shake = {**still, "transl": still["transl"] + 0.05 * np.sin(4 * np.pi * t)[:, None] * [1, 0, 0]}
+  d = humanoid.zmp_outside_support(shake, betas, pressure, geometry, model=model)
+  assert 0.45 < np.nanmax(d) < 0.75
+  pressure[60] = 0.0  # a frame without support has no polygon
+  assert np.isnan(humanoid.zmp_outside_support(still, betas, pressure, geometry)[60])

@@ -9,5 +9,5 @@ imported on first use.
 
 from ._mujoco import mujoco_module
 from .model import JOINT_TABLE, Humanoid, build_humanoid, joint_axes
-from .report import HumanoidReport, humanoid_workdir, report
+from .report import HumanoidReport, humanoid_workdir, report, zmp_outside_support
 from .tracking import Track, continuous_angles, euler_angles, motion_arrays, track

@@ -29,7 +29,8 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from frappe_jax import _files, body, metrics
+from frappe_jax import _files, body, mat, metrics
+from frappe_jax.data import physics
 
 from .model import build_humanoid
 from .tracking import Track, motion_arrays, track
@@ -173,6 +174,45 @@ def report(
   )
 
 
+def zmp_outside_support(
+  motion, betas, pressure, geometry, *, model=None, threshold: float = 1.0, fps: float = 30.0
+) -> np.ndarray:
+  """How far the motion's zero moment point lies outside the support polygon of its pressure, m.
+
+  A rigid-contact humanoid can only produce a centre of pressure inside its support polygon, so
+  frames where the ZMP of the tracked motion (``x_com - z_com x_com'' / (g + z_com'')``, the CoM
+  from ``body.center_of_mass``) lies outside the polygon of the loaded mat cells demand forces the
+  floor cannot give: the motion is not dynamically feasible there, and open-loop tracking of it
+  tips the humanoid over.
+
+  Args:
+    motion: mapping with ``pose`` (or ``theta``/``rotmat``) and ``transl`` (``track``'s layout).
+    betas: ``(L,)`` shape coefficients.
+    pressure: ``(T, H, W)`` mat readings of the same frames.
+    geometry: the mat's ``MatGeometry`` or preset name.
+    model: the body model (default: the built-in one).
+    threshold: minimum reading of a support cell (raw units).
+    fps: frame rate.
+
+  Returns:
+    ``(T,)`` distances, 0 inside the polygon, NaN on frames without a loaded cell.
+  """
+  model = body.builtin_body_model() if model is None else model
+  rot, transl = motion_arrays(motion)
+  pressure = np.asarray(pressure)
+  if pressure.shape[0] != rot.shape[0]:
+    raise ValueError(f"pressure has {pressure.shape[0]} frames, motion {rot.shape[0]}")
+  com = body.center_of_mass(
+    model,
+    jnp.asarray(betas, jnp.float32),
+    jnp.asarray(rot, jnp.float32),
+    jnp.asarray(transl, jnp.float32),
+  )
+  _, zmp = physics.ground_reaction(np.asarray(com, np.float64), 1.0, 1.0 / fps)
+  pts, valid = mat.support_polygon(jnp.asarray(pressure), geometry, threshold)
+  return np.asarray(mat.point_polygon_distance(jnp.asarray(zmp, jnp.float32), pts, valid))
+
+
 def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **report_options) -> dict:
   """``frappe-jax humanoid``: the humanoid table of a trained run, the ground truth and B1.
 
@@ -182,7 +222,8 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
 
   Returns:
     ``{"step", "markdown", "reports": {label: dict}, "sequences": {label: [dict]},
-    "seconds": {label: s}}``.
+    "seconds": {label: s}, "ground_truth_feasibility": [{"sequence", "complete",
+    "zmp_outside"}]}`` (the last: ``zmp_outside_support`` per ground-truth sequence).
   """
   from frappe_jax import train
 
@@ -219,6 +260,25 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
     )
     out(f"[humanoid {row}: {reports[row].seconds:.1f} s]")
   markdown = metrics.markdown_tables([r.pooled for r in reports.values()])
+  # Why the ground truth falls where it does: its ZMP outside the support of its own pressure.
+  pressure = train.targets(dataset, seq_ids)["pressure"]
+  lines = [
+    "",
+    "Ground truth per sequence: completeness and the share of supported frames whose zero moment "
+    "point lies more than 2 cm outside the support polygon of the pressure (not dynamically "
+    "feasible there):",
+    "",
+    "| sequence | complete (%) | ZMP outside support (% of supported frames) |",
+    "|---|---|---|",
+  ]
+  feasibility = []
+  for i, (name, gt, tr) in enumerate(zip(names, truth, reports["ground truth"].tracks)):
+    d = zmp_outside_support(gt, gt["betas"], pressure[i], dataset.geometry, model=run.body_model)
+    outside = float(100.0 * np.mean(d[np.isfinite(d)] > 0.02)) if np.isfinite(d).any() else 0.0
+    complete = 100.0 * tr.completed / len(tr.valid)
+    feasibility.append({"sequence": name, "complete": complete, "zmp_outside": outside})
+    lines.append(f"| {name} | {complete:.1f} | {outside:.1f} |")
+  markdown += "\n".join(lines) + "\n"
   out(markdown)
   result = {
     "step": step,
@@ -226,6 +286,7 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
     "reports": {k: r.pooled.as_dict() for k, r in reports.items()},
     "sequences": {k: [s.as_dict() for s in r.sequences] for k, r in reports.items()},
     "seconds": {k: r.seconds for k, r in reports.items()},
+    "ground_truth_feasibility": feasibility,
   }
   folder = os.path.join(workdir, "humanoid")
   _files.atomic_write_bytes(
