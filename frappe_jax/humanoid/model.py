@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from frappe_jax import body, data
+from frappe_jax.body.mass import JOINT_SEGMENT
 
 from ._mujoco import mujoco_module
 
@@ -51,23 +52,10 @@ FOOT_BODIES = ((7, 10), (8, 11))  # (ankle, toes) of the left and the right foot
 TRUNK = (0, 3, 6, 9)  # boxes, not capsules
 _MIRROR = {2: 1, 5: 4, 8: 7, 11: 10, 14: 13, 17: 16, 19: 18, 21: 20, 23: 22}
 _LEG_JOINTS = frozenset((1, 2, 4, 5, 7, 8, 10, 11))
-_JOINT_SEGMENT_KEYS = {  # segment name -> its SMPL joints (the mass split among them)
-  "head": (12, 15),
-  "upper_trunk": (9, 13, 14),
-  "middle_trunk": (3, 6),
-  "lower_trunk": (0,),
-  "left_upper_arm": (16,),
-  "right_upper_arm": (17,),
-  "left_forearm": (18,),
-  "right_forearm": (19,),
-  "left_hand": (20, 22),
-  "right_hand": (21, 23),
-  "left_thigh": (1,),
-  "right_thigh": (2,),
-  "left_shank": (4,),
-  "right_shank": (5,),
-  "left_foot": (7, 10),
-  "right_foot": (8, 11),
+# Segment name -> its SMPL joints, among which the segment's mass is split.
+_SEGMENT_JOINTS = {
+  name: tuple(int(j) for j in np.flatnonzero(JOINT_SEGMENT == s))
+  for s, name in enumerate(body.SEGMENT_NAMES)
 }
 
 # SMPL joint (left side and midline) -> hinge axes in order and their ranges (degrees), each
@@ -245,7 +233,7 @@ def build_humanoid(
   vertex_joint = np.argmax(np.asarray(model.weights), axis=-1)
   empty = [
     seg
-    for seg, joints in _JOINT_SEGMENT_KEYS.items()
+    for seg, joints in _SEGMENT_JOINTS.items()
     if not np.isin(face_joint, joints).any() or not np.isin(vertex_joint, joints).any()
   ]
   if empty:
@@ -272,7 +260,7 @@ def build_humanoid(
     volume[j], com[j], second[j] = _solid(vertices, faces[face_joint == j])
   masses = np.zeros(NUM_JOINTS)
   for s, seg in enumerate(body.SEGMENT_NAMES):
-    ids = list(_JOINT_SEGMENT_KEYS[seg])
+    ids = list(_SEGMENT_JOINTS[seg])
     share = np.maximum(volume[ids], 1e-9)
     masses[ids] = seg_mass[s] * share / share.sum()
   inertia = np.zeros((NUM_JOINTS, 3, 3))
