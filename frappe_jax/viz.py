@@ -654,7 +654,7 @@ def save_eval_figures(
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
   stem = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)) or "sequence"
-  k = int(np.argmax(np.asarray(mat.load(press, geometry))))
+  k = int(np.argmax(np.asarray(mat.total_force(press, geometry))))
   when = f"frame {k} ({k / fps:.2f} s)"
   paths = [
     save_png(

@@ -381,10 +381,10 @@ def test_load():
   full = np.full((2, 160, 120), 255, np.uint8)
   full[1] = 0
   full[1, 3, 4] = 10
-  np.testing.assert_allclose(mat.load(full, PAPER), [255 * 19200 * 0.25, 2.5])
-  np.testing.assert_allclose(mat.load(full, PAPER, calibration=1.0), [255 * 19200, 10.0])
+  np.testing.assert_allclose(mat.total_force(full, PAPER), [255 * 19200 * 0.25, 2.5])
+  np.testing.assert_allclose(mat.total_force(full, PAPER, calibration=1.0), [255 * 19200, 10.0])
   with pytest.raises(ValueError, match="motionpro_code_head"):
-    mat.load(full, HEAD)
+    mat.total_force(full, HEAD)
 
 
 # --- support polygon -----------------------------------------------------------------------------

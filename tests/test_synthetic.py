@@ -17,6 +17,7 @@ from frappe_jax import body, mat
 from frappe_jax.body.builtin import part_of_vertex
 from frappe_jax.data import synthetic
 from frappe_jax.data.synthetic import motions, physics
+from frappe_jax.mat import geometry as mat_geometry
 
 G = 9.81
 DT = 1.0 / synthetic.FPS
@@ -263,7 +264,7 @@ def test_load_is_weight_plus_vertical_inertia(sequences, subject):
 
 def test_contact_labels_follow_the_rule(sequences):
   n = mat.window_cells(GEOM)
-  ys, xs = (np.asarray(a) for a in mat._axis_centers(GEOM))
+  ys, xs = (np.asarray(a) for a in mat_geometry._axis_centers(GEOM))
   for name in ("walk", "jump", "leg_raise"):
     s = sequences[name]
     joints = s["keypoints"][:, list(body.CONTACT_JOINTS)].astype(np.float64)

@@ -20,7 +20,7 @@ HOT = (2, 3)  # the most loaded raw cell
 
 
 def oriented_center(geometry, r, c):
-  """World xy of raw cell (r, c), from mat.py's stated convention (not from its code)."""
+  """World xy of raw cell (r, c), from the stated convention of frappe_jax.mat.geometry (not from its code)."""
   i = geometry.rows - 1 - r if geometry.flip_v else r
   k = geometry.cols - 1 - c if geometry.flip_h else c
   return np.array(
