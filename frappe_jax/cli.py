@@ -9,6 +9,7 @@ Subcommands:
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
+  humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 
@@ -198,6 +199,20 @@ def cmd_features(args):
   )
 
 
+def cmd_humanoid(args):
+  from frappe_jax import humanoid
+
+  try:
+    humanoid.mujoco_module()
+  except ImportError as e:
+    raise ValueError(str(e)) from None
+  config = train.stored_config(args.workdir)
+  data = _prepared(args.data, args.workdir, config) if args.data else None
+  humanoid.humanoid_workdir(
+    args.workdir, data=data, checkpoint=args.checkpoint, support_mode=args.support_mode
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -307,6 +322,19 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", required=True, help="the (T, 2048) float32 .npy (written atomically)")
   p.add_argument("--batch", type=int, default=16, help="frames per network call")
   p.set_defaults(fn=cmd_features)
+  p = sub.add_parser(
+    "humanoid", help="the humanoid table (MuJoCo; extra [humanoid]) of a trained work directory"
+  )
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--data", default=None, help="the dataset (default: the one it was trained on)")
+  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--support-mode",
+    choices=["centroid", "outside"],
+    default="centroid",
+    help="E_com / E_cop: distance to the support polygon's centroid, or outside it",
+  )
+  p.set_defaults(fn=cmd_humanoid)
   return parser
 
 
