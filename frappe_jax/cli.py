@@ -130,6 +130,7 @@ def cmd_synth(args):
     body_model=train.load_body(args.model),
     frames=not args.no_frames,
     features=not args.no_features,
+    force=args.force,
   )
   n_seq = len(summary.get("sequences", []))
   print(
@@ -286,6 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--model", default=None, help="body model file (default: the built-in model)")
   p.add_argument("--no-frames", action="store_true", help="skip frames.npy")
   p.add_argument("--no-features", action="store_true", help="skip feature_hrnet.npy")
+  p.add_argument(
+    "--force",
+    action="store_true",
+    help="replace an earlier synthetic dataset at --out (any other non-empty folder is refused)",
+  )
   p.set_defaults(fn=cmd_synth)
   p = sub.add_parser("prepare", help="convert a MotionPRO-layout dataset into the training form")
   p.add_argument("--data", required=True, help="the raw dataset root (sequence folders below it)")

@@ -8,6 +8,7 @@ damage it. Subprocesses only where a real second process or a real signal is the
 """
 
 import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -15,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -132,11 +134,20 @@ def test_an_update_that_makes_the_state_non_finite_is_skipped(run):
   assert not bool(tree_finite({"a": jnp.array([1.0, jnp.nan])}))
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
-def test_a_run_whose_steps_are_all_skipped_exits_non_zero(tiny_dataset, tmp_path, capsys):
-  # 1e39 passes as a finite float but overflows float32: every update is non-finite.
+def test_a_run_whose_steps_are_all_skipped_exits_non_zero(
+  run, tiny_dataset, tmp_path, capsys, monkeypatch
+):
+  """Every batch poisoned (a NaN target): before, the run printed "trained" and exited 0."""
+
+  def poisoned(state, batch, rng, body_model):
+    return run.train_step(state, dict(batch, transl=batch["transl"] * jnp.nan), rng, body_model)
+
+  def build_run(config, workdir, **kwargs):  # the compiled run of the fixture, poisoned
+    return dataclasses.replace(run, workdir=str(workdir), train_step=poisoned)
+
+  monkeypatch.setattr(train.loop, "build_run", build_run)
   args = ["train", "--config", "smoke", "--data", tiny_dataset.path, "--workdir", tmp_path / "w"]
-  code, out, err = _cli(capsys, *args, "--set", "optim.learning_rate=1e39")
+  code, out, err = _cli(capsys, *args)
   last = err.strip().splitlines()[-1]
   assert code == 3, err
   assert last.startswith("frappe-jax: error: training failed at step 1")
@@ -346,6 +357,85 @@ def test_cli_names_the_bad_argument(trained, tmp_path, capsys):
   assert not (tmp_path / "s").exists()
 
 
+# --------------------------------------------------------------------------- 14.6, 14.8 data
+
+
+def test_synth_refuses_a_non_empty_out_and_replaces_an_earlier_dataset_whole(tmp_path, capsys):
+  from frappe_jax.data.synthetic import generate_dataset
+
+  def synth(out, subjects, **kw):
+    kw = dict(seconds=0.5, motions=["stand"], frames=False, features=False, **kw)
+    return generate_dataset(out, num_subjects=subjects, **kw)
+
+  def listing():
+    return sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+
+  real = tmp_path / "release"  # e.g. the real MotionPRO data
+  (real / "S01" / "2024" / "walk").mkdir(parents=True)
+  (real / "S01" / "2024" / "walk" / "pressure.npz").write_bytes(b"real")
+  before = listing()
+  with pytest.raises(ValueError, match="holds no synthetic dataset"):
+    synth(real, 1, force=True)
+  assert listing() == before  # nothing written, not even a marker
+  out = tmp_path / "raw"
+  synth(out, 2)
+  with pytest.raises(ValueError, match="--force"):
+    synth(out, 1)
+  code, _, err = _cli(capsys, "synth", "--out", out, "--subjects", "1", "--no-frames")
+  assert code == 2 and "holds an earlier synthetic dataset; pass --force" in err
+  summary = synth(out, 1, force=True)
+  assert sorted(p.name for p in out.iterdir()) == ["S01", "frappe_synthetic.json"]  # S02 gone
+  assert [s["subject"] for s in summary["sequences"]] == ["S01"]
+  assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+class _FullDisk:
+  """A file on a full disk: every write fails, and so does closing (its buffered tail)."""
+
+  def __init__(self, f):
+    self.f = f
+
+  def write(self, data):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+  def close(self):
+    self.f.close()
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+  def __getattr__(self, name):
+    return getattr(self.f, name)
+
+
+def test_prepare_cleans_up_after_a_full_disk_and_after_killed_runs(
+  tiny_dataset, builtin_model, tmp_path, monkeypatch
+):
+  from frappe_jax.data import convert, prepare
+
+  out = tmp_path / "out"
+  out.mkdir()
+  ended = subprocess.run(
+    [sys.executable, "-c", "import os; print(os.getpid())"],
+    check=True,
+    capture_output=True,
+    text=True,
+  )
+  stale = out / f".prepare-{int(ended.stdout)}-k9"  # left by a run killed with SIGKILL
+  stale.mkdir()
+  (stale / "pressure.npy").write_bytes(b"\0" * 1000)
+  running = out / f".prepare-{os.getpid()}-live"  # a run in progress (this process)
+  running.mkdir()
+  opened = convert._RowWriter.__init__
+
+  def on_full_disk(self, *args, **kwargs):
+    opened(self, *args, **kwargs)
+    self.file = _FullDisk(self.file)
+
+  monkeypatch.setattr(convert._RowWriter, "__init__", on_full_disk)
+  with pytest.raises(OSError, match="No space left"):
+    prepare(os.path.dirname(tiny_dataset.path) + "/raw", out, body_model=builtin_model)
+  assert [p.name for p in out.iterdir()] == [running.name]
+
+
 # --------------------------------------------------------------------------- 19.2 signals
 
 
@@ -353,9 +443,11 @@ def _wait_for_step(log, step, proc, timeout=300):
   deadline = time.monotonic() + timeout
   while time.monotonic() < deadline and proc.poll() is None:
     try:
-      if any(r["kind"] == "train" and r["step"] >= step for r in read_log(log)):
-        return
-    except ValueError:  # not written yet, or a line being written
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a line being written reads as torn
+        if any(r["kind"] == "train" and r["step"] >= step for r in read_log(log)):
+          return
+    except ValueError:  # not written yet
       pass
     time.sleep(0.02)
   raise AssertionError(f"the run ended or stalled before step {step}")

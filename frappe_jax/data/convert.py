@@ -20,9 +20,12 @@ model on data that records none (the real release: its joints come from SMPL), i
 Every file is written to a temporary directory inside the output, flushed to disk, then renamed
 into place. A failure before that leaves an earlier prepared dataset in the directory untouched;
 its ``index.json`` is removed just before the first rename and the new one is written last, so
-an index never describes other arrays than its own.
+an index never describes other arrays than its own. The temporary directory (``.prepare-<pid>-*``)
+goes whatever happens, and one left by a killed run is removed by the next ``prepare`` into the
+same output.
 """
 
+import contextlib
 import json
 import os
 import pathlib
@@ -53,6 +56,7 @@ __all__ = ["FORMAT", "VERSION", "prepare"]
 
 _HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) + padded dict
 _OPTIONAL = ("image_features", "frames")
+_TMP_PREFIX = ".prepare-"  # + the writing process's pid + "-" + a random part
 
 
 # --------------------------------------------------------------------------- atomic files
@@ -209,9 +213,11 @@ def prepare(
   split = split_subjects([s.subject for s in sequences], val_every)
 
   out.mkdir(parents=True, exist_ok=True)
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix=".prepare-", dir=out))
-  writer = _DatasetWriter(tmp, geometry)
+  _remove_stale_temporaries(out)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{os.getpid()}-", dir=out))
+  writer = None
   try:
+    writer = _DatasetWriter(tmp, geometry)
     for path in sequences:
       seq = read_sequence(path, geometry=geometry, repair=repair)
       joints, rot = map_frames(
@@ -236,7 +242,8 @@ def prepare(
     )
     _commit(tmp, out, index)
   finally:
-    writer.close()
+    if writer is not None:
+      writer.close()
     shutil.rmtree(tmp, ignore_errors=True)
   return {
     "frames": index["num_frames"],
@@ -252,6 +259,25 @@ def prepare(
     "out_dir": str(out),
     "seconds": time.perf_counter() - start,
   }
+
+
+def _remove_stale_temporaries(out: pathlib.Path) -> None:
+  """Delete the temporary folders that ``prepare`` runs which no longer exist left in ``out``
+  (killed, or failed without cleaning up); a running one's folder (its pid alive) is kept."""
+  for path in out.glob(f"{_TMP_PREFIX}*"):
+    pid = path.name[len(_TMP_PREFIX) :].split("-")[0]
+    if path.is_dir() and not path.is_symlink() and pid.isdigit() and not _alive(int(pid)):
+      shutil.rmtree(path, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+  try:
+    os.kill(pid, 0)
+  except ProcessLookupError:
+    return False
+  except PermissionError:  # someone else's process
+    return True
+  return True
 
 
 def _resolve_geometry(root: pathlib.Path, meta: dict | None, geometry) -> mat.MatGeometry:
@@ -375,8 +401,11 @@ class _DatasetWriter:
     }
 
   def close(self) -> None:
+    """Close every file; after a failure too, so an error closing one (a full disk refusing
+    its buffered tail) neither keeps the others open nor stops the cleanup."""
     for w in self.rows.values():
-      w.file.close()
+      with contextlib.suppress(OSError):
+        w.file.close()
 
 
 def _optional(seq) -> dict:

@@ -3,7 +3,9 @@
 ``generate_dataset`` writes one folder per (subject, motion), ``<root>/<subject>/synth/<motion>/``,
 with the files of the release (``pressure.npz``, ``smpl.npy``, ``keypoints.npy``, ``contact.npy``,
 ``feature_hrnet.npy``) and the generator's own (``frames.npy``, ``camera.json``, ``subject.json``),
-then ``<root>/frappe_synthetic.json``. Everything is deterministic by seed and written atomically.
+then ``<root>/frappe_synthetic.json``. Everything is deterministic by seed and written atomically;
+the whole dataset is written next to ``<root>`` and renamed into place at the end, so an earlier
+dataset there is replaced whole (``force``), never mixed with the new one.
 
 Per sequence (``generate_sequence``):
 
@@ -28,7 +30,10 @@ import dataclasses
 import functools
 import io
 import json
+import os
 import pathlib
+import secrets
+import shutil
 import zipfile
 
 import jax
@@ -36,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from frappe_jax import body, mat
-from frappe_jax._files import atomic_write_bytes
+from frappe_jax._files import atomic_write_bytes, fsync_dir
 from frappe_jax.data.motionpro import CONTACT_JOINTS
 from frappe_jax.render import camera as camera_lib
 from frappe_jax.render import encode, encoder_params, rasterize
@@ -374,11 +379,15 @@ def generate_dataset(
   frames: bool = True,
   features: bool = True,
   dead_cell_fraction: float = 0.0,
+  force: bool = False,
 ) -> dict:
   """Write a synthetic dataset in the release layout (module docstring).
 
   Args:
-    out_dir: dataset root (created).
+    out_dir: dataset root: new, or an empty folder, or (with ``force``) an earlier synthetic
+      dataset (its ``frappe_synthetic.json``), which is replaced whole once the new one is
+      complete. Any other non-empty folder is refused: real data must never be mixed with, or
+      labelled as, synthetic data.
     num_subjects: participants ``S01``, ``S02``, ...
     seconds: length of every sequence (s).
     motions: motion names (default: all of ``MOTIONS``).
@@ -388,12 +397,14 @@ def generate_dataset(
     frames: write ``frames.npy`` (rendered frontal frames).
     features: write ``feature_hrnet.npy`` from the frozen image encoder (renders frames for it).
     dead_cell_fraction: fraction of mat cells that always read 0 (the same cells everywhere).
+    force: replace an earlier synthetic dataset at ``out_dir``.
 
   Returns:
     The summary dict also written to ``frappe_synthetic.json``.
 
   Raises:
-    ValueError: bad arguments (unknown motion, non-positive counts).
+    ValueError: bad arguments (unknown motion, non-positive counts), or an ``out_dir`` that is
+      not empty and not replaceable (see above).
   """
   model = body.builtin_body_model() if body_model is None else body_model
   geometry = mat.get_geometry(geometry)
@@ -405,8 +416,69 @@ def generate_dataset(
     raise ValueError(f"num_subjects must be a positive int, got {num_subjects!r}")
   if not 0.0 <= dead_cell_fraction < 1.0:
     raise ValueError(f"dead_cell_fraction must be in [0, 1), got {dead_cell_fraction!r}")
-  root = pathlib.Path(out_dir)
-  root.mkdir(parents=True, exist_ok=True)
+  target = pathlib.Path(os.path.abspath(out_dir))
+  _check_replaceable(target, force)
+  target.parent.mkdir(parents=True, exist_ok=True)
+  root = _sibling(target, "synth")
+  try:
+    summary = _write_dataset(
+      root,
+      model,
+      geometry,
+      names,
+      num_subjects,
+      seconds,
+      seed,
+      frames,
+      features,
+      dead_cell_fraction,
+    )
+    _replace(root, target)
+  finally:
+    shutil.rmtree(root, ignore_errors=True)
+  return summary
+
+
+def _check_replaceable(target: pathlib.Path, force: bool) -> None:
+  if not target.is_dir() or not any(target.iterdir()):
+    if target.exists() and not target.is_dir():
+      raise ValueError(f"{target} exists and is not a folder")
+    return
+  if not (target / "frappe_synthetic.json").is_file():
+    raise ValueError(
+      f"{target} is not empty and holds no synthetic dataset (no frappe_synthetic.json): "
+      f"refusing to write into it; choose a new or empty folder"
+    )
+  if not force:
+    raise ValueError(
+      f"{target} holds an earlier synthetic dataset; pass --force (force=True) to replace it"
+    )
+
+
+def _replace(new: pathlib.Path, target: pathlib.Path) -> None:
+  """Rename the finished dataset ``new`` to ``target``, whose earlier content goes whole."""
+  if target.is_dir() and any(target.iterdir()):
+    old = _sibling(target, "old")
+    os.replace(target, old / "dataset")
+    os.replace(new, target)
+    shutil.rmtree(old, ignore_errors=True)
+  else:
+    os.replace(new, target)  # an empty folder is replaced in one rename
+  fsync_dir(target.parent)
+
+
+def _sibling(target: pathlib.Path, tag: str) -> pathlib.Path:
+  """A new hidden folder beside ``target`` (``os.mkdir``: the umask's permissions, which the
+  dataset keeps after the rename; ``mkdtemp`` would make it private)."""
+  path = target.parent / f".{target.name}.{tag}-{os.getpid()}-{secrets.token_hex(4)}"
+  path.mkdir()
+  return path
+
+
+def _write_dataset(
+  root, model, geometry, names, num_subjects, seconds, seed, frames, features, dead_cell_fraction
+) -> dict:
+  """``generate_dataset``'s work, into the fresh folder ``root``."""
   seeds = np.random.SeedSequence(seed)
   dead_rng, *subject_seeds = (np.random.default_rng(s) for s in seeds.spawn(1 + num_subjects))
   dead = dead_rng.random(geometry.shape) < dead_cell_fraction
