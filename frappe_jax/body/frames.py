@@ -3,6 +3,8 @@
 import jax
 import numpy as np
 
+from .. import _checks
+
 
 def map_frames(fn, model, *arrays, chunk: int = 256, **kwargs):
   """``fn(model, *frames, **kwargs)`` over the frames of ``arrays``, ``chunk`` frames at a time.
@@ -30,8 +32,7 @@ def map_frames(fn, model, *arrays, chunk: int = 256, **kwargs):
       f"map_frames needs arrays with the same frame count T >= 1 on axis 0, got shapes "
       f"{[a.shape for a in arrays]}"
     )
-  if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
-    raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+  chunk = _checks.integer(chunk, "chunk")
   padded = -(-t // chunk) * chunk
   arrays = [np.concatenate([a, np.repeat(a[-1:], padded - t, 0)]) for a in arrays]
   outs = [

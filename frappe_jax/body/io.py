@@ -16,6 +16,7 @@ import os
 
 import numpy as np
 
+from .. import _checks
 from .._files import atomic_write
 from .._pickle import BadFileError, NpzArchive, open_regular, safe_load_pickle
 from .model import BodyModel, make_body_model
@@ -149,10 +150,8 @@ def load_body_model(path, num_betas: int | None = 10) -> BodyModel:
       corrupt, lacks a key, holds a non-numeric or wrongly shaped array, or has fewer than
       ``num_betas`` shape directions.
   """
-  if num_betas is not None and (
-    isinstance(num_betas, bool) or not isinstance(num_betas, (int, np.integer)) or num_betas < 1
-  ):
-    raise ValueError(f"num_betas must be a positive int or None, got {num_betas!r}")
+  if num_betas is not None:
+    _checks.integer(num_betas, "num_betas (or None)")
   source = os.fspath(path)
   with open_regular(source) as f:
     is_zip = f.read(4) in _ZIP_MAGICS

@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from frappe_jax import _checks
+
 
 @dataclasses.dataclass(frozen=True)
 class MatGeometry:
@@ -48,22 +50,12 @@ class MatGeometry:
   def __post_init__(self):
     if not isinstance(self.name, str) or not self.name:
       raise ValueError(f"MatGeometry.name must be a non-empty string, got {self.name!r}")
+    where = f"MatGeometry {self.name!r}:"
     for field in ("rows", "cols"):
-      value = getattr(self, field)
-      if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-        raise ValueError(
-          f"MatGeometry {self.name!r}: {field} must be a positive int, got {value!r}"
-        )
-      object.__setattr__(self, field, int(value))
-    try:
-      cell = float(self.cell)
-    except (TypeError, ValueError):
-      cell = math.nan
-    if not (math.isfinite(cell) and cell > 0):
-      raise ValueError(
-        f"MatGeometry {self.name!r}: cell must be a positive size in metres, got {self.cell!r}"
-      )
-    object.__setattr__(self, "cell", cell)
+      object.__setattr__(self, field, _checks.integer(getattr(self, field), f"{where} {field}"))
+    object.__setattr__(
+      self, "cell", _checks.positive(self.cell, f"{where} cell", what="size in metres")
+    )
     try:
       origin = tuple(float(v) for v in self.origin)
     except (TypeError, ValueError):
@@ -187,14 +179,9 @@ def validate_frames(geometry, shape, source="pressure") -> None:
 def window_cells(geometry, window=0.075) -> int:
   """Side of the contact window in cells: ``max(1, round(window / cell))`` (half rounds up)."""
   geometry = get_geometry(geometry)
-  try:
-    ok = not isinstance(window, bool) and math.isfinite(float(window)) and float(window) > 0
-  except (TypeError, ValueError):
-    ok = False
-  if not ok:
-    raise ValueError(f"window must be a positive size in metres, got {window!r}")
+  window = _checks.positive(window, "window", what="size in metres")
   # The 1e-9 keeps a ratio such as 0.075 / 0.05 = 1.4999999999999998 on the intended side.
-  return max(1, int(math.floor(float(window) / geometry.cell + 0.5 + 1e-9)))
+  return max(1, int(math.floor(window / geometry.cell + 0.5 + 1e-9)))
 
 
 # --- mat <-> world -------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from frappe_jax import _checks
 from frappe_jax.body import LOWER_BODY_JOINTS
 from frappe_jax.body.alignment import kabsch_rotation
 from frappe_jax.body.svd3 import kabsch_rotation3
@@ -67,10 +68,7 @@ def float_array(name, x):
 
 def frame_rate(fps, name="fps"):
   """``fps`` as a float, refused unless a positive finite number (0 made every error 0)."""
-  ok = isinstance(fps, (int, float, np.integer, np.floating)) and not isinstance(fps, bool)
-  if not (ok and math.isfinite(fps) and fps > 0):
-    raise ValueError(f"{name} must be a positive finite frame rate, got {fps!r}")
-  return float(fps)
+  return _checks.positive(fps, name, what="frame rate")
 
 
 def _no_bools(name, value, what):

@@ -9,6 +9,8 @@ import math
 
 import jax.numpy as jnp
 
+from frappe_jax import _checks
+
 from . import _common as c
 
 
@@ -104,8 +106,7 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
   ids = c.joint_ids(joints, p.shape[-2])
   if chunking not in ("wham", "tram"):
     raise ValueError(f"chunking must be 'wham' or 'tram', got {chunking!r}")
-  if isinstance(segment, bool) or not isinstance(segment, int) or segment < 1:
-    raise ValueError(f"segment must be a positive int, got {segment!r}")
+  _checks.integer(segment, "segment")
   p, g = c.select(c.components(p), ids), c.select(c.components(g), ids)  # (3, ..., T, J)
   lead, t, j = p.shape[1:-2], p.shape[-2], p.shape[-1]
   real = c.frame_mask(mask, lead + (t,))

@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from frappe_jax import _checks
+
 # The default frontal camera (interfaces.md): at (0, -3.5, 1.0) looking along world +y. The focal
 # length, as a multiple of the image size, makes the vertical field of view 2.24 m at 3.5 m: a 2 m
 # person standing at the origin fits with a 12 % margin, so the near edge of the feet (z = 0, about
@@ -42,10 +44,7 @@ class Camera:
 
 
 def _check_size(width, height):
-  for name, value in (("width", width), ("height", height)):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-      raise ValueError(f"{name} must be a positive int, got {value!r}")
-  return int(width), int(height)
+  return _checks.integer(width, "width"), _checks.integer(height, "height")
 
 
 def intrinsics(width: int, height: int, focal: float | None = None) -> np.ndarray:
@@ -232,10 +231,7 @@ def camera_from_json(data, source: str = "camera.json") -> Camera:
   for key in ("width", "height"):
     if key not in data:
       raise ValueError(f"{source}: missing field {key!r}")
-    value = data[key]
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-      raise ValueError(f"{source}: field {key!r} must be a positive int, got {value!r}")
-    size.append(value)
+    size.append(_checks.integer(data[key], f"{source}: field {key!r}"))
   return Camera(
     R=jnp.asarray(rot, jnp.float32),
     T=jnp.asarray(t, jnp.float32),

@@ -17,6 +17,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from frappe_jax import _checks
+
 # (kernel size, output channels) of the stride-2 convolutions.
 LAYERS = ((5, 16), (3, 32), (3, 64))
 DEFAULT_FEATURES = 256
@@ -62,8 +64,7 @@ def encoder_params(
     ValueError: for a non-positive ``features`` or ``grid``, or a negative ``seed``.
   """
   for name, value, low in (("seed", seed, 0), ("features", features, 1), ("grid", grid, 1)):
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-      raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    _checks.integer(value, name, minimum=low)
   return dict(_params(seed, features, grid))
 
 
@@ -103,8 +104,7 @@ def encode(params: dict, frames, *, chunk: int = 32):
     raise TypeError(f"frames must be uint8 (0..255 grey levels), got {frames.dtype}")
   if frames.ndim < 2:
     raise ValueError(f"frames must have shape (..., h, w), got {frames.shape}")
-  if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-    raise ValueError(f"chunk must be a positive int, got {chunk!r}")
+  _checks.integer(chunk, "chunk")
   params = jax.lax.stop_gradient(params)
   pooled_size, _ = params["proj"].shape
   channels = params[f"conv{len(LAYERS) - 1}"].shape[-1]

@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from frappe_jax import _checks
+
 from . import camera as camera_lib
 
 DEPTH_BITS = 22
@@ -184,9 +186,7 @@ def _keys(vertices, faces, camera, window, chunk, near, far, depth_cue):
   vertices, faces = _check_mesh(vertices, faces)
   if not isinstance(camera, camera_lib.Camera):
     raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
-  for name, value in (("window", window), ("chunk", chunk)):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-      raise ValueError(f"{name} must be a positive int, got {value!r}")
+  _checks.integer(window, "window"), _checks.integer(chunk, "chunk")
   if not 0 < near < far:
     raise ValueError(f"need 0 < near < far, got near={near}, far={far}")
   if not depth_cue[0] < depth_cue[1]:

@@ -8,6 +8,7 @@ from collections.abc import Callable, Iterable
 import jax
 import numpy as np
 
+from frappe_jax import _checks
 from frappe_jax._files import atomic_write_bytes
 
 from .crop import crop, normalize
@@ -53,8 +54,7 @@ def extract_features(
   boxes = np.asarray(boxes, np.float32)
   if boxes.ndim != 2 or boxes.shape[1] != 4 or not np.isfinite(boxes).all():
     raise ValueError(f"boxes must be finite (T, 4) x1, y1, x2, y2, got shape {boxes.shape}")
-  if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-    raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+  _checks.integer(batch_size, "batch_size")
   total = len(boxes)
   outputs, batch, done, shape = [], [], 0, None
 
