@@ -51,16 +51,16 @@ class Optimizer(NamedTuple):
 
 
 def _schedule(optim, num_steps):
-  lr, kind = float(optim.learning_rate), optim.schedule
-  warmup = int(optim.warmup_steps)
+  lr, kind = optim.learning_rate, optim.schedule
+  warmup = optim.warmup_steps
   if kind == "constant":
     if warmup:
       return optax.linear_schedule(0.0, lr, warmup)  # holds lr after the warmup
     return optax.constant_schedule(lr)
   if kind in ("cosine", "warmup_cosine"):
-    end = lr * float(optim.final_lr_factor)
+    end = lr * optim.final_lr_factor
     return optax.warmup_cosine_decay_schedule(
-      0.0 if warmup else lr, lr, max(warmup, 0), max(int(num_steps), warmup + 1), end
+      0.0 if warmup else lr, lr, max(warmup, 0), max(num_steps, warmup + 1), end
     )
   raise ValueError(f"optim.schedule must be 'constant', 'cosine' or 'warmup_cosine', got {kind!r}")
 
@@ -75,9 +75,9 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   semantics).
   """
   schedule = _schedule(optim, num_steps)
-  tx = optax.adamw(schedule, weight_decay=float(optim.weight_decay))
+  tx = optax.adamw(schedule, weight_decay=optim.weight_decay)
   if optim.clip_norm is not None:
-    tx = optax.chain(optax.clip_by_global_norm(float(optim.clip_norm)), tx)
+    tx = optax.chain(optax.clip_by_global_norm(optim.clip_norm), tx)
   freeze = tuple(optim.freeze or ())
   if freeze:
     unknown = sorted(set(freeze) - set(params))
@@ -91,9 +91,9 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   # torch's ReduceLROnPlateau (the published code) tolerates ``patience`` evaluations without
   # improvement and cuts at the next one; optax cuts at the ``patience``-th.
   plateau = optax.contrib.reduce_on_plateau(
-    factor=float(optim.plateau_factor),
-    patience=int(optim.plateau_patience) + 1,
-    rtol=float(optim.plateau_rtol),
+    factor=optim.plateau_factor,
+    patience=optim.plateau_patience + 1,
+    rtol=optim.plateau_rtol,
   )
   return Optimizer(tx, plateau, schedule, freeze)
 
