@@ -364,7 +364,7 @@ def test_torn_last_log_line_is_dropped_on_resume(tmp_path):
   path = tmp_path / "log.jsonl"
   path.write_text(lines + '{"kind": "train", "step": 4, "lo')  # killed mid-write
   with pytest.warns(UserWarning, match=r"log\.jsonl:4: dropping a torn last line"):
-    assert train.read_log(path) == records
+    assert read_log(path) == records
   with pytest.warns(UserWarning, match="torn last line"):
     train.RunLog(tmp_path, start_step=2, tensorboard=False).close()
   assert path.read_text() == lines[: lines.index('{"kind": "train", "step": 3')]
