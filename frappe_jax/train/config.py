@@ -13,7 +13,7 @@ import os
 import jax
 import ml_collections
 
-from frappe_jax import _files
+from frappe_jax import _checks, _files
 
 
 def load_config(name_or_path: str) -> ml_collections.ConfigDict:
@@ -168,9 +168,7 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
     ValueError: naming the first bad field, what it must be and what it holds.
   """
   for key, low in _COUNTS:
-    value = _get(config, key)
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-      raise ValueError(f"config: {key} must be an int >= {low}, got {value!r}")
+    _checks.integer(_get(config, key), f"config: {key}", minimum=low)
   reals = [
     *_REALS,
     *((f"loss.weights.{t}", 0.0, math.inf, True, False) for t in config.loss.weights),
