@@ -478,25 +478,31 @@ def test_a_signal_saves_the_current_step_and_resume_equals_the_uninterrupted_run
     try:
       _wait_for_step(work / "log.jsonl", (stopped[-1] if stopped else 0) + 5, proc)
       proc.send_signal(signum)
-      _, err = proc.communicate(timeout=300)
+      out, err = proc.communicate(timeout=300)
     finally:
       proc.kill()
       proc.wait()
     assert proc.returncode == 128 + signum, err
     assert "Traceback" not in err and "--resume" in err, err
+    if stopped:  # the second run went on from the step the first one saved
+      assert f"resumed {work} at step {stopped[-1]}" in out, out
     line = next(x for x in err.splitlines() if x.startswith(f"frappe-jax: {signum.name}"))
     stopped.append(int(line.split("stopped at step ")[1].split(",")[0]))
   assert stopped[0] < stopped[1] < steps
-  resumed = train.train(config, work, data=tiny_dataset.path, resume=True, progress=False)
+  lines = []
+  resumed = train.train(
+    config, work, data=tiny_dataset.path, resume=True, progress=False, out=lines.append
+  )
+  assert f"resumed {work} at step {stopped[1]}" in lines
   assert resumed.steps == straight.steps == steps
-  a, b = _latest_state(work), _latest_state(tmp_path / "straight")
+  run = train.build_run(train.stored_config(work), work)
+  a, b = (_latest_state(run, w) for w in (work, tmp_path / "straight"))
   for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
     assert _leaves_equal(getattr(a, field), getattr(b, field)), field
   kinds = [(r["kind"], r["step"]) for r in read_log(work / "log.jsonl")]
   assert kinds == [(r["kind"], r["step"]) for r in read_log(tmp_path / "straight" / "log.jsonl")]
 
 
-def _latest_state(workdir):
-  run = train.build_run(train.stored_config(workdir), workdir)
-  with ckpt.open_checkpoints(run) as c:
+def _latest_state(run, workdir):
+  with ckpt.Checkpoints(workdir, run.config.train.best_metric) as c:
     return jax.device_get(c.restore(c.latest_step(), ckpt.abstract_state(run))[0])

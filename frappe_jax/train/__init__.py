@@ -8,7 +8,8 @@ the order a run uses them:
 - ``stitch``: the evaluation step, sliding windows over whole sequences, per-frame stitching.
 - ``run``: ``build_run`` (data, body model, model, compiled steps; no side effects) and the
   explicit ``prepare_if_raw`` / ``initialize_distributed``.
-- ``checkpoints``: orbax checkpoints of a work directory (latest + best, exact resume).
+- ``checkpoints``: orbax checkpoints of a work directory (latest + best, verified against their
+  manifests, exact resume).
 - ``report``: baselines B1-B3, metric tables, ``compare``, ``evaluate_workdir`` (``frappe-jax eval``).
 - ``logs``: ``log.jsonl`` + TensorBoard, the progress bar.
 - ``loop``: ``train`` -> ``TrainResult`` (the work-directory layout is in its docstring).
