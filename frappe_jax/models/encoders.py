@@ -55,11 +55,14 @@ class PressureEncoder(nn.Module):
     width: channels of the first stage (64 in ResNet-18); the stages have ``(1, 2, 4, 8) x width``.
     features: the output width ``D``.
     pressure_scale: factor from the stored pressure (uint8 counts) to the network input.
+    stem_padding: zero padding of the stem convolution (the release's: 0, so a 160 x 120 frame
+      gives 79 x 59 cells and the border cells are seen by fewer windows).
   """
 
   width: int = 64
   features: int = 2048
   pressure_scale: float = 1.0 / 255.0
+  stem_padding: int = 1
 
   @nn.compact
   def __call__(self, pressure, mask, train: bool = False):
@@ -86,7 +89,9 @@ class PressureEncoder(nn.Module):
     # A batch without a valid frame would give 0/0 statistics, NaN outputs and NaN gradients (and
     # poison the running averages); it normalises over all its frames instead (its loss is 0).
     m = m | ~jnp.any(m)
-    x = nn.Conv(self.width, (3, 3), 2, padding=1, use_bias=False, name="stem_conv")(x)
+    x = nn.Conv(self.width, (3, 3), 2, padding=self.stem_padding, use_bias=False, name="stem_conv")(
+      x
+    )
     x = nn.relu(_norm(train)(name="stem_norm")(x, mask=m))
     x = nn.max_pool(x, (2, 2), strides=(1, 1))
     for stage, blocks in enumerate(STAGE_BLOCKS):

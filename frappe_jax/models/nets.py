@@ -10,7 +10,13 @@ and return ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B,
 joint rotations, joint 0 the global orientation; translation in metres, world pelvis =
 ``J_0(betas) + transl``). Ablations (paper Tab. 5): ``use_lsam=False`` feeds per-frame features to
 the regressor; ``fusion="concat"`` replaces FCAM by ``Dense(D)([pressure, image])``;
-``temporal="shared"`` runs one LSAM on both streams.
+``temporal="shared"`` runs one LSAM on both streams. ``temporal="release"`` with the switches of
+``model_config`` builds the authors' released network exactly (``configs/frappe_release.py``)::
+
+  p = encoder(pressure); p = TE(p) + p; p = TE(p) + p      # one TemporalEncoder, shared
+  i = TE(i) + i;  p = SA(p) + p;  i = SA(i) + i             # one self-attention, shared
+  FCAM without the LayerNorm after the sum, GELU FFN, dropout 0.1; regressor without activation,
+  iterating 10 betas too
 """
 
 import dataclasses
@@ -25,13 +31,16 @@ import numpy as np
 from frappe_jax import body
 from frappe_jax.render import encoder
 
-from .attention import FCAM, LSAM
+from .attention import ATTENTION_AXES, FCAM, FFN_ACTIVATIONS, LSAM, attend
 from .encoders import PressureEncoder
-from .regressor import NUM_JOINTS, Regressor
+from .regressor import ACTIVATIONS, NUM_BETAS, NUM_JOINTS, Regressor
+from .temporal import TemporalEncoder
 
 KINDS = ("pressure", "frappe")
 FUSIONS = ("fcam", "concat")
-TEMPORALS = ("separate", "shared")
+TEMPORALS = ("separate", "shared", "release")
+RELEASE_GRU_LAYERS = 2
+RELEASE_PRESSURE_PASSES = 2  # the release runs its temporal encoder twice on pressure, once on RGB
 # DESIGN.md §4. The published width of FCAM's feed-forward block is not stated; we assume D.
 SIZES = {
   "published": {
@@ -110,16 +119,33 @@ def model_config(
 
   - ``kind``: "pressure" (PressureNet) or "frappe"; ``size``: the name of the ``SIZES`` row.
   - ``encoder_width`` (ResNet-18 stage-1 channels), ``feature_dim`` (D), ``gru_hidden`` (per
-    direction; D / 2 so LSAM's residual adds), ``num_heads``, ``regressor_hidden``,
+    direction; D / 2 so LSAM's residual adds; any width with ``temporal="release"``, whose
+    linear layer maps back to D: the release's is D), ``num_heads``, ``regressor_hidden``,
     ``fcam_ff_dim`` (FCAM's feed-forward width): from ``SIZES[size]``.
   - ``regressor_iterations`` (3), ``dropout`` (0.5), ``pressure_scale`` (1/255: uint8 counts ->
     [0, 1]).
   - Ablations (paper Table 5): ``use_lsam`` (True), ``fusion`` ("fcam" | "concat"),
-    ``temporal`` ("separate" | "shared": one LSAM on both streams).
+    ``temporal`` ("separate" | "shared": one LSAM on both streams | "release": the authors'
+    ``TemporalEncoder``, one for both streams, twice on pressure, see the module docstring).
+  - The release's switches (today's behaviour by default; ``configs/frappe_release.py`` sets
+    them all): ``shared_self_attention`` (False: one self-attention per stream; True: one for
+    both, FRAPPE only; implied by ``temporal="shared"``, whose one LSAM holds it),
+    ``attention_axis`` ("time": over a window's frames | "windows": the release's attention
+    over the batch's windows, per frame index, see ``attention.attend``), ``ffn_activation``
+    ("relu" | "gelu") and ``ffn_dropout`` (0.0) of FCAM's feed-forward block, ``fusion_norm``
+    (True: the LayerNorm after FCAM's cross-attention sum), ``regressor_activation`` ("relu" |
+    None), ``estimate_shape`` (False; True iterates 10 betas in the regressor and the outputs
+    carry ``betas``), ``stem_padding`` (1; the release's 0).
+  - ``encoder_init``: None, or the path of a torchvision ResNet-18 state dict (ImageNet weights
+    the user downloaded) that a run's initial pressure encoder starts from (stem BatchNorm and
+    the four stages; the one-channel stem convolution and the head stay fresh, as the release's);
+    ``torch_import.encoder_from_torchvision``.
   - ``image_encoder_seed`` / ``image_encoder_features``: the frozen encoder of
     ``frappe_jax.render.encoder`` for frames (match the generator's).
   - ``init_pose6d`` ``(24, 6)`` / ``init_transl`` ``(3,)``: the regressor's starting point as
-    nested tuples (None: ``fallback_init``; a run fills them with the training-set mean pose).
+    nested tuples (None: ``fallback_init``; a run fills them with the training-set mean pose);
+    ``init_betas`` ``(10,)`` (None: zeros, the mean shape), read with ``estimate_shape`` only.
+    ``import_torch_state_dict`` fills all three from a release checkpoint's buffers.
   """
   if size not in SIZES:
     raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
@@ -136,10 +162,20 @@ def model_config(
       use_lsam=True,
       fusion="fcam",
       temporal="separate",
+      shared_self_attention=False,
+      attention_axis="time",
+      ffn_activation="relu",
+      ffn_dropout=0.0,
+      fusion_norm=True,
+      regressor_activation=ml_collections.FieldReference("relu", field_type=str),
+      estimate_shape=False,
+      stem_padding=1,
+      encoder_init=ml_collections.config_dict.placeholder(str),
       image_encoder_seed=0,
       image_encoder_features=256,
       init_pose6d=ml_collections.config_dict.placeholder(tuple),
       init_transl=ml_collections.config_dict.placeholder(tuple),
+      init_betas=ml_collections.config_dict.placeholder(tuple),
     )
   )
   unknown = set(overrides) - set(config.keys())
@@ -153,17 +189,32 @@ def model_config(
 
 def _check(config) -> None:
   """The constraints between a model config's fields (types are the config's own)."""
-  for field, choices in (("kind", KINDS), ("fusion", FUSIONS), ("temporal", TEMPORALS)):
+  for field, choices in (
+    ("kind", KINDS),
+    ("fusion", FUSIONS),
+    ("temporal", TEMPORALS),
+    ("attention_axis", ATTENTION_AXES),
+    ("ffn_activation", tuple(FFN_ACTIVATIONS)),
+    ("regressor_activation", tuple(ACTIVATIONS)),
+  ):
     if config[field] not in choices:
       raise ValueError(f"model.{field} must be one of {choices}, got {config[field]!r}")
+  if not 0.0 <= config.ffn_dropout < 1.0:
+    raise ValueError(f"model.ffn_dropout must be in [0, 1), got {config.ffn_dropout}")
+  if config.stem_padding < 0:
+    raise ValueError(f"model.stem_padding must be >= 0, got {config.stem_padding}")
   d = config.feature_dim
-  if config.use_lsam and d != 2 * config.gru_hidden:
+  if config.use_lsam and config.temporal != "release" and d != 2 * config.gru_hidden:
     raise ValueError(
       f"model.feature_dim ({d}) must be 2 * gru_hidden ({config.gru_hidden}) for LSAM's residual"
     )
   if d % config.num_heads:
     raise ValueError(f"model.feature_dim ({d}) must divide by num_heads ({config.num_heads})")
-  for field, shape in (("init_pose6d", (NUM_JOINTS, 6)), ("init_transl", (3,))):
+  for field, shape in (
+    ("init_pose6d", (NUM_JOINTS, 6)),
+    ("init_transl", (3,)),
+    ("init_betas", (NUM_BETAS,)),
+  ):
     if config[field] is not None and np.shape(config[field]) != shape:
       raise ValueError(f"model.{field} must be {shape}, got {np.shape(config[field])}")
 
@@ -172,32 +223,38 @@ def build_model(config) -> nn.Module:
   """``PressureNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config`` config.
 
   Every module attribute is the config field of the same name; ``init_pose6d`` / ``init_transl``
-  left None take ``fallback_init()``.
+  left None take ``fallback_init()``, ``init_betas`` zeros.
   """
   _check(config)
   cls = FRAPPE if config.kind == "frappe" else PressureNet
   default_pose, default_transl = fallback_init()
+  betas = config.init_betas
   values = {
     **config,
     "init_pose6d": _as_tuple(default_pose if config.init_pose6d is None else config.init_pose6d),
     "init_transl": _as_tuple(default_transl if config.init_transl is None else config.init_transl),
+    "init_betas": _as_tuple(np.zeros(NUM_BETAS) if betas is None else betas),
   }
   names = [f.name for f in dataclasses.fields(cls) if f.name not in ("parent", "name")]
   return cls(**{name: values[name] for name in names})
 
 
-def _outputs(pose6d, transl):
-  return {"pose6d": pose6d, "rotmat": body.rot6d_to_matrix(pose6d), "transl": transl}
+def _outputs(pose6d, transl, betas):
+  out = {"pose6d": pose6d, "rotmat": body.rot6d_to_matrix(pose6d), "transl": transl}
+  return out if betas is None else {**out, "betas": betas}
 
 
 class PressureNet(nn.Module):
   """Pressure-only estimator: encoder -> LSAM -> regressor (paper §4.1).
 
-  Attributes are those of ``model_config`` (build it with ``build_model``).
+  With ``temporal="release"``: encoder -> the release's ``TemporalEncoder`` twice (``TE(x) + x``)
+  -> self-attention (``SA(x) + x``) -> regressor. Attributes are those of ``model_config``
+  (build it with ``build_model``).
   """
 
   init_pose6d: tuple
   init_transl: tuple
+  init_betas: tuple
   encoder_width: int
   feature_dim: int
   gru_hidden: int
@@ -207,24 +264,69 @@ class PressureNet(nn.Module):
   dropout: float
   pressure_scale: float
   use_lsam: bool
+  temporal: str
+  attention_axis: str
+  regressor_activation: str | None
+  estimate_shape: bool
+  stem_padding: int
+
+  def _top_level_attention(self) -> bool:
+    """Whether self-attention is a module of the model (``self_attention``, shared by the
+    streams, or one per stream) rather than part of each LSAM."""
+    return self.temporal == "release"
 
   def setup(self):
     self.pressure_encoder = PressureEncoder(
-      self.encoder_width, self.feature_dim, self.pressure_scale
+      self.encoder_width, self.feature_dim, self.pressure_scale, self.stem_padding
     )
     if self.use_lsam:
-      self.pressure_lsam = LSAM(self.gru_hidden, self.num_heads)
+      own_attention = self._top_level_attention()
+      if self.temporal == "release":
+        self.temporal_encoder = TemporalEncoder(self.gru_hidden, RELEASE_GRU_LAYERS)
+      else:
+        self.pressure_lsam = self._lsam(not own_attention)
+      if own_attention:
+        self.self_attention = nn.MultiHeadDotProductAttention(num_heads=self.num_heads)
     self.regressor = Regressor(
       self.init_pose6d,
       self.init_transl,
       self.regressor_hidden,
       self.regressor_iterations,
       self.dropout,
+      self.regressor_activation,
+      self.estimate_shape,
+      self.init_betas,
     )
+
+  def _lsam(self, self_attend: bool) -> LSAM:
+    return LSAM(
+      self.gru_hidden,
+      self.num_heads,
+      attention_axis=self.attention_axis,
+      self_attend=self_attend,
+    )
+
+  def _stream(self, x, mask, lsam, attention, passes):
+    """One stream's temporal block: its LSAM, or ``passes`` x ``TE(x) + x``, then ``attention``
+    (None: the LSAM's own) as ``SA(x) + x``."""
+    if not self.use_lsam:
+      return x
+    if self.temporal == "release":
+      for _ in range(passes):
+        x = self.temporal_encoder(x, mask) + x
+    else:
+      x = lsam(x, mask)
+    if attention is not None:
+      x = x + attend(attention, x, x, mask, self.attention_axis)
+    return x
 
   def _pressure(self, pressure, mask, train):
     x = self.pressure_encoder(pressure, mask, train)
-    return self.pressure_lsam(x, mask) if self.use_lsam else x
+    if not self.use_lsam:
+      return x
+    attention = self.self_attention if self._top_level_attention() else None
+    lsam = None if self.temporal == "release" else self.pressure_lsam
+    return self._stream(x, mask, lsam, attention, RELEASE_PRESSURE_PASSES)
 
   def __call__(self, pressure, mask, *, train: bool = False):
     """Per-frame pose and translation.
@@ -236,7 +338,8 @@ class PressureNet(nn.Module):
         ``'dropout'`` rng) when True.
 
     Returns:
-      ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}``.
+      ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}``, and
+      ``"betas": (B, T, 10)`` with ``estimate_shape``.
     """
     mask = jnp.asarray(mask).astype(bool)
     return _outputs(*self.regressor(self._pressure(pressure, mask, train), train))
@@ -248,22 +351,41 @@ class FRAPPE(PressureNet):
   The image branch takes precomputed per-frame features ``(B, T, F)`` of any width ``F`` (projected
   to ``D`` by a ``Dense`` only when ``F != D``), or grayscale frames ``(B, T, h, w)`` through the
   frozen encoder of ``frappe_jax.render.encoder`` (its weights come from ``image_encoder_seed`` and
-  ``image_encoder_features``, are no parameters of this model and get no gradient).
+  ``image_encoder_features``, are no parameters of this model and get no gradient). The image
+  stream gets one ``TE(x) + x`` pass with ``temporal="release"``.
   """
 
   fusion: str
-  temporal: str
   fcam_ff_dim: int
+  shared_self_attention: bool
+  ffn_activation: str
+  ffn_dropout: float
+  fusion_norm: bool
   image_encoder_seed: int
   image_encoder_features: int
+
+  def _top_level_attention(self) -> bool:
+    return self.temporal == "release" or (
+      self.shared_self_attention and self.temporal == "separate"
+    )
 
   def setup(self):
     super().setup()
     self.image_proj = nn.Dense(self.feature_dim)
-    if self.use_lsam and self.temporal == "separate":
-      self.image_lsam = LSAM(self.gru_hidden, self.num_heads)
+    if self.use_lsam:
+      if self.temporal == "separate":
+        self.image_lsam = self._lsam(not self._top_level_attention())
+      if self._top_level_attention() and not self.shared_self_attention:
+        self.image_attention = nn.MultiHeadDotProductAttention(num_heads=self.num_heads)
     self.fusion_block = (
-      FCAM(self.num_heads, self.fcam_ff_dim)
+      FCAM(
+        self.num_heads,
+        self.fcam_ff_dim,
+        attention_axis=self.attention_axis,
+        activation=self.ffn_activation,
+        dropout=self.ffn_dropout,
+        norm=self.fusion_norm,
+      )
       if self.fusion == "fcam"
       else nn.Dense(self.feature_dim)
     )
@@ -290,7 +412,14 @@ class FRAPPE(PressureNet):
       x = self.image_proj(x)
     if not self.use_lsam:
       return x
-    return (self.image_lsam if self.temporal == "separate" else self.pressure_lsam)(x, mask)
+    attention = lsam = None
+    if self._top_level_attention():
+      attention = self.self_attention if self.shared_self_attention else self.image_attention
+    if self.temporal == "separate":
+      lsam = self.image_lsam
+    elif self.temporal == "shared":
+      lsam = self.pressure_lsam
+    return self._stream(x, mask, lsam, attention, 1)
 
   def __call__(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
     """Per-frame pose and translation from pressure and one image input.
@@ -300,7 +429,7 @@ class FRAPPE(PressureNet):
       mask: ``(B, T)`` bool prefix mask.
       image_features: ``(B, T, F)`` precomputed image features, or None when ``frames`` is given.
       frames: ``(B, T, h, w)`` uint8 grayscale frames for the frozen encoder, or None.
-      train: as ``PressureNet``.
+      train: as ``PressureNet`` (FCAM's feed-forward dropout too).
 
     Returns:
       as ``PressureNet``.
@@ -309,7 +438,7 @@ class FRAPPE(PressureNet):
     p = self._pressure(pressure, mask, train)
     i = self._image(image_features, frames, mask)
     if self.fusion == "fcam":
-      fused = self.fusion_block(p, i, mask)
+      fused = self.fusion_block(p, i, mask, train)
     else:
       fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
     return _outputs(*self.regressor(fused, train))

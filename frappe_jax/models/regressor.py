@@ -4,16 +4,20 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 NUM_JOINTS = 24
+NUM_BETAS = 10
+ACTIVATIONS = {None: lambda x: x, "relu": nn.relu}
 
 
 class Regressor(nn.Module):
-  """Features -> 6D pose and translation by ``iterations`` residual refinements.
+  """Features -> 6D pose and translation (and shape) by ``iterations`` residual refinements.
 
-  Each iteration maps ``[feature, pose6d (144), transl (3)]`` through ``fc1 -> relu -> dropout ->
-  fc2 -> relu -> dropout`` and adds the decoded updates to the pose and translation, starting from
-  ``init_pose6d`` / ``init_transl`` (constants, not parameters). The decoders start near zero
-  (Xavier-uniform with gain 0.01, as VIBE), so an untrained network predicts the initial pose.
-  Shape (betas) is neither an input nor an output: it is fixed per subject (DESIGN.md §4).
+  Each iteration maps ``[feature, pose6d (144), (betas (10),) transl (3)]`` through ``fc1 ->
+  activation -> dropout -> fc2 -> activation -> dropout`` and adds the decoded updates to the
+  pose, shape and translation, starting from ``init_pose6d`` / ``init_betas`` / ``init_transl``
+  (constants, not parameters). The decoders of pose and shape start near zero (Xavier-uniform
+  with gain 0.01, as VIBE), so an untrained network predicts the initial pose. By default shape
+  is neither an input nor an output: it is fixed per subject (DESIGN.md §4); ``estimate_shape``
+  adds it (the release's ``decshape``) and the predicted betas are returned.
 
   Attributes:
     init_pose6d: ``(24, 6)`` nested tuple, the initial per-joint 6D rotation (interleaved layout).
@@ -21,6 +25,9 @@ class Regressor(nn.Module):
     hidden: width of both fully connected layers.
     iterations: refinement steps.
     dropout: dropout rate after each fully connected layer (train mode needs a ``'dropout'`` rng).
+    activation: ``"relu"`` or None (affine layers: VIBE's and the release's regressor).
+    estimate_shape: iterate and return 10 betas too.
+    init_betas: ``(10,)`` tuple, the initial betas (used with ``estimate_shape``).
   """
 
   init_pose6d: tuple
@@ -28,29 +35,54 @@ class Regressor(nn.Module):
   hidden: int = 1024
   iterations: int = 3
   dropout: float = 0.5
+  activation: str | None = "relu"
+  estimate_shape: bool = False
+  init_betas: tuple = (0.0,) * NUM_BETAS
 
   @nn.compact
   def __call__(self, features, train: bool = False):
-    """``features`` ``(..., D)`` -> ``(pose6d (..., 24, 6), transl (..., 3))``."""
+    """``features`` ``(..., D)`` -> ``(pose6d (..., 24, 6), transl (..., 3), betas)``.
+
+    ``betas`` is ``(..., 10)`` with ``estimate_shape``, else None.
+    """
     init_pose = jnp.asarray(self.init_pose6d, features.dtype)
     init_transl = jnp.asarray(self.init_transl, features.dtype)
-    if init_pose.shape != (NUM_JOINTS, 6) or init_transl.shape != (3,):
+    init_betas = jnp.asarray(self.init_betas, features.dtype)
+    if (
+      init_pose.shape != (NUM_JOINTS, 6)
+      or init_transl.shape != (3,)
+      or init_betas.shape != (NUM_BETAS,)
+    ):
       raise ValueError(
-        f"init_pose6d must be (24, 6) and init_transl (3,), "
-        f"got {init_pose.shape} and {init_transl.shape}"
+        f"init_pose6d must be (24, 6), init_transl (3,) and init_betas (10,), got "
+        f"{init_pose.shape}, {init_transl.shape} and {init_betas.shape}"
       )
+    if self.activation not in ACTIVATIONS:
+      raise ValueError(
+        f"regressor_activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}"
+      )
+    act = ACTIVATIONS[self.activation]
     lead = features.shape[:-1]
     pose = jnp.broadcast_to(init_pose.reshape(-1), lead + (NUM_JOINTS * 6,))
     transl = jnp.broadcast_to(init_transl, lead + (3,))
+    betas = jnp.broadcast_to(init_betas, lead + (NUM_BETAS,))
     small = nn.initializers.variance_scaling(0.01**2, "fan_avg", "uniform")
     fc1, fc2 = nn.Dense(self.hidden, name="fc1"), nn.Dense(self.hidden, name="fc2")
     dec_pose = nn.Dense(NUM_JOINTS * 6, kernel_init=small, name="dec_pose")
     dec_transl = nn.Dense(3, kernel_init=small, name="dec_transl")
+    dec_shape = nn.Dense(NUM_BETAS, kernel_init=small, name="dec_shape")
     drop = nn.Dropout(self.dropout, deterministic=not train)
     for _ in range(self.iterations):
-      x = jnp.concatenate([features, pose, transl], axis=-1)
-      x = drop(nn.relu(fc1(x)))
-      x = drop(nn.relu(fc2(x)))
+      shape = [betas] if self.estimate_shape else []
+      x = jnp.concatenate([features, pose, *shape, transl], axis=-1)
+      x = drop(act(fc1(x)))
+      x = drop(act(fc2(x)))
       pose = pose + dec_pose(x)
+      if self.estimate_shape:
+        betas = betas + dec_shape(x)
       transl = transl + dec_transl(x)
-    return pose.reshape(lead + (NUM_JOINTS, 6)), transl
+    return (
+      pose.reshape(lead + (NUM_JOINTS, 6)),
+      transl,
+      betas if self.estimate_shape else None,
+    )
