@@ -7,15 +7,19 @@ Fields (a ``ml_collections.ConfigDict``):
   body_model: ``"builtin"`` or the path of an SMPL ``.pkl`` / ``.npz``.
   data: ``path`` (a prepared dataset, or a raw MotionPRO-layout root that ``train`` prepares into
     ``<workdir>/prepared``), ``window`` / ``stride`` (training windows), ``batch_size`` (global,
-    windows), ``eval_stride`` / ``eval_batch_size``, ``seed`` (shuffle), ``worker_count`` /
+    windows), ``eval_stride`` / ``eval_batch_size``, ``shuffle`` (a new window order every
+    epoch; False: sequence then start, the release's), ``seed`` (shuffle), ``worker_count`` /
     ``read_threads`` (Grain), ``geometry`` (None: as recorded).
-  loss: ``weights`` (term -> weight, ``frappe_jax.losses.TERMS``), ``rho`` ("squared" | "huber"),
-    ``pose_representation`` ("chordal" | "axis_angle").
+  loss: ``weights`` (term -> weight, ``frappe_jax.losses.TERMS``), ``rho`` (term -> "squared" |
+    "huber", every term), ``pose_representation`` ("chordal" | "axis_angle"), ``betas``
+    ("subject" | "predicted": the shape of the predicted joints, for a model that estimates it).
   optim: AdamW ``learning_rate`` / ``weight_decay``, ``clip_norm`` (None: no clipping),
     ``schedule`` ("constant" | "cosine" | "warmup_cosine"), ``warmup_steps``, ``final_lr_factor``
     (the cosine's end, a fraction of the peak), reduce-on-plateau ``plateau_factor`` /
-    ``plateau_patience`` (evaluations) / ``plateau_rtol``, ``freeze`` (top-level parameter
-    blocks that get no update, e.g. ``("pressure_encoder",)``).
+    ``plateau_patience`` (evaluations) / ``plateau_rtol`` / ``plateau_every`` ("eval": fed each
+    evaluation's validation loss; "epoch": fed once per epoch of training windows, the
+    release's cadence), ``freeze`` (top-level parameter blocks that get no update, e.g.
+    ``("pressure_encoder",)``).
   train: ``num_steps``, ``eval_every`` / ``log_every`` (steps), ``seed`` (init and dropout),
     ``best_metric`` (an eval-log key, e.g. ``"val/loss"`` or ``"val/mpjpe"``, lower is better),
     ``keep_best`` (best checkpoints kept besides the latest), ``eval_tables`` (tables computed at
@@ -45,6 +49,7 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       batch_size=64,
       eval_stride=10,
       eval_batch_size=64,
+      shuffle=True,
       seed=0,
       worker_count=0,
       read_threads=4,
@@ -54,8 +59,9 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
   config.loss = ml_collections.ConfigDict(
     dict(
       weights=dict(weights),
-      rho="squared",
+      rho=dict.fromkeys(losses.TERMS, "squared"),
       pose_representation="chordal",
+      betas="subject",
     )
   )
   config.optim = ml_collections.ConfigDict(
@@ -69,6 +75,7 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       plateau_factor=0.5,
       plateau_patience=5,
       plateau_rtol=1e-4,
+      plateau_every="eval",
       freeze=(),
     )
   )

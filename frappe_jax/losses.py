@@ -17,6 +17,7 @@ from frappe_jax import body
 
 RHOS = ("squared", "huber")
 POSE_REPRESENTATIONS = ("chordal", "axis_angle")
+BETAS = ("subject", "predicted")
 LOSS_JOINTS = 22  # SMPL's hands (22, 23) are dropped, as published
 CONTACT_JOINTS = body.CONTACT_JOINTS  # the order of batch["contact"]
 TERMS = ("pose", "joints3d", "proj2d", "trans", "contact")
@@ -187,13 +188,23 @@ def _per_term(value, name, default):
 
 
 def total_loss(
-  pred, batch, weights, body_model, *, rho="squared", pose_representation: str = "chordal"
+  pred,
+  batch,
+  weights,
+  body_model,
+  *,
+  rho="squared",
+  pose_representation: str = "chordal",
+  betas: str = "subject",
 ):
   """``L = sum_k weights[k] * L_k`` and every term.
 
   Predicted and ground-truth joints both come from ``body.joints_only`` of ``body_model`` with the
   subject's betas (the ground truth from ``batch["theta"]``, ``batch["transl"]``), so a body-model
-  mismatch between data preparation and training cannot leak into the loss.
+  mismatch between data preparation and training cannot leak into the loss. A model that
+  estimates shape (``pred["betas"]``) still gets the subject's betas, as the release's training
+  does (its predicted shape is trained only through the regressor's next iteration), unless
+  ``betas="predicted"``.
 
   Args:
     pred: the model output, ``{"rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3), ...}``.
@@ -204,6 +215,8 @@ def total_loss(
     body_model: the ``body.BodyModel`` (a pytree argument, not closed over).
     rho: ``"squared"`` / ``"huber"`` for all terms, or a mapping term -> rho (missing: squared).
     pose_representation: ``"chordal"`` or ``"axis_angle"`` (``pose_loss``).
+    betas: ``"subject"`` or ``"predicted"``: the shape of the predicted joints (per frame,
+      ``pred["betas"]`` ``(B, T, 10)``).
 
   Returns:
     ``(total, {"pose", "joints3d", "proj2d", "trans", "contact": scalar})``.
@@ -211,9 +224,14 @@ def total_loss(
   weights = _per_term(weights, "weights", 0.0)
   rhos = _per_term(rho, "rho", "squared")
   mask = batch["mask"]
-  betas = jnp.asarray(batch["betas"])[..., None, :]  # one shape per window, broadcast over frames
-  pred_joints = body.joints_only(body_model, betas, pred["rotmat"], pred["transl"])
-  gt_joints = body.joints_only(body_model, betas, batch["theta"], batch["transl"])
+  subject = jnp.asarray(batch["betas"])[..., None, :]  # one shape per window, over its frames
+  if betas not in BETAS:
+    raise ValueError(f"betas must be one of {BETAS}, got {betas!r}")
+  if betas == "predicted" and "betas" not in pred:
+    raise ValueError("betas='predicted' needs a model that estimates shape (pred['betas'])")
+  shape = pred["betas"] if betas == "predicted" else subject
+  pred_joints = body.joints_only(body_model, shape, pred["rotmat"], pred["transl"])
+  gt_joints = body.joints_only(body_model, subject, batch["theta"], batch["transl"])
   terms = {
     "pose": pose_loss(
       pred["rotmat"], batch["theta"], mask, representation=pose_representation, rho=rhos["pose"]

@@ -166,6 +166,10 @@ def stored_config(workdir) -> ml_collections.ConfigDict:
     config = base_config(model.get("kind", "frappe"), model.get("size", "published"))
   except ValueError as e:
     raise ValueError(f"{path}: {e}") from None
+  loss = raw.get("loss")
+  if isinstance(loss, dict) and isinstance(loss.get("rho"), str):
+    # Runs written before loss.rho became a per-term section held one penalty for every term.
+    loss["rho"] = dict.fromkeys(config.loss.rho, loss["rho"])
   _merge(config, raw, "", path)
   return config
 

@@ -17,6 +17,7 @@ import time
 
 import jax
 
+from frappe_jax.data import pipeline
 from frappe_jax.models import param_counts
 
 from .checkpoints import Checkpoints, abstract_state, open_checkpoints, variables_of
@@ -118,6 +119,7 @@ def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progr
     else None
   )
   last_eval = None
+  epoch = _epoch_steps(run)
   end = tr.num_steps if stop_after is None else min(tr.num_steps, stop_after)
   tick, tick_step = time.perf_counter(), start
   try:
@@ -133,8 +135,12 @@ def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progr
         log.write("train", step, {**rec, "nonfinite": int(state.nonfinite), "steps_per_s": rate})
         if bar:
           bar.update(step, f"loss {float(m['loss']):.4f}")
-      if step % tr.eval_every == 0 or step == tr.num_steps:
+      evaluated = step % tr.eval_every == 0 or step == tr.num_steps
+      if evaluated:
         last_eval, state = _evaluate(run, state, log, step)
+      if epoch and step % epoch == 0:
+        state = _epoch_plateau(run, state, last_eval["val/loss"] if evaluated else None)
+      if evaluated:
         checkpoints.save(step, state, iterator, value=last_eval.get(tr.best_metric))
     if start < end < tr.num_steps and end % tr.eval_every:
       # Stopped between evaluations, as an interruption would: keep the work, evaluate nothing
@@ -152,7 +158,8 @@ def _evaluate(run: Run, state: TrainState, log: RunLog, step: int):
   preds = run.predict(variables_of(state))
   tables = tuple(run.config.train.eval_tables)
   report = report_of(preds, run.dataset, run.body_model, label=run.config.model.kind, tables=tables)
-  state = plateau_update(state, run.optimizer, preds.loss)
+  if run.config.optim.plateau_every == "eval":
+    state = plateau_update(state, run.optimizer, preds.loss)
   values = {
     "val/loss": preds.loss,
     **{f"val/{k}": v for k, v in preds.terms.items()},
@@ -160,6 +167,25 @@ def _evaluate(run: Run, state: TrainState, log: RunLog, step: int):
     "lr_scale": float(state.plateau.scale),
   }
   return log.write("eval", step, values), state
+
+
+def _epoch_steps(run: Run) -> int | None:
+  """Steps per epoch when the plateau rule is fed once per epoch (``optim.plateau_every``), else
+  None: ``ceil(training windows / global batch)``, the length of the release's torch loader."""
+  if run.config.optim.plateau_every != "epoch":
+    return None
+  data = run.config.data
+  windows = len(pipeline.WindowSource(run.dataset, "train", data.window, data.stride))
+  return -(-windows // data.batch_size)
+
+
+def _epoch_plateau(run: Run, state: TrainState, val_loss) -> TrainState:
+  """Feed the plateau rule at an epoch's end: this step's validation loss (``val_loss``, when it
+  was just evaluated), else one computed now. Before the checkpoint of the step, so a resumed run
+  continues from the same plateau state."""
+  if val_loss is None:
+    val_loss = run.predict(variables_of(state)).loss
+  return plateau_update(state, run.optimizer, val_loss)
 
 
 # What a checkpoint's state and data-iterator position depend on: these must not change on resume.
@@ -171,6 +197,7 @@ RESUME_FIXED = (
   "data.window",
   "data.stride",
   "data.batch_size",
+  "data.shuffle",
   "data.seed",
   "data.worker_count",
   "optim.freeze",

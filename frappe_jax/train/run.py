@@ -166,6 +166,7 @@ class Run:
       window=data.window,
       stride=data.stride,
       seed=data.seed,
+      shuffle=data.shuffle,
       worker_count=data.worker_count,
       read_threads=data.read_threads,
       shard_index=jax.process_index(),

@@ -16,7 +16,9 @@ from frappe_jax import losses
 from frappe_jax.models import batch_inputs
 
 LOSS_FIELDS = ("theta", "transl", "contact", "betas", "cam_R", "mask")
+LOSS_OPTIONS = ("rho", "pose_representation", "betas")  # config.loss fields total_loss takes
 DATA_AXIS = "data"
+PLATEAU_EVERY = ("eval", "epoch")
 
 
 @struct.dataclass
@@ -29,7 +31,7 @@ class TrainState:
     batch_stats: BatchNorm running statistics.
     opt_state: the optax state of ``Optimizer.tx``.
     plateau: ``optax.contrib`` reduce-on-plateau state (its ``scale`` multiplies the learning
-      rate; fed the validation loss once per evaluation).
+      rate; fed a validation loss once per evaluation or per epoch, ``optim.plateau_every``).
     nonfinite: int32 scalar, steps whose loss or gradient was not finite (their update skipped).
   """
 
@@ -71,9 +73,14 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   AdamW with decoupled weight decay; ``clip_norm`` clips the global gradient norm first; frozen
   blocks get a zero update (no decay either) and keep their BatchNorm statistics. The plateau
   rule multiplies the learning rate by ``plateau_factor`` after more than ``plateau_patience``
-  evaluations without a relative improvement of ``plateau_rtol`` (torch's ``ReduceLROnPlateau``
-  semantics).
+  validation losses without a relative improvement of ``plateau_rtol`` (torch's
+  ``ReduceLROnPlateau`` semantics); it is fed one per evaluation, or one per epoch
+  (``plateau_every``; the loop feeds it).
   """
+  if optim.plateau_every not in PLATEAU_EVERY:
+    raise ValueError(
+      f"optim.plateau_every must be one of {PLATEAU_EVERY}, got {optim.plateau_every!r}"
+    )
   schedule = _schedule(optim, num_steps)
   tx = optax.adamw(schedule, weight_decay=float(optim.weight_decay))
   if optim.clip_norm is not None:
@@ -98,6 +105,17 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   return Optimizer(tx, plateau, schedule, freeze)
 
 
+def loss_config_of(loss) -> dict:
+  """``config.loss`` (a ConfigDict or a mapping) as the plain dict the steps close over:
+  ``weights`` and the ``total_loss`` options it sets (``LOSS_OPTIONS``; an absent one keeps
+  ``total_loss``'s default); ``rho`` stays a string or becomes a dict term -> rho."""
+  out = {"weights": dict(loss["weights"])}
+  out.update({k: loss[k] for k in LOSS_OPTIONS if k in loss})
+  if not isinstance(out.get("rho", ""), str):
+    out["rho"] = dict(out["rho"])
+  return out
+
+
 def loss_fn(
   model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config, train: bool = True
 ):
@@ -109,7 +127,7 @@ def loss_fn(
     batch: a DESIGN.md §2.3 batch (pressure stays uint8: the model scales it).
     rng: the dropout key (unused when ``train`` is False).
     body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
-    loss_config: ``weights``, ``rho`` and ``pose_representation`` (``config.loss``).
+    loss_config: ``weights`` and the options ``LOSS_OPTIONS`` (``loss_config_of(config.loss)``).
     train: train mode (dropout, BatchNorm batch statistics over the valid frames).
 
   Returns:
@@ -124,14 +142,9 @@ def loss_fn(
     batch_stats = updates["batch_stats"]
   else:
     pred = model.apply(variables, **inputs)
-  total, terms = losses.total_loss(
-    pred,
-    batch,
-    dict(loss_config["weights"]),
-    body_model,
-    rho=loss_config["rho"],
-    pose_representation=loss_config["pose_representation"],
-  )
+  options = loss_config_of(loss_config)
+  weights = options.pop("weights")
+  total, terms = losses.total_loss(pred, batch, weights, body_model, **options)
   return total, (terms, batch_stats, pred)
 
 
@@ -205,7 +218,7 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
 
   With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
   """
-  loss_config = {k: loss_config[k] for k in ("weights", "rho", "pose_representation")}
+  loss_config = loss_config_of(loss_config)
 
   def train_step(state, batch, rng, body_model):
     key = jax.random.fold_in(rng, state.step)

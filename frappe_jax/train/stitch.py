@@ -17,7 +17,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from frappe_jax.data import pipeline
 
-from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
+from .step import DATA_AXIS, data_mesh, loss_config_of, loss_fn, replicated, shard_global_batch
 
 
 def owner_starts(frames, length, window: int, stride: int) -> np.ndarray:
@@ -65,7 +65,7 @@ class SequencePredictions:
 
 def make_eval_step(model, loss_config, mesh=None):
   """``eval_step(variables, batch, body_model) -> (rotmat, transl, total, terms, frames)``."""
-  loss_config = {k: loss_config[k] for k in ("weights", "rho", "pose_representation")}
+  loss_config = loss_config_of(loss_config)
 
   def eval_step(variables, batch, body_model):
     total, (terms, _, pred) = loss_fn(
