@@ -9,11 +9,13 @@ Subcommands:
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
+  import-torch   a work directory from a checkpoint of the authors' PyTorch release
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 """
 
 import argparse
+import os
 import sys
 import time
 
@@ -22,7 +24,7 @@ from frappe_jax import _env
 _env.apply_speed_settings()
 
 
-from frappe_jax import body, data, mat, train, vision  # noqa: E402
+from frappe_jax import body, data, mat, models, train, vision  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
 from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
 from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
@@ -182,6 +184,30 @@ def cmd_features(args):
   )
 
 
+def cmd_import_torch(args):
+  config = train.apply_overrides(train.load_config(args.config), args.set)
+  if config.model.temporal != "release":
+    raise ValueError(
+      f"--config {args.config} is not the release's network (model.temporal is "
+      f"{config.model.temporal!r}); use frappe_release or pressure_release"
+    )
+  config.model, variables = models.import_torch_state_dict(args.checkpoint, config.model)
+  optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
+  state = train.create_state(variables, optimizer)
+  os.makedirs(args.workdir, exist_ok=True)
+  with train.Checkpoints(args.workdir, config.train.best_metric, config.train.keep_best) as saved:
+    if saved.steps():
+      raise ValueError(f"{args.workdir} already holds checkpoints; use another --workdir")
+    train.save_config(config, args.workdir)
+    saved.save(0, state)
+  count = models.param_counts(variables["params"])["total"]
+  print(
+    f"imported {count:,d} parameters of {args.checkpoint} as step 0 of {args.workdir} "
+    f"({config.model.kind}, {args.config}); evaluate it with: frappe-jax eval --workdir "
+    f"{args.workdir} --data DATA"
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -291,6 +317,24 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", required=True, help="the (T, 2048) float32 .npy (written atomically)")
   p.add_argument("--batch", type=int, default=16, help="frames per network call")
   p.set_defaults(fn=cmd_features)
+  p = sub.add_parser(
+    "import-torch", help="a work directory from the authors' PyTorch checkpoint (no torch needed)"
+  )
+  p.add_argument(
+    "checkpoint", help="the release's .pth (its train script's, a bare state dict, DataParallel's)"
+  )
+  p.add_argument(
+    "--config", default="frappe_release", help="frappe_release (default), pressure_release or a .py"
+  )
+  p.add_argument("--workdir", required=True, help="config.json and checkpoints/0 are written here")
+  p.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="override a config field first, e.g. --set model.feature_dim=1024 (repeatable)",
+  )
+  p.set_defaults(fn=cmd_import_torch)
   return parser
 
 

@@ -28,7 +28,15 @@ from .evaluation import (
   pad_frames,
 )
 from .humanoid import com_support_error, completeness, cop_support_error, frechet
-from .joints import accel_error, lower_body_mpjpe, lower_body_pa_mpjpe, mpjpe, pa_mpjpe, pve
+from .joints import (
+  accel_error,
+  heading_alignment,
+  lower_body_mpjpe,
+  lower_body_pa_mpjpe,
+  mpjpe,
+  pa_mpjpe,
+  pve,
+)
 from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
 
 __all__ = [
@@ -54,6 +62,7 @@ __all__ = [
   "frechet",
   "gmpjpe",
   "gtraj",
+  "heading_alignment",
   "jitter",
   "joint_metrics",
   "markdown_tables",

@@ -1,6 +1,8 @@
 """Models (a middle layer): the pressure encoder, LSAM, FCAM, the regressor, PressureNet and FRAPPE.
 
-Flax Linen modules used as pure functions through ``init`` / ``apply`` (DESIGN.md §4).
+Flax Linen modules used as pure functions through ``init`` / ``apply`` (DESIGN.md §4); the
+release's temporal encoder (``temporal``) and the torch-free import of the authors' weights and
+of torchvision's ResNet-18 (``torch_import``).
 """
 
 from .attention import FCAM, LSAM
@@ -19,6 +21,8 @@ from .nets import (
   param_table,
 )
 from .regressor import Regressor
+from .temporal import TemporalEncoder, TorchGRUCell
+from .torch_import import encoder_from_torchvision, import_torch_state_dict, torch_layout
 
 __all__ = [
   "FCAM",
@@ -29,12 +33,17 @@ __all__ = [
   "PressureEncoder",
   "PressureNet",
   "Regressor",
+  "TemporalEncoder",
+  "TorchGRUCell",
   "abstract_variables",
   "batch_inputs",
   "build_model",
+  "encoder_from_torchvision",
   "fallback_init",
+  "import_torch_state_dict",
   "load_mean_pose",
   "model_config",
   "param_counts",
   "param_table",
+  "torch_layout",
 ]

@@ -21,7 +21,7 @@ import numpy as np
 
 from frappe_jax import body, losses, metrics
 from frappe_jax.data import pipeline, prepare
-from frappe_jax.models import build_model
+from frappe_jax.models import build_model, encoder_from_torchvision
 
 from .step import (
   Optimizer,
@@ -230,7 +230,10 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
     dataset, split="train", window=config.data.window, stride=config.data.stride
   )
   example = source.read(np.array([0]))
-  untrained = jax.device_put(init_variables(model, example, config.train.seed), replicated(mesh))
+  untrained = init_variables(model, example, config.train.seed)
+  if config.model.encoder_init is not None:
+    untrained = encoder_from_torchvision(untrained, config.model.encoder_init)
+  untrained = jax.device_put(untrained, replicated(mesh))
   optimizer = make_optimizer(config.optim, config.train.num_steps, untrained["params"])
   loss_config = config.loss.to_dict()
   return Run(
