@@ -61,7 +61,7 @@ def _diff(a, b, prefix=""):
 def test_frappe_release_has_the_releases_parameter_count():
   config = train.load_config("frappe_release")
   counts = param_counts(abstract_variables(config.model)["params"])
-  # RELEASE.md §6, per block, from the layer shapes of lib/model/FRAPPE.py.
+  # The release's counts per block, from the layer shapes of its lib/model/FRAPPE.py.
   gru = 2 * (3 * 2048 * (2048 + 2048) + 6 * 2048) + 2 * (3 * 2048 * (4096 + 2048) + 6 * 2048)
   attention = 4 * 2048 * 2048 + 4 * 2048
   ffn = 2 * (2048 * 2048 + 2048) + 2 * 2048
