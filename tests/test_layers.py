@@ -17,9 +17,11 @@ ALLOWED = {
   **{leaf: set() for leaf in LEAVES},
   **{mid: set(LEAVES) for mid in MIDDLE},
   "train": LEAVES | MIDDLE | {"configs"},
+  # The simulated humanoid sits beside train; its workdir command reads trained runs through it.
+  "humanoid": LEAVES | MIDDLE | {"train"},
   # Applications on top of training (the quickstart, reports), beside the CLI.
   "apps": LEAVES | MIDDLE | {"train", "configs"},
-  "cli": LEAVES | MIDDLE | {"train", "apps", "configs"},
+  "cli": LEAVES | MIDDLE | {"train", "apps", "humanoid", "configs"},
   # Configs name the models' and losses' defaults; they never reach data, metrics or training.
   "configs": LEAVES | {"models", "losses"},
 }
