@@ -47,6 +47,16 @@ def np_mpjpe(pred, gt, root=(0,)):
   return np_jpe(pred - rp, gt - rg) * 1000
 
 
+def np_first_frame_turn(pred, gt):
+  """``pred`` turned about z by the angle that best maps its root-relative frame 0 onto gt's."""
+  p, g = pred[0] - pred[0, :1], gt[0] - gt[0, :1]
+  a = np.arctan2(
+    np.sum(p[:, 0] * g[:, 1] - p[:, 1] * g[:, 0]), np.sum(p[:, 0] * g[:, 0] + p[:, 1] * g[:, 1])
+  )
+  r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+  return pred @ r.T
+
+
 def np_procrustes(s1, s2):
   """METRICS.md §2.3 (VIBE's batch_compute_similarity_transform): ``(B, J, 3)`` -> aligned s1."""
   x1, x2 = s1.transpose(0, 2, 1), s2.transpose(0, 2, 1)
@@ -388,6 +398,8 @@ def test_padding_mask_reproduces_the_unpadded_sequence(seqs):
     "gtraj": np.linalg.norm(pred[:, 0] - gt[:, 0], axis=-1) * 1000,
     "gmpjpe": np_jpe(pred, gt) * 1000,
     "accel": np_accel_wham(gc, pc),
+    "mpjpe_ff": np_mpjpe(np_first_frame_turn(pred, gt), gt),
+    "accel_ff": np_accel_wham(gc, np_first_frame_turn(pc, gc)),
     "wmpjpe": np_w_wa(gt, pred, True)[0],
     "wampjpe": np_w_wa(gt, pred, False)[0],
     "rte": np_rte(gt[:, 0], pred[:, 0]) * disp * 10,
@@ -395,7 +407,7 @@ def test_padding_mask_reproduces_the_unpadded_sequence(seqs):
     "wbce": np.abs(pred[:, cj, 2])[lab[:T]] * 1000,
     "fs": (np.linalg.norm(pred[1:, :4] - pred[:-1, :4], axis=-1) * 1000)[still],
   }
-  sizes = {"accel": T - 4, "jitter": T - 3, "fs": T - 1}
+  sizes = {"accel": T - 4, "accel_ff": T - 4, "jitter": T - 3, "fs": T - 1}
   assert set(got) == set(want)
   for key, ref in want.items():
     vals, valid = (np.asarray(x) for x in got[key])

@@ -17,7 +17,7 @@ import pytest
 from frappe_jax.configs._base import base_config
 from frappe_jax.configs.frappe_release import release_protocol
 
-from frappe_jax import cli, mat, metrics, train
+from frappe_jax import body, cli, mat, metrics, train
 from frappe_jax._log import read_log
 from frappe_jax._pickle import UnsafePickleError, load_pth
 from frappe_jax.data import pipeline, prepare
@@ -499,3 +499,50 @@ def test_heading_alignment_is_safe_where_undefined():
     metrics.mpjpe(flat, target, align="yaw")
   with pytest.raises(ValueError, match="align needs a root"):
     metrics.mpjpe(flat, target, root=None, align="first_frame")
+
+
+def test_evaluate_adds_first_frame_aligned_pose_columns(builtin_model):
+  rng = np.random.default_rng(3)
+  preds, gts, refs = [], [], {"mpjpe_ff": [], "pve_ff": [], "accel_ff": [], "mpjpe": []}
+  for t, yaw in ((40, 0.8), (70, -2.0)):
+    theta = rng.normal(scale=0.3, size=(t, 24, 3)).astype(np.float32)
+    noisy = theta + rng.normal(scale=0.05, size=theta.shape).astype(np.float32)
+    rot = np.array(body.axis_angle_to_matrix(noisy))
+    rot[:, 0] = (_rz(yaw) @ rot[:, 0]).astype(np.float32)  # the whole body turned about z
+    betas = rng.normal(scale=0.5, size=10).astype(np.float32)
+    transl = rng.normal(scale=0.3, size=(t, 3)).astype(np.float32)
+    preds.append({"betas": betas, "pose": rot, "transl": transl})
+    gts.append({"betas": betas, "pose": theta, "transl": transl})
+    pb = np.broadcast_to(betas, (t, 10))
+    p, g = (
+      body.forward(builtin_model, pb, rot, transl),
+      body.forward(builtin_model, pb, theta, transl),
+    )
+    kw = {"return_valid": True}
+    refs["mpjpe"].append(metrics.mpjpe(p.joints, g.joints, **kw))
+    refs["mpjpe_ff"].append(metrics.mpjpe(p.joints, g.joints, align="first_frame", **kw))
+    refs["accel_ff"].append(metrics.accel_error(p.joints, g.joints, align="first_frame", **kw))
+    refs["pve_ff"].append(
+      metrics.pve(
+        p.vertices,
+        g.vertices,
+        pred_joints=p.joints,
+        target_joints=g.joints,
+        align="first_frame",
+        **kw,
+      )
+    )
+  # Chunks of 16 frames: the sequences' first frames are in the first chunk only.
+  rep = metrics.evaluate(builtin_model, preds, gts, tables=("fusion",), chunk=16)
+  fusion = rep.tables["fusion"]
+  for column, key in (("MPJPE-FF", "mpjpe_ff"), ("PVE-FF", "pve_ff"), ("Accel-FF", "accel_ff")):
+    values = np.concatenate([np.asarray(v)[np.asarray(ok)] for v, ok in refs[key]])
+    assert fusion[column].count == values.size, column
+    np.testing.assert_allclose(fusion[column].mean, values.mean(), rtol=2e-5, err_msg=column)
+  assert fusion["MPJPE-FF"].mean < 0.5 * fusion["MPJPE"].mean
+  np.testing.assert_allclose(
+    fusion["MPJPE"].mean,
+    np.concatenate([np.asarray(v)[np.asarray(ok)] for v, ok in refs["mpjpe"]]).mean(),
+    rtol=2e-5,
+  )
+  assert "MPJPE-FF" in metrics.markdown_tables([rep]) and "-FF: heading aligned" in rep.markdown()

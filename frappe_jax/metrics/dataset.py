@@ -24,7 +24,15 @@ from . import _common as c
 from .accumulate import MetricAccumulator
 from .contact import foot_sliding, wbce
 from .humanoid import com_support_error, completeness, cop_support_error, frechet
-from .joints import accel_error, lower_body_mpjpe, lower_body_pa_mpjpe, mpjpe, pa_mpjpe, pve
+from .joints import (
+  accel_error,
+  heading_alignment,
+  lower_body_mpjpe,
+  lower_body_pa_mpjpe,
+  mpjpe,
+  pa_mpjpe,
+  pve,
+)
 from .tables import TABLES, UNITS, EvalReport, report_from
 from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
 
@@ -101,7 +109,9 @@ def joint_metrics(
 
   Returns:
     ``{name: (values, valid)}`` with names ``mpjpe, lower_mpjpe, pa_mpjpe, lower_pa_mpjpe,
-    gtraj, gmpjpe, accel, wmpjpe, wampjpe, rte, jitter`` (+ ``wbce``, ``fs``).
+    gtraj, gmpjpe, accel, wmpjpe, wampjpe, rte, jitter`` (+ ``wbce``, ``fs``), and
+    ``mpjpe_ff``, ``accel_ff``: MPJPE and Accel after the first-frame heading alignment
+    (``align="first_frame"``, fitted at each sequence's first valid frame).
   """
   kw = {"return_valid": True}
   j = {"joints": joints}
@@ -113,6 +123,8 @@ def joint_metrics(
     "gtraj": gtraj(pred, target, mask, root=root, **kw),
     "gmpjpe": gmpjpe(pred, target, mask, **j, **kw),
     "accel": accel_error(pred, target, mask, root=root, fps=fps, **kw),
+    "mpjpe_ff": mpjpe(pred, target, mask, root=root, align="first_frame", **j, **kw),
+    "accel_ff": accel_error(pred, target, mask, root=root, fps=fps, align="first_frame", **kw),
     "wmpjpe": wmpjpe(pred, target, mask, segment=segment, chunking=chunking, **j, **kw),
     "wampjpe": wampjpe(pred, target, mask, segment=segment, chunking=chunking, **j, **kw),
     "rte": rte(
@@ -162,6 +174,7 @@ def _body_chunk(
   gp,
   gt,
   *support,
+  heading,
   root,
   vertices,
   com,
@@ -174,7 +187,9 @@ def _body_chunk(
   """Joints of both bodies and the per-frame vertex / support metrics of one chunk of frames.
 
   ``support`` holds the chunk's mat readings when ``pressure``, then a ``(C, 2)`` CoP that
-  replaces the mat's when ``cop``.
+  replaces the mat's when ``cop``. ``heading`` (None, or the sequence's ``(3, 3)`` first-frame
+  heading alignment) adds PVE-FF: chunks do not see the sequence's first frame, so the rotation
+  is fitted before (``_first_frame_heading``).
   """
   out = {}
   if vertices:
@@ -183,6 +198,15 @@ def _body_chunk(
     out["pve"] = pve(
       pv.vertices, gv.vertices, pred_joints=pj, target_joints=gj, root=root, return_valid=True
     )
+    if heading is not None:  # turning about the origin turns the root-relative bodies alike
+      out["pve_ff"] = pve(
+        pv.vertices @ heading.T,
+        gv.vertices,
+        pred_joints=pj @ heading.T,
+        target_joints=gj,
+        root=root,
+        return_valid=True,
+      )
     if model.foot_ids is not None:
       ids = np.asarray(model.foot_ids)
       out["feet"] = (pv.vertices[:, ids], gv.vertices[:, ids])
@@ -224,7 +248,8 @@ class _Options:
   @property
   def vertices(self) -> bool:
     k = self.keys
-    return "pve" in k or ("fs" in k and self.fs_points == "vertices") or "e_com" in k
+    vertex_keys = ("pve", "pve_ff", "e_com")
+    return any(key in k for key in vertex_keys) or ("fs" in k and self.fs_points == "vertices")
 
 
 def evaluate(
@@ -383,6 +408,11 @@ def _add_sequence(acc: MetricAccumulator, model, seq, opts: _Options) -> np.ndar
   press, keys = seq["pressure"], opts.keys
   support = () if press is None else (press,) + (() if seq["cop"] is None else (seq["cop"],))
   com = "e_com" in keys and press is not None
+  heading = None
+  if "pve_ff" in keys:
+    heading = _first_frame_heading(
+      model, *(x[:1] for x in (*seq["pred"], *seq["gt"])), root=opts.root
+    )
   out = body.map_frames(
     _body_chunk,
     model,
@@ -395,11 +425,12 @@ def _add_sequence(acc: MetricAccumulator, model, seq, opts: _Options) -> np.ndar
     com=com,
     pressure=press is not None,
     cop=seq["cop"] is not None,
+    heading=heading,
     geometry=opts.geometry,
     threshold=opts.support_threshold,
     mode=opts.support_mode,
   )
-  for key in ("pve", "e_com", "e_cop"):
+  for key in ("pve", "pve_ff", "e_com", "e_cop"):
     if key in out and key in keys:
       acc.add(key, *out[key])
   jp, jg = out["joints"]
@@ -431,6 +462,13 @@ def _add_sequence(acc: MetricAccumulator, model, seq, opts: _Options) -> np.ndar
     if key in keys:
       acc.add(key, values, valid)
   return jp
+
+
+@functools.partial(jax.jit, static_argnames=("root",))
+def _first_frame_heading(model, pb, pp, pt, gb, gp, gt, *, root):
+  """``heading_alignment`` of a sequence from its first frame's parameters (one frame each)."""
+  pj, gj = body.joints_only(model, pb, pp, pt), body.joints_only(model, gb, gp, gt)
+  return heading_alignment(pj, gj, root=root)
 
 
 def _add_humanoid(acc: MetricAccumulator, seq, human_joints, humanoid, opts: _Options) -> None:

@@ -23,9 +23,20 @@ TABLES = {
       ("GMPJPE", "gmpjpe"),
     ),
   ),
+  # The -FF columns: each sequence's heading aligned with the ground truth's at its first frame,
+  # the paper's protocol for this table (joints.heading_alignment); the plain columns stay as
+  # they are. PA-MPJPE fits its own rotation per frame and needs no -FF column.
   "fusion": (
-    "Fusion: pose (paper Table 3)",
-    (("MPJPE", "mpjpe"), ("PMPJPE", "pa_mpjpe"), ("PVE", "pve"), ("Accel", "accel")),
+    "Fusion: pose (paper Table 3; -FF: heading aligned at the first frame)",
+    (
+      ("MPJPE", "mpjpe"),
+      ("PMPJPE", "pa_mpjpe"),
+      ("PVE", "pve"),
+      ("Accel", "accel"),
+      ("MPJPE-FF", "mpjpe_ff"),
+      ("PVE-FF", "pve_ff"),
+      ("Accel-FF", "accel_ff"),
+    ),
   ),
   "trajectory": (
     "Fusion: global trajectory (paper Table 4)",
@@ -68,6 +79,9 @@ UNITS = {
   "gmpjpe": "mm",
   "pve": "mm",
   "accel": "m/s²",
+  "mpjpe_ff": "mm",
+  "pve_ff": "mm",
+  "accel_ff": "m/s²",
   "wmpjpe": "mm",
   "wampjpe": "mm",
   "rte": "mm",
