@@ -391,7 +391,8 @@ class _Capped:
 
 class _RestrictedUnpickler(pickle._Unpickler):
   """The pure-Python unpickler with globals from the allowlist (plus ``extra_globals``) only,
-  sized allocations charged to a budget, and BUILD only for the stubs, numpy arrays and dtypes."""
+  sized allocations charged to a budget, and BUILD only for the stubs, numpy arrays and dtypes
+  (and the ignored ``_metadata`` of a torch state dict)."""
 
   dispatch = dict(pickle._Unpickler.dispatch)
 
@@ -507,6 +508,10 @@ class _RestrictedUnpickler(pickle._Unpickler):
     elif isinstance(inst, np.dtype):
       self._check_dtype_state(inst, state)
       inst.__setstate__(state)
+    elif type(inst) is OrderedDict and isinstance(state, dict) and set(state) == {"_metadata"}:
+      # torch's state_dict() is an OrderedDict carrying a _metadata attribute (module versions),
+      # pickled as the instance's state: every saved state dict has it. It is dropped unread.
+      pass
     else:
       self._refuse(f"a state for a {type(inst).__name__} object (BUILD)")
 

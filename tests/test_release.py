@@ -7,8 +7,10 @@ The torch fixtures (``tests/data/release_tiny*.pth``, ``release_tiny_io.npz``,
 forward pass written in torch at D = 16 with random (SYNTHETIC) weights.
 """
 
+import collections
 import math
 import pathlib
+import pickle
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +21,7 @@ from frappe_jax.configs.frappe_release import release_protocol
 
 from frappe_jax import body, cli, mat, metrics, train
 from frappe_jax._log import read_log
-from frappe_jax._pickle import UnsafePickleError, load_pth
+from frappe_jax._pickle import UnsafePickleError, load_pth, safe_load_pickle
 from frappe_jax.data import pipeline, prepare
 from frappe_jax.data.synthetic import generate_dataset
 from frappe_jax.models import (
@@ -546,3 +548,16 @@ def test_evaluate_adds_first_frame_aligned_pose_columns(builtin_model):
     rtol=2e-5,
   )
   assert "MPJPE-FF" in metrics.markdown_tables([rep]) and "-FF: heading aligned" in rep.markdown()
+
+
+def test_a_torch_state_dicts_metadata_is_dropped_and_no_other_state_is_built():
+  # torch's state_dict() pickles its _metadata attribute as the OrderedDict's BUILD state (the
+  # fixtures are real state_dict()s, so every import above reads one).
+  od = collections.OrderedDict(w=np.ones(2, np.float32))
+  od._metadata = collections.OrderedDict({"": {"version": 1}})
+  got = safe_load_pickle(pickle.dumps(od, protocol=2), source="sd.pkl")
+  assert list(got) == ["w"] and not hasattr(got, "_metadata")
+  od = collections.OrderedDict(w=1)
+  od.extra = "x"
+  with pytest.raises(UnsafePickleError, match="a state for a OrderedDict object"):
+    safe_load_pickle(pickle.dumps(od, protocol=2), source="bad.pkl")

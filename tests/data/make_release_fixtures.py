@@ -10,15 +10,16 @@ ResNet-18 of stage widths 2/4/8/16, regressor width 32), with the module names o
 dict, and writes:
 
 - ``release_tiny.pth``: its state dict the way the release's training script saves it:
-  ``{"epoch", "model_state_dict", "eval_loss"}`` with every key under ``module.``
-  (``DataParallel``);
+  ``{"epoch", "model_state_dict", "eval_loss"}`` with ``DataParallel``'s ``state_dict()`` (every
+  key under ``module.``, torch's ``_metadata`` attribute on the ``OrderedDict``);
 - ``release_tiny_pressure.pth``: the pressure path alone (resnet, gru, self_attention,
   regressor, the same tensors), a bare state dict without prefix;
 - ``release_tiny_io.npz``: fixed inputs (``pressure`` (5, 6, 24, 20) counts, ``image_features``
   (5, 6, 16)) and the eval-mode outputs of both networks on them (``pose6d``, ``rotmat``,
   ``betas``, ``transl``, and ``pressure_*`` for the pressure path);
 - ``torchvision_resnet18_tiny.pth``: a torchvision-layout ResNet-18 (``conv1`` 3-channel 7 x 7,
-  ``bn1``, ``layer1`` - ``layer4``, ``fc`` to 10 classes) of stage width 2.
+  ``bn1``, ``layer1`` - ``layer4``, ``fc`` to 10 classes) of stage width 2, its ``state_dict()``
+  saved as torchvision's weight files are.
 
 As the release does, attention modules are sequence-first ``nn.MultiheadAttention`` fed
 batch-first ``(B, T, D)`` tensors, so they attend across the batch's windows; the temporal
@@ -232,10 +233,12 @@ def main():
       out[f"{prefix}betas"] = shape.reshape(B, T, NSHAPE).numpy()
       out[f"{prefix}transl"] = trans.reshape(B, T, 3).numpy()
   state = model.state_dict()
+  # As the release's script saves it: DataParallel's state_dict() (an OrderedDict with torch's
+  # _metadata attribute, every key under module.) inside its checkpoint dict.
   torch.save(
     {
       "epoch": 3,
-      "model_state_dict": {f"module.{k}": v for k, v in state.items()},
+      "model_state_dict": nn.DataParallel(model).state_dict(),
       "eval_loss": {"loss": 1.5},
     },
     OUT / "release_tiny.pth",
