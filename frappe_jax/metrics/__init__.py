@@ -20,7 +20,15 @@ from .accumulate import MetricAccumulator, MetricResult
 from .contact import ContactPRF, contact_prf, foot_sliding, prf_from_counts, wbce
 from .dataset import bucket_length, evaluate, joint_metrics, pad_frames
 from .humanoid import com_support_error, completeness, cop_support_error, frechet
-from .joints import accel_error, lower_body_mpjpe, lower_body_pa_mpjpe, mpjpe, pa_mpjpe, pve
+from .joints import (
+  accel_error,
+  heading_alignment,
+  lower_body_mpjpe,
+  lower_body_pa_mpjpe,
+  mpjpe,
+  pa_mpjpe,
+  pve,
+)
 from .tables import TABLES, UNITS, EvalReport, markdown_tables, report_from
 from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
 
@@ -47,6 +55,7 @@ __all__ = [
   "frechet",
   "gmpjpe",
   "gtraj",
+  "heading_alignment",
   "jitter",
   "joint_metrics",
   "markdown_tables",
