@@ -219,10 +219,30 @@ def test_a_damaged_latest_checkpoint_is_skipped_for_the_earlier_one(
   assert step == 2 and _leaves_equal(jax.device_get(variables["params"]), states[2].params)
 
 
+def test_checkpoints_written_before_manifests_are_read_unchecked(trained, run, states, tmp_path):
+  """A directory none of whose checkpoints has a manifest (an older run) still resumes; once one
+  step has a manifest, a step without one is a save that did not complete."""
+  workdir = _copy(trained, tmp_path)
+  manifests = sorted((workdir / "checkpoints").glob(f"*/{ckpt.MANIFEST}"))
+  assert len(manifests) == 2
+  manifests[1].unlink()  # step 4 without, step 2 with: step 4 is incomplete
+  copy = dataclasses.replace(run, workdir=str(workdir))
+  lines = []
+  with ckpt.open_checkpoints(copy, lines.append) as c:
+    _, step = c.restore(c.candidates("latest"), ckpt.abstract_state(run))
+  assert step == 2 and any("has no frappe_manifest.json" in x for x in lines), lines
+  manifests[0].unlink()  # no manifest anywhere: read as it is
+  lines.clear()
+  with ckpt.open_checkpoints(copy, lines.append) as c:
+    state, step = c.restore(c.candidates("latest"), ckpt.abstract_state(run))
+  assert step == 4 and _leaves_equal(jax.device_get(state), states[4]) and not lines
+
+
 def test_no_usable_checkpoint_is_one_clear_error(trained, run, tmp_path):
   workdir = _copy(trained, tmp_path)
   for step in (2, 4):
-    (workdir / "checkpoints" / str(step) / ckpt.MANIFEST).unlink()
+    path = _step_files(workdir, step)[-1]
+    os.truncate(path, path.stat().st_size // 2)
   copy = dataclasses.replace(run, workdir=str(workdir))
   with pytest.raises(train.DamagedCheckpoint) as e:
     train.restore_variables(copy, "best", out=lambda line: None)

@@ -8,7 +8,8 @@ After each save a manifest of the step's files (sizes and SHA-256), ``<step>/fra
 is written atomically, last. A checkpoint is restored only when its files match it; a damaged one
 (a truncated or altered file, an emptied folder, a save that never wrote its manifest) is skipped
 with a warning for the next one in order, and ``train`` moves the ones it skipped to
-``<workdir>/checkpoints.damaged/`` (the resumed run redoes their steps).
+``<workdir>/checkpoints.damaged/`` (the resumed run redoes their steps). A directory none of
+whose checkpoints has a manifest (written before manifests existed) is read unchecked.
 """
 
 import hashlib
@@ -132,6 +133,8 @@ class Checkpoints:
         files = json.load(f)["files"]
       entries = [(rel, int(e["size"]), str(e["sha256"])) for rel, e in files.items()]
     except FileNotFoundError:
+      if not self._has_manifests():
+        return None  # a directory written before manifests existed: nothing to check against
       return f"it has no {MANIFEST} (its save did not complete)"
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
       return f"its {MANIFEST} cannot be read ({type(e).__name__}: {e})"
@@ -155,6 +158,12 @@ class Checkpoints:
       except OSError as e:
         return f"{rel} cannot be read ({e.strerror})"
     return None
+
+  def _has_manifests(self) -> bool:
+    return any(
+      os.path.isfile(os.path.join(self._folder(step), MANIFEST))
+      for step in _step_folders(self.directory)
+    )
 
   def candidates(self, checkpoint="best") -> list[int]:
     """The steps to try for ``checkpoint``, in order: ``"latest"`` newest first, ``"best"`` by
