@@ -8,7 +8,9 @@ Fields (a ``ml_collections.ConfigDict``):
   data: ``path`` (a prepared dataset, or a raw MotionPRO-layout root that ``train`` prepares into
     ``<workdir>/prepared``), ``window`` / ``stride`` (training windows), ``batch_size`` (global,
     windows), ``eval_stride`` / ``eval_batch_size``, ``seed`` (shuffle), ``worker_count`` /
-    ``read_threads`` (Grain), ``geometry`` (None: as recorded).
+    ``read_threads`` (Grain), ``geometry`` (None: as recorded), ``layout`` (which path level of
+    a raw root is the participant: ``"auto"``, ``"subject/date/motion"`` or
+    ``"date/subject/motion"``; ``frappe_jax.data.find_sequences``).
   loss: ``weights`` (term -> weight, ``frappe_jax.losses.TERMS``), ``rho`` ("squared" | "huber"),
     ``pose_representation`` ("chordal" | "axis_angle").
   optim: AdamW ``learning_rate`` / ``weight_decay``, ``clip_norm`` (None: no clipping),
@@ -49,6 +51,7 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       worker_count=0,
       read_threads=4,
       geometry=ml_collections.config_dict.placeholder(str),
+      layout="auto",
     )
   )
   config.loss = ml_collections.ConfigDict(

@@ -8,6 +8,8 @@ Subcommands:
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
+  label-contacts write contact.npy (the paper's contact rule) into every sequence folder
+  check-geometry which mat placement fits a dataset's SMPL fits (median foot-to-load distance)
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
   humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
 
@@ -42,6 +44,7 @@ def _prepared(path, workdir, config) -> str:
     workdir,
     body_model=train.load_body(config.body_model),
     geometry=config.data.geometry,
+    layout=config.data.layout,
   )
 
 
@@ -130,6 +133,7 @@ def cmd_prepare(args):
     args.out,
     body_model=model,
     geometry=parse_geometry(args.geometry),
+    layout=args.layout,
     repair=args.repair,
     allow_model_mismatch=args.allow_model_mismatch,
   )
@@ -147,9 +151,40 @@ def cmd_prepare(args):
       f"  ground-truth joints recomputed with {model.name!r}: largest deviation from "
       f"keypoints.npy {dev * 1000:.2f} mm ({summary['worst_sequence']})"
     )
+  if summary["unchecked"]:
+    print(f"  {len(summary['unchecked'])} sequences have no keypoints.npy to cross-check")
+  derived = sum(bool(files) for files in summary["derived"].values())
+  if derived:
+    print(f"  {derived} sequences without contact.npy: labels derived with the contact rule")
   if summary["model_mismatch"]:
     print(f"  WARNING: the data were not made with {model.name!r}; every table will say so")
   print(f"  {summary['seconds']:.1f} s")
+
+
+def cmd_label_contacts(args):
+  result = data.label_contacts(
+    args.root,
+    body_model=train.load_body(args.model),
+    geometry=parse_geometry(args.geometry),
+    repair=args.repair,
+    force=args.force,
+    allow_model_mismatch=args.allow_model_mismatch,
+  )
+  print(
+    f"wrote {len(result['written'])} contact.npy files under {args.root}"
+    + (f", kept {len(result['kept'])} (--force replaces them)" if result["kept"] else "")
+  )
+
+
+def cmd_check_geometry(args):
+  geometries = None if not args.geometry else [parse_geometry(g) for g in args.geometry]
+  data.check_geometry(
+    args.root,
+    geometries,
+    body_model=train.load_body(args.model),
+    repair=args.repair,
+    allow_model_mismatch=args.allow_model_mismatch,
+  )
 
 
 def cmd_features(args):
@@ -194,6 +229,17 @@ def cmd_humanoid(args):
   data = _prepared(args.data, args.workdir, config) if args.data else None
   humanoid.humanoid_workdir(
     args.workdir, data=data, checkpoint=args.checkpoint, support_mode=args.support_mode
+  )
+
+
+def _repair_argument(p) -> None:
+  p.add_argument(
+    "--repair",
+    choices=[r for r in data.REPAIRS if r],
+    default=None,
+    help="when smpl.npy is one frame short: drop-last pairs pressure frame f with pose frame f "
+    "and drops the last pressure frame (the release's training reader); duplicate-first "
+    "duplicates pose frame 0 (the release's contact-label script)",
   )
 
 
@@ -279,17 +325,46 @@ def build_parser() -> argparse.ArgumentParser:
     "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
   )
   p.add_argument(
-    "--repair",
-    choices=[r for r in data.REPAIRS if r],
-    default=None,
-    help="duplicate-first: reproduce the published fix for a one-frame-short smpl.npy",
+    "--layout",
+    choices=list(data.LAYOUTS),
+    default="auto",
+    help="which path level is the participant (auto: the level whose names are not dates)",
   )
+  _repair_argument(p)
   p.add_argument(
     "--allow-model-mismatch",
     action="store_true",
     help="prepare even when the data were made with another body model (labelled)",
   )
   p.set_defaults(fn=cmd_prepare)
+  p = sub.add_parser(
+    "label-contacts", help="write contact.npy (the paper's contact rule) into every sequence folder"
+  )
+  p.add_argument("root", help="the raw dataset root (folders with pressure.npz and smpl.npy)")
+  p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
+  p.add_argument(
+    "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
+  )
+  _repair_argument(p)
+  p.add_argument("--force", action="store_true", help="replace existing contact.npy files")
+  p.add_argument("--allow-model-mismatch", action="store_true", help="as for prepare")
+  p.set_defaults(fn=cmd_label_contacts)
+  p = sub.add_parser(
+    "check-geometry", help="which mat placement fits the data (feet over loaded cells)"
+  )
+  p.add_argument("root", help="the raw dataset root (folders with pressure.npz and smpl.npy)")
+  p.add_argument(
+    "--geometry",
+    action="append",
+    default=[],
+    metavar="NAME",
+    help="a candidate preset or ROWSxCOLS@CELL (repeatable; default: every preset of the data's "
+    "frame shape)",
+  )
+  p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
+  _repair_argument(p)
+  p.add_argument("--allow-model-mismatch", action="store_true", help="as for prepare")
+  p.set_defaults(fn=cmd_check_geometry)
   p = sub.add_parser(
     "features", help="per-frame HRNet image features of a recording (feature_hrnet.npy)"
   )

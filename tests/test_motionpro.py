@@ -26,7 +26,9 @@ from frappe_jax.body import joints_only, load_body_model
 from frappe_jax.data import (
   CONTACT_JOINTS,
   SequencePath,
+  detect_layout,
   find_sequences,
+  read_recording,
   read_sequence,
   split_subjects,
 )
@@ -285,29 +287,105 @@ def test_long_betas_are_truncated_with_a_warning(tmp_path, builtin_model):
   np.testing.assert_array_equal(s.betas, w["betas"])
 
 
-def test_off_by_one_smpl_needs_repair(seq_dir):
+def test_one_short_streams_need_a_repair(seq_dir):
+  """smpl.npy, keypoints.npy and contact.npy one frame short of pressure.npz (8 frames) and the
+  8-frame features: drop-last pairs pressure f with pose f and drops the last frame of the
+  full-length streams, duplicate-first duplicates pose frame 0."""
   folder, w = seq_dir
+  theta, transl = w["theta"][:7], w["transl"][:7]
   smpl = {
     "betas": w["betas"],
-    "body_pose": w["theta"][1:, 1:].reshape(7, 69),
-    "global_orient": w["theta"][1:, 0],
-    "transl": w["transl"][1:],
+    "body_pose": theta[:, 1:].reshape(7, 69),
+    "global_orient": theta[:, 0],
+    "transl": transl,
   }
   np.save(folder / "smpl.npy", smpl, allow_pickle=True)
-  np.save(folder / "keypoints.npy", w["keypoints"][1:])
+  np.save(folder / "keypoints.npy", w["keypoints"][:7])
+  np.save(folder / "contact.npy", w["contact"][:7])
   with pytest.raises(
     ValueError,
-    match=r"smpl\.npy has 7 frames but .*pressure\.npz has 8: .*"
-    r"duplicate-first",
+    match=r"smpl\.npy has 7 frames but .*pressure\.npz has 8: the release's known off-by-one; "
+    r"pass repair='drop-last' .*training reader.* repair='duplicate-first' .*contact-label",
   ):
     read_sequence(folder, geometry=GEOMETRY)
+
+  s = read_sequence(folder, geometry=GEOMETRY, repair="drop-last")
+  assert s.repaired and s.num_frames == 7
+  np.testing.assert_array_equal(s.pressure, w["pressure"][:7])
+  np.testing.assert_array_equal(s.theta, theta)
+  np.testing.assert_array_equal(s.transl, transl)
+  np.testing.assert_array_equal(s.keypoints, w["keypoints"][:7])
+  np.testing.assert_array_equal(s.contact, w["contact"][:7])
+  np.testing.assert_array_equal(s.image_features, pth_features()[:7])
+
   s = read_sequence(folder, geometry=GEOMETRY, repair="duplicate-first")
-  assert s.repaired and s.theta.shape == (8, 24, 3)
-  np.testing.assert_array_equal(s.theta[0], w["theta"][1])
-  np.testing.assert_array_equal(s.theta[1:], w["theta"][1:])
-  np.testing.assert_array_equal(s.keypoints[:2], w["keypoints"][[1, 1]])
-  with pytest.raises(ValueError, match="repair must be one of"):
+  assert s.repaired and s.num_frames == 8
+  np.testing.assert_array_equal(s.pressure, w["pressure"])
+  np.testing.assert_array_equal(s.theta, theta[[0, 0, 1, 2, 3, 4, 5, 6]])
+  np.testing.assert_array_equal(s.keypoints[:2], w["keypoints"][[0, 0]])
+  np.testing.assert_array_equal(s.contact[1:], w["contact"][:7])
+  np.testing.assert_array_equal(s.image_features, pth_features())
+
+  # A full-length contact.npy (the release's contact script writes one row per pressure frame)
+  # loses its last row under drop-last like the pressure.
+  np.save(folder / "contact.npy", w["contact"])
+  s = read_sequence(folder, geometry=GEOMETRY, repair="drop-last")
+  np.testing.assert_array_equal(s.contact, w["contact"][:7])
+  # drop-last only applies to a one-short fit: a short keypoints.npy under a full fit is an error.
+  np.save(folder / "smpl.npy", {**smpl, **_full_smpl(w)}, allow_pickle=True)
+  with pytest.raises(ValueError, match=r"keypoints\.npy has 7 frames.*drop-last' applies when"):
     read_sequence(folder, geometry=GEOMETRY, repair="drop-last")
+  with pytest.raises(ValueError, match="repair must be one of"):
+    read_sequence(folder, geometry=GEOMETRY, repair="drop-first")
+
+
+def _full_smpl(w):
+  return {
+    "betas": w["betas"],
+    "body_pose": w["theta"][:, 1:].reshape(-1, 69),
+    "global_orient": w["theta"][:, 0],
+    "transl": w["transl"],
+  }
+
+
+def test_keypoints_and_contact_are_optional(seq_dir):
+  folder, w = seq_dir
+  (folder / "keypoints.npy").unlink()
+  (folder / "contact.npy").unlink()
+  s = read_sequence(folder, geometry=GEOMETRY)
+  assert s.keypoints is None and s.contact is None
+  np.testing.assert_array_equal(s.theta, w["theta"])
+
+
+def test_read_recording_needs_only_pressure(seq_dir, tmp_path):
+  folder, w = seq_dir
+  rec = read_recording(folder, geometry=GEOMETRY)
+  np.testing.assert_array_equal(rec.pressure, w["pressure"])
+  np.testing.assert_array_equal(rec.betas, w["betas"])
+  assert rec.betas_file.name == "smpl.npy" and rec.feature_file.name == "feature_hrnet.pth"
+  (folder / "subject.json").write_text(json.dumps({"betas": [0.5] * 10 + [9.0], "mass": 70}))
+  with pytest.warns(UserWarning, match=r"subject\.json: field 'betas' holds 11"):
+    rec = read_recording(folder, geometry=GEOMETRY)
+  np.testing.assert_array_equal(rec.betas, np.full(10, 0.5, np.float32))
+  bare = tmp_path / "bare"
+  bare.mkdir()
+  (bare / "pressure.npz").write_bytes((folder / "pressure.npz").read_bytes())
+  rec = read_recording(bare, geometry=GEOMETRY)
+  assert rec.betas is None and rec.image_features is None and rec.frames is None
+  np.save(bare / "feature_hrnet.npy", np.zeros((5, 4), np.float32))
+  with pytest.raises(ValueError, match=r"feature_hrnet\.npy has 5 frames but .*has 8"):
+    read_recording(bare, geometry=GEOMETRY)
+  (bare / "feature_hrnet.npy").unlink()
+  for bad, pattern in (
+    (np.full((8, 8, 6), np.nan), r"field 'pressure' contains NaN"),
+    (np.full((8, 8, 6), -1.0), r"field 'pressure' must hold uint8 readings 0\.\.255.*-1"),
+  ):
+    np.savez(bare / "pressure.npz", pressure=bad)
+    with pytest.raises(ValueError, match=r"bare/pressure\.npz: " + pattern):
+      read_recording(bare, geometry=GEOMETRY)
+  (bare / "pressure.npz").unlink()
+  with pytest.raises(ValueError, match=r"pressure\.npz: missing"):
+    read_recording(bare, geometry=GEOMETRY)
 
 
 def _bad(folder, w):
@@ -384,7 +462,7 @@ def _bad(folder, w):
       lambda: np.save(folder / "smpl.npy", {**smpl, "body_pose": np.zeros((8, 63))}),
       r"smpl\.npy: field 'body_pose' has shape \(8, 63\)",
     ),
-    ("missing file", lambda: (folder / "contact.npy").unlink(), r"contact\.npy: missing"),
+    ("missing file", lambda: (folder / "smpl.npy").unlink(), r"smpl\.npy: missing"),
   ]
 
 
@@ -418,15 +496,62 @@ def test_malicious_smpl_npy_is_refused_and_runs_nothing(seq_dir, tmp_path):
 
 def test_find_sequences_is_sorted_and_named(tmp_path, builtin_model):
   for sub, motion in (("S2", "b"), ("S1", "z"), ("S1", "a")):
-    write_sequence(tmp_path / sub / "day" / motion, builtin_model, features=None)
-  (tmp_path / "S1" / "day" / "notes").mkdir()
+    write_sequence(tmp_path / sub / "0729" / motion, builtin_model, frames=2, features=None)
+  (tmp_path / "S1" / "0729" / "notes").mkdir()
   (tmp_path / ".hidden" / "x" / "y").mkdir(parents=True)
   (tmp_path / ".hidden" / "x" / "y" / "pressure.npz").write_bytes(b"")
   found = find_sequences(tmp_path)
-  assert [s.name for s in found] == ["S1/day/a", "S1/day/z", "S2/day/b"]
-  assert found[2] == SequencePath(tmp_path / "S2" / "day" / "b", "S2/day/b", "S2", "day", "b")
+  assert [s.name for s in found] == ["S1/0729/a", "S1/0729/z", "S2/0729/b"]
+  assert found[2] == SequencePath(tmp_path / "S2" / "0729" / "b", "S2/0729/b", "S2", "0729", "b")
+  # Forced the other way, the dates become the participant.
+  forced = find_sequences(tmp_path, "date/subject/motion")
+  assert [(s.subject, s.date) for s in forced] == [("0729", "S1")] * 2 + [("0729", "S2")]
   with pytest.raises(ValueError, match="not a directory"):
     find_sequences(tmp_path / "nope")
+  with pytest.raises(ValueError, match="layout must be one of"):
+    find_sequences(tmp_path, "motion/subject")
+
+
+def test_layout_is_decided_from_the_names():
+  # The release as the authors' config points at it: <date>/<subject>/<motion>.
+  release = ["0729/csy/walk", "0729/lj/squat", "0801/csy/run", "0801/wz/walk"]
+  layout, why = detect_layout(release)
+  assert layout == "date/subject/motion"
+  assert "level 1 names are dates (0729, 0801)" in why and "(csy, lj, wz)" in why
+  layout, why = detect_layout(["S01/20240729/walk", "S02/2024-07-30/walk"])
+  assert layout == "subject/date/motion" and "level 2 names are dates" in why
+  # Two levels: no date level, the first is the participant.
+  assert detect_layout(["S01/walk", "S02/walk"])[0] == "subject/date/motion"
+  for names, what in (
+    (["S01/synth/walk", "S02/synth/walk"], "neither looks like dates"),
+    (["0729/0801/walk"], "both look like dates"),
+    (["0729/csy/walk", "lab/csy/run"], "neither looks like dates"),  # one odd name: no date level
+  ):
+    with pytest.raises(
+      ValueError, match=what + r".*choose layout 'subject/date/motion' or 'date/subject/motion'"
+    ):
+      detect_layout(names)
+
+
+def test_the_split_follows_the_participant_on_both_layouts(tmp_path, builtin_model):
+  """Six participants, one of them (the validation one) recorded on two dates: whatever the
+  layout, all of their sequences share one split, and the split is 5 : 1 by participant."""
+  people = ["p1", "p2", "p3", "p4", "p5", "p6"]
+  recordings = [(person, "0729") for person in people] + [("p6", "0801")]
+  for order in ("subject/date/motion", "date/subject/motion"):
+    root = tmp_path / order.replace("/", "_")
+    for i, (person, date) in enumerate(recordings):
+      parts = (person, date) if order == "subject/date/motion" else (date, person)
+      write_sequence(root.joinpath(*parts, "walk"), builtin_model, frames=2, seed=i, features=None)
+    found = find_sequences(root)  # auto
+    assert {s.subject for s in found} == set(people)
+    split = split_subjects(s.subject for s in found)
+    sets = {name: {split[s.subject] for s in found if s.subject == name} for name in people}
+    assert sets == {**{p: {"train"} for p in people[:5]}, "p6": {"val"}}, order
+    assert sorted(s.date for s in found if s.subject == "p6") == ["0729", "0801"]
+    # Read with the wrong layout, the dates would be the "participants": p6 in both sets.
+    wrong = "date/subject/motion" if order == "subject/date/motion" else "subject/date/motion"
+    assert {s.subject for s in find_sequences(root, wrong)} == {"0729", "0801"}
 
 
 def test_split_is_five_to_one_by_participant():
@@ -499,7 +624,7 @@ def test_symlinked_folders_are_followed_once(tmp_path, builtin_model):
   (root / "S1" / "loop").symlink_to(root, target_is_directory=True)  # a link loop
   (root / "S3").symlink_to(root / "S1", target_is_directory=True)  # a second name for S1
   with pytest.warns(UserWarning) as caught:
-    found = find_sequences(root)
+    found = find_sequences(root, "subject/date/motion")
   assert [s.name for s in found] == ["S1/day/a", "S2/day/b"]
   assert found[1].path == root / "S2" / "day" / "b" and found[1].subject == "S2"
   skipped = sorted(str(w.message).split(":")[0] for w in caught)

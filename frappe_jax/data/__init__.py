@@ -1,16 +1,23 @@
 """Data: the MotionPRO reader and ``prepare`` (a middle unit: imports body, mat and render only).
 
-``find_sequences`` / ``read_sequence`` read and validate the raw layout of DESIGN.md §2.1-2.2;
-``prepare`` converts it once into the memory-mappable prepared form of interfaces.md.
+``find_sequences`` / ``read_sequence`` read and validate the raw layout (docs/data.md), and
+``read_recording`` the inputs of a folder without ground truth; ``prepare`` converts a raw root
+once into the memory-mappable prepared form; ``label_contacts`` and ``check_geometry`` derive the
+release's contact labels and test mat placements against the SMPL fits.
 """
 
-from .convert import prepare
+from .convert import derive_contact, prepare
+from .derive import check_geometry, label_contacts
 from .motionpro import (
   CONTACT_JOINTS,
+  LAYOUTS,
   REPAIRS,
+  Recording,
   Sequence,
   SequencePath,
+  detect_layout,
   find_sequences,
+  read_recording,
   read_sequence,
   split_subjects,
 )

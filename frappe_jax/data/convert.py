@@ -9,11 +9,13 @@ The prepared form (interfaces.md) holds per-frame arrays (``pressure.npy``, ``th
 Conversion streams sequence by sequence: per-frame rows are appended to ``.npy`` files whose
 header (a fixed 128 bytes) is completed once the row count is known, so no more than one raw
 sequence is ever in memory. Ground-truth joints are recomputed with ``joints_only`` of the body
-model in use (DESIGN.md §2.1), jitted once and run in fixed-size chunks so sequence lengths never
-recompile; the largest deviation from ``keypoints.npy`` is reported.
+model in use (docs/data.md), jitted once and run in fixed-size chunks so sequence lengths never
+recompile; the largest deviation from ``keypoints.npy`` is reported where a folder has one. A
+folder without ``contact.npy`` gets the paper's contact rule (``mat.contact_labels``) on its
+pressure and those joints (``derive_contact``); ``prepare`` says per sequence what it derived.
 
-Model-mismatch rule (§2.1): the data's body model is the one ``frappe_synthetic.json`` records
-(name and ``body_model_sha256``). A recorded model other than the one in use, or the built-in
+Model-mismatch rule (docs/data.md): the data's body model is the one ``frappe_synthetic.json``
+records (name and ``body_model_sha256``). A recorded model other than the one in use, or the built-in
 model on data that records none (the real release: its joints come from SMPL), is refused unless
 ``allow_model_mismatch=True``, and then ``index.json`` says ``"model_mismatch": true``.
 
@@ -23,6 +25,7 @@ its ``index.json`` is removed just before the first rename and the new one is wr
 an index never describes other arrays than its own.
 """
 
+import functools
 import json
 import os
 import pathlib
@@ -46,10 +49,19 @@ from ..body import (
   mesh_volume,
 )
 from ..body.builtin import NAME as BUILTIN_NAME
-from .motionpro import NUM_BETAS, find_sequences, read_json_object, read_sequence, split_subjects
+from .motionpro import (
+  CONTACT_JOINTS,
+  NUM_BETAS,
+  SequencePath,
+  detect_layout,
+  find_sequences,
+  read_json_object,
+  read_sequence,
+  split_subjects,
+)
 from .pipeline import FORMAT, VERSION
 
-__all__ = ["FORMAT", "VERSION", "prepare"]
+__all__ = ["FORMAT", "VERSION", "derive_contact", "prepare", "sequences_of"]
 
 _HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) + padded dict
 _OPTIONAL = ("image_features", "frames")
@@ -104,6 +116,35 @@ def _joints_and_rotations(model, theta, transl, *, betas):
 
 
 _volume = jax.jit(mesh_volume)
+
+
+def fit_joints(body_model, seq, *, chunk_frames: int = 256) -> np.ndarray:
+  """``(T, 24, 3)`` world joints of a ``Sequence``'s SMPL fit with ``body_model`` (metres)."""
+  joints, _ = map_frames(
+    _joints_and_rotations, body_model, seq.theta, seq.transl, chunk=chunk_frames, betas=seq.betas
+  )
+  return joints
+
+
+@functools.partial(jax.jit, static_argnames="geometry")
+def _contact_rule(_, pressure, joints, *, geometry):
+  return mat.contact_labels(pressure, joints[:, list(CONTACT_JOINTS)], geometry)
+
+
+def derive_contact(pressure, joints, geometry, *, chunk_frames: int = 256) -> np.ndarray:
+  """The paper's contact labels of a sequence: ``mat.contact_labels`` on its readings and joints.
+
+  Args:
+    pressure: ``(T, H, W)`` raw readings.
+    joints: ``(T, 24, 3)`` world joints in metres (the body model's, e.g. of the SMPL fit).
+    geometry: the mat geometry (a ``MatGeometry``).
+    chunk_frames: frames per jitted call (one compile for any length).
+
+  Returns:
+    ``(T, 10)`` float32 0/1 labels in ``CONTACT_JOINTS`` order (the release's columns).
+  """
+  labels = map_frames(_contact_rule, None, pressure, joints, chunk=chunk_frames, geometry=geometry)
+  return labels.astype(np.float32)
 
 
 def _chordal_mean(rot_sum: np.ndarray, count: float) -> np.ndarray:
@@ -162,10 +203,12 @@ def prepare(
   *,
   body_model: BodyModel,
   geometry=None,
+  layout: str = "auto",
   repair: str | None = None,
   allow_model_mismatch: bool = False,
   val_every: int = 6,
   chunk_frames: int = 256,
+  out=print,
 ) -> dict:
   """Convert the raw dataset under ``root`` into the prepared form in ``out_dir``.
 
@@ -176,15 +219,21 @@ def prepare(
     body_model: the body model in use; ground-truth joints are recomputed with it.
     geometry: the mat geometry (preset name, ``MatGeometry`` or dict); None takes the geometry
       ``frappe_synthetic.json`` records, else ``mat.DEFAULT_GEOMETRY``.
-    repair: None or ``"duplicate-first"`` (see ``read_sequence``).
+    layout: which path level is the participant (``sequences_of``): ``"auto"`` (decided from the
+      names; printed), ``"subject/date/motion"`` or ``"date/subject/motion"``.
+    repair: None, ``"drop-last"`` or ``"duplicate-first"`` (see ``read_sequence``).
     allow_model_mismatch: prepare even when the data's body model is not ``body_model``.
     val_every: every ``val_every``-th participant is a validation subject (``split_subjects``).
     chunk_frames: frames per jitted body-model call (one compile for any sequence length).
+    out: where the layout decision and the per-sequence derived files are printed.
 
   Returns:
     A summary: ``frames``, ``sequences``, ``train_sequences``, ``val_sequences``,
     ``train_frames``, ``val_frames``, ``max_keypoint_deviation_m`` and ``worst_sequence`` (where
-    it occurs), ``model_mismatch``, ``synthetic``, ``out_dir``, ``seconds``.
+    it occurs; None without any ``keypoints.npy``), ``layout``, ``derived`` (sequence name ->
+    the files derived for it, e.g. ``["contact.npy"]``), ``unchecked`` (the sequences without a
+    ``keypoints.npy`` to cross-check), ``model_mismatch``, ``synthetic``, ``out_dir``,
+    ``seconds``.
 
   Raises:
     ValueError: no sequence under ``root``, a body-model mismatch without
@@ -198,19 +247,19 @@ def prepare(
     raise ValueError(f"body_model has {body_model.num_betas} betas; the data carry {NUM_BETAS}")
   if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
     raise ValueError(f"chunk_frames must be a positive int, got {chunk_frames!r}")
-  root, out = pathlib.Path(root), pathlib.Path(out_dir)
-  sequences = find_sequences(root)
-  if not sequences:
-    raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
+  root, out_path = pathlib.Path(root), pathlib.Path(out_dir)
   meta = _read_meta(root)
+  sequences, layout, why = sequences_of(root, layout, synthetic=meta is not None)
+  out(f"layout {layout}: {why}")
   geometry = _resolve_geometry(root, meta, geometry)
   used = {"name": body_model.name, "sha256": body_model_sha256(body_model)}
   mismatch = _check_model(root, meta, used, allow_model_mismatch)
   split = split_subjects([s.subject for s in sequences], val_every)
 
-  out.mkdir(parents=True, exist_ok=True)
-  tmp = pathlib.Path(tempfile.mkdtemp(prefix=".prepare-", dir=out))
+  out_path.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=".prepare-", dir=out_path))
   writer = _DatasetWriter(tmp, geometry)
+  derived = {}
   try:
     for path in sequences:
       seq = read_sequence(path, geometry=geometry, repair=repair)
@@ -222,6 +271,11 @@ def prepare(
         chunk=chunk_frames,
         betas=seq.betas,
       )
+      derived[path.name] = []
+      if seq.contact is None:
+        seq.contact = derive_contact(seq.pressure, joints, geometry, chunk_frames=chunk_frames)
+        derived[path.name].append("contact.npy")
+        out(f"  {path.name}: contact.npy derived (mat.contact_labels on pressure and joints)")
       writer.add(seq, joints, rot, split[path.subject], body_model)
     index = writer.finish(
       {
@@ -234,7 +288,7 @@ def prepare(
         "source": os.path.abspath(root),
       }
     )
-    _commit(tmp, out, index)
+    _commit(tmp, out_path, index)
   finally:
     writer.close()
     shutil.rmtree(tmp, ignore_errors=True)
@@ -245,13 +299,43 @@ def prepare(
     "val_sequences": writer.sequence_count("val"),
     "train_frames": writer.train_frames,
     "val_frames": index["num_frames"] - writer.train_frames,
-    "max_keypoint_deviation_m": writer.worst[0],
+    "max_keypoint_deviation_m": index["max_keypoint_deviation_m"],
     "worst_sequence": writer.worst[1],
+    "layout": layout,
+    "derived": derived,
+    "unchecked": writer.unchecked,
     "model_mismatch": mismatch,
     "synthetic": meta is not None,
-    "out_dir": str(out),
+    "out_dir": str(out_path),
     "seconds": time.perf_counter() - start,
   }
+
+
+def sequences_of(root, layout: str = "auto", *, synthetic: bool = False):
+  """The sequences under ``root`` named by ``layout``: ``(sequences, layout, why)``.
+
+  ``"auto"`` decides with ``detect_layout`` from the names, except on the generator's data
+  (``synthetic``: ``frappe_synthetic.json`` exists), which is ``<subject>/synth/<motion>`` by
+  construction.
+
+  Raises:
+    ValueError: no sequence under ``root``, or a layout ``find_sequences`` refuses.
+  """
+  if layout == "auto":
+    found = find_sequences(root, "subject/date/motion")
+    if synthetic:
+      layout, why = "subject/date/motion", "the generator's <subject>/synth/<motion> tree"
+    else:
+      try:
+        layout, why = detect_layout([s.name for s in found])
+      except ValueError as e:
+        raise ValueError(f"{root}: {e}") from None
+    found = [SequencePath.from_parts(s.path, s.name.split("/"), layout) for s in found]
+  else:
+    found, why = find_sequences(root, layout), "as configured"
+  if not found:
+    raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
+  return found, layout, why
 
 
 def _resolve_geometry(root: pathlib.Path, meta: dict | None, geometry) -> mat.MatGeometry:
@@ -283,7 +367,8 @@ class _DatasetWriter:
     self.per_seq = {"betas": [], "mass": [], "cam_R": [], "cam_T": []}
     self.records = []
     self.rot_sum, self.transl_sum, self.train_frames = np.zeros((24, 3, 3)), np.zeros(3), 0
-    self.worst = (-1.0, None)  # the largest deviation from keypoints.npy, and where
+    self.worst = (None, None)  # the largest deviation from keypoints.npy, and where
+    self.unchecked = []  # sequences without keypoints.npy
     self.first = None
 
   def add(self, seq, joints, rot, split: str, body_model) -> None:
@@ -293,10 +378,13 @@ class _DatasetWriter:
       self.rot_sum += rot.sum(0, dtype=np.float64)
       self.transl_sum += seq.transl.sum(0, dtype=np.float64)
       self.train_frames += n
-    nk = 24 if seq.keypoints.shape[1] >= 24 else 22
-    deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
-    if deviation > self.worst[0]:
-      self.worst = (deviation, seq.path.name)
+    if seq.keypoints is None:
+      self.unchecked.append(seq.path.name)
+    else:
+      nk = 24 if seq.keypoints.shape[1] >= 24 else 22
+      deviation = float(np.linalg.norm(joints[:, :nk] - seq.keypoints[:, :nk], axis=-1).max())
+      if self.worst[0] is None or deviation > self.worst[0]:
+        self.worst = (deviation, seq.path.name)
     for key, block in (
       ("pressure", seq.pressure),
       ("theta", seq.theta),

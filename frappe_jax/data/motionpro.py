@@ -1,13 +1,15 @@
-"""Reader of the MotionPRO release layout (DESIGN.md §2.1) and of what the generator adds (§2.2).
+"""Reader of the MotionPRO release layout and of what the generator adds (docs/data.md).
 
-One folder per sequence, ``<root>/<subject>/<date>/<motion>/``, 30 Hz:
+One folder per sequence, three levels below the dataset root, ``<subject>/<date>/<motion>/`` or
+``<date>/<subject>/<motion>/`` (the layout: ``find_sequences``), 30 Hz:
 
 - ``pressure.npz``: key ``pressure``, ``(T, H, W)`` readings 0..255 (raw, not divided by 255);
 - ``smpl.npy``: a pickled dict ``betas (>=10,)``, ``body_pose (T, 69)``, ``global_orient (T, 3)``,
   ``transl (T, 3)`` (world frame, metres, axis-angle), read by the restricted unpickler;
-- ``keypoints.npy``: ``(T, >=22, 3)`` joints in metres, world frame (only cross-checked);
-- ``contact.npy``: ``(T, K)`` 0/1 labels of any bool/int/float dtype, ``K = 10`` in
-  ``CONTACT_JOINTS`` order or ``K = 24`` (sliced to those 10); any other ``K`` is an error;
+- optional ``keypoints.npy``: ``(T, >=22, 3)`` joints in metres, world frame (only cross-checked);
+- optional ``contact.npy``: ``(T, K)`` 0/1 labels of any bool/int/float dtype, ``K = 10`` in
+  ``CONTACT_JOINTS`` order or ``K = 24`` (sliced to those 10); any other ``K`` is an error (when
+  absent, ``prepare`` derives the labels with the paper's rule);
 - ``feature_hrnet.pth`` (a torch tensor, read without torch) or ``feature_hrnet.npy``: ``(T, F)``
   per-frame image features; the ``.pth`` is read when both exist (it is the release's file);
 - optional ``frames.npy`` ``(T, h, w)`` uint8, ``camera.json`` (the default frontal camera when
@@ -17,18 +19,22 @@ Every file is untrusted: only regular files are read (a FIFO would block forever
 only arrays and containers, array headers must fit the bytes their file holds before anything is
 allocated, and every array is checked for dtype, shape, frame count and finiteness, with errors that
 name the file and the field. Frame counts: ``smpl.npy`` one frame shorter than ``pressure.npz`` is
-the release's known off-by-one; it is an error naming both files unless
-``repair="duplicate-first"``, the published fix, duplicates frame 0 of every stream derived from the
-SMPL fit (``smpl.npy``, ``keypoints.npy``, ``contact.npy``) that is one frame short. Any other
-mismatch is an error.
+the release's known off-by-one; it is an error naming both files unless a ``repair`` says how to
+pair the streams: ``"drop-last"`` pairs pressure frame ``f`` with pose frame ``f`` and drops the
+last pressure frame (what the release's training reader does), ``"duplicate-first"`` duplicates
+frame 0 of every stream derived from the SMPL fit (what the release's contact-label script does),
+so pressure frame ``f`` is paired with pose frame ``f - 1``. Any other mismatch is an error.
 
-Split (``split_subjects``): 5 : 1 by participant, so no (participant, motion) pair is in both sets.
+Split (``split_subjects``): 5 : 1 by participant, so no (participant, motion) pair is in both sets;
+the participant is the path level the layout names, so a participant recorded on several dates is
+never in both sets.
 """
 
 import dataclasses
 import json
 import os
 import pathlib
+import re
 import warnings
 
 import numpy as np
@@ -39,19 +45,28 @@ from ..render.camera import Camera, camera_from_json, default_camera
 
 __all__ = [
   "CONTACT_JOINTS",
+  "LAYOUTS",
   "REPAIRS",
+  "Recording",
   "Sequence",
   "SequencePath",
+  "detect_layout",
   "find_sequences",
+  "read_recording",
   "read_sequence",
   "split_subjects",
 ]
 
-# DESIGN.md §1: left/right hip, knee, ankle, foot, wrist; the columns of a 10-column contact.npy.
+# Left/right hip, knee, ankle, foot, wrist (docs/conventions.md); the columns of a 10-column
+# contact.npy.
 CONTACT_JOINTS = body.CONTACT_JOINTS
 NUM_BETAS = 10
-REPAIRS = (None, "duplicate-first")
+REPAIRS = (None, "drop-last", "duplicate-first")
+# "auto" decides from the names (detect_layout); the others name the three path levels.
+LAYOUTS = ("auto", "subject/date/motion", "date/subject/motion")
 _SMPL_KEYS = ("betas", "body_pose", "global_orient", "transl")
+# A folder name that is a date: 4 to 8 digits (0729, 20240729), or YYYY-MM-DD / YYYY_MM_DD.
+_DATE_NAME = re.compile(r"\d{4,8}|\d{4}([-_])\d{2}\1\d{2}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,9 +76,10 @@ class SequencePath:
   Attributes:
     path: the sequence folder.
     name: its path relative to the dataset root, ``/``-separated (``"S01/20240101/walk"``).
-    subject, date, motion: the first, middle and last components of ``name`` (``date`` is the
-      middle components joined by ``/``, empty for a two-level layout; a folder at the root
-      itself is named after the root folder).
+    subject, date, motion: the participant, date and motion levels of ``name`` by the layout:
+      ``subject/date/motion`` takes the first component as the participant, ``date/subject/motion``
+      the second; the motion is the last component and the date the remaining middle ones joined
+      by ``/`` (empty for a two-level tree; a folder at the root itself is named after the root).
   """
 
   path: pathlib.Path
@@ -73,14 +89,21 @@ class SequencePath:
   motion: str
 
   @classmethod
-  def from_parts(cls, path, parts) -> "SequencePath":
+  def from_parts(cls, path, parts, layout: str = "subject/date/motion") -> "SequencePath":
     parts = tuple(parts)
+    if layout == "date/subject/motion":
+      if len(parts) < 3:
+        raise ValueError(
+          f"{path}: layout 'date/subject/motion' needs <date>/<subject>/<motion> folders, but "
+          f"this one is {'/'.join(parts)!r}"
+        )
+      subject, date = parts[1], "/".join((parts[0], *parts[2:-1]))
+    elif layout == "subject/date/motion":
+      subject, date = parts[0], "/".join(parts[1:-1])
+    else:
+      raise ValueError(f"layout must be one of {LAYOUTS[1:]}, got {layout!r}")
     return cls(
-      path=pathlib.Path(path),
-      name="/".join(parts),
-      subject=parts[0],
-      date="/".join(parts[1:-1]),
-      motion=parts[-1],
+      path=pathlib.Path(path), name="/".join(parts), subject=subject, date=date, motion=parts[-1]
     )
 
 
@@ -94,13 +117,16 @@ class Sequence:
     betas: ``(10,)`` float32 shape coefficients.
     theta: ``(T, 24, 3)`` float32 axis-angle, joint 0 = ``global_orient``.
     transl: ``(T, 3)`` float32 translation (world pelvis = ``J_0(betas) + transl``).
-    keypoints: ``(T, J, 3)`` float32 joints from ``keypoints.npy``, ``J >= 22``.
-    contact: ``(T, 10)`` float32 0/1 labels in ``CONTACT_JOINTS`` order.
+    keypoints: ``(T, J, 3)`` float32 joints from ``keypoints.npy``, ``J >= 22``, or None when the
+      folder has none.
+    contact: ``(T, 10)`` float32 0/1 labels in ``CONTACT_JOINTS`` order, or None when the folder
+      has no ``contact.npy``.
     image_features: ``(T, F)`` float32, or None when the folder has no feature file.
     frames: ``(T, h, w)`` uint8 frontal frames, or None.
     camera: from ``camera.json``, else the default frontal camera.
     subject_info: the ``subject.json`` object, or None.
-    repaired: True when ``repair="duplicate-first"`` duplicated frame 0 of a stream.
+    repaired: True when a ``repair`` changed a stream (``"drop-last"`` dropped the last frame,
+      ``"duplicate-first"`` duplicated frame 0).
   """
 
   path: SequencePath
@@ -108,8 +134,8 @@ class Sequence:
   betas: np.ndarray
   theta: np.ndarray
   transl: np.ndarray
-  keypoints: np.ndarray
-  contact: np.ndarray
+  keypoints: np.ndarray | None
+  contact: np.ndarray | None
   image_features: np.ndarray | None
   frames: np.ndarray | None
   camera: Camera
@@ -124,7 +150,7 @@ class Sequence:
 # --------------------------------------------------------------------------- discovery
 
 
-def find_sequences(root) -> list[SequencePath]:
+def find_sequences(root, layout: str = "auto") -> list[SequencePath]:
   """Every folder under ``root`` (``root`` included) that holds a ``pressure.npz``.
 
   Sorted by relative path, so the order is the same on every machine; hidden folders are skipped.
@@ -132,9 +158,18 @@ def find_sequences(root) -> list[SequencePath]:
   their path under ``root``; a folder reached a second time (a link loop, or a second link to the
   same folder) is skipped with a warning, so no sequence is found twice.
 
+  Args:
+    root: the dataset root.
+    layout: which path level is the participant: ``"subject/date/motion"``,
+      ``"date/subject/motion"`` (the authors' scripts point at ``MotionPRO/0729/csy/``), or
+      ``"auto"``: decided from the names by ``detect_layout``.
+
   Raises:
-    ValueError: ``root`` is not a directory.
+    ValueError: ``root`` is not a directory, an unknown ``layout``, a tree ``"auto"`` cannot
+      decide (the message names the choices), or a folder too shallow for the layout.
   """
+  if layout not in LAYOUTS:
+    raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
   root = pathlib.Path(root)
   if not root.is_dir():
     raise ValueError(f"{root}: dataset root is not a directory")
@@ -152,8 +187,64 @@ def find_sequences(root) -> list[SequencePath]:
     dirs[:] = sorted(d for d in dirs if not d.startswith("."))
     if "pressure.npz" in files:
       rel = pathlib.Path(folder).relative_to(root).parts
-      found.append(SequencePath.from_parts(folder, rel or (root.resolve().name,)))
-  return sorted(found, key=lambda s: s.name)
+      found.append((folder, rel or (root.resolve().name,)))
+  if layout == "auto":
+    try:
+      layout = detect_layout(["/".join(parts) for _, parts in found])[0]
+    except ValueError as e:
+      raise ValueError(f"{root}: {e}") from None
+  return sorted(
+    (SequencePath.from_parts(folder, parts, layout) for folder, parts in found),
+    key=lambda s: s.name,
+  )
+
+
+def _examples(names, k=3) -> str:
+  shown = ", ".join(names[:k])
+  return shown + (f", ... ({len(names)} names)" if len(names) > k else "")
+
+
+def detect_layout(names) -> tuple[str, str]:
+  """Which path level is the participant, from the sequences' relative names: ``(layout, why)``.
+
+  Of the first two levels of the sequences at least three levels deep, the one whose names all
+  look like dates (4 to 8 digits such as ``0729`` or ``20240729``, or ``YYYY-MM-DD``) is the date,
+  the other the participant. A tree with no sequence three levels deep has no date level: the
+  first level is the participant.
+
+  Args:
+    names: ``/``-separated paths of the sequences relative to the root (``SequencePath.name``).
+
+  Returns:
+    ``("subject/date/motion" | "date/subject/motion", a sentence saying why)``.
+
+  Raises:
+    ValueError: both levels, or neither, look like dates; the message names both choices.
+  """
+  deep = [n.split("/") for n in names if n.count("/") >= 2]
+  if not deep:
+    return (
+      "subject/date/motion",
+      "no sequence is three levels deep: the first level is the participant",
+    )
+  levels = [sorted({parts[i] for parts in deep}) for i in (0, 1)]
+  dates = [all(_DATE_NAME.fullmatch(n) for n in level) for level in levels]
+  if dates[0] != dates[1]:
+    d = 0 if dates[0] else 1
+    layout = "date/subject/motion" if d == 0 else "subject/date/motion"
+    why = (
+      f"level {d + 1} names are dates ({_examples(levels[d])}), level {2 - d} names are the "
+      f"participants ({_examples(levels[1 - d])})"
+    )
+    return layout, why
+  both = (
+    "both look like dates" if dates[0] else "neither looks like dates (4-8 digits or YYYY-MM-DD)"
+  )
+  raise ValueError(
+    f"cannot tell which path level is the participant: level 1 ({_examples(levels[0])}) and "
+    f"level 2 ({_examples(levels[1])}) {both}; choose layout 'subject/date/motion' or "
+    "'date/subject/motion' (config data.layout, --layout)"
+  )
 
 
 def split_subjects(subjects, val_every: int = 6) -> dict[str, str]:
@@ -237,18 +328,7 @@ def _read_smpl(path: pathlib.Path) -> dict:
     )
   src = str(path)
   a = {k: _numeric(src, k, data[k]).astype(np.float32) for k in _SMPL_KEYS}
-  betas = a["betas"]
-  if betas.ndim == 2 and betas.shape[0] == 1:
-    betas = betas[0]
-  if betas.ndim != 1 or betas.shape[0] < NUM_BETAS:
-    raise _shape_error(src, "betas", a["betas"].shape, f"({NUM_BETAS},) or longer")
-  if betas.shape[0] > NUM_BETAS:
-    warnings.warn(
-      f"{path}: field 'betas' holds {betas.shape[0]} shape coefficients; keeping the first "
-      f"{NUM_BETAS}",
-      stacklevel=3,
-    )
-    betas = betas[:NUM_BETAS]
+  betas = _betas(src, a["betas"])
   body_pose, orient, transl = a["body_pose"], a["global_orient"], a["transl"]
   if body_pose.ndim == 3 and body_pose.shape[1:] == (23, 3):
     body_pose = body_pose.reshape(-1, 69)
@@ -263,6 +343,22 @@ def _read_smpl(path: pathlib.Path) -> dict:
     raise _shape_error(src, "transl", transl.shape, f"({n}, 3) like body_pose")
   theta = np.concatenate([orient[:, None], body_pose.reshape(n, 23, 3)], axis=1)
   return {"betas": betas, "theta": theta, "transl": transl}
+
+
+def _betas(source: str, value) -> np.ndarray:
+  """``(10,)`` float32 from ``(>= 10,)`` or ``(1, >= 10)`` betas (longer ones warn and are cut)."""
+  a = _numeric(source, "betas", value).astype(np.float32)
+  betas = a[0] if a.ndim == 2 and a.shape[0] == 1 else a
+  if betas.ndim != 1 or betas.shape[0] < NUM_BETAS:
+    raise _shape_error(source, "betas", a.shape, f"({NUM_BETAS},) or longer")
+  if betas.shape[0] > NUM_BETAS:
+    warnings.warn(
+      f"{source}: field 'betas' holds {betas.shape[0]} shape coefficients; keeping the first "
+      f"{NUM_BETAS}",
+      stacklevel=4,
+    )
+    betas = betas[:NUM_BETAS]
+  return betas
 
 
 def _read_keypoints(path: pathlib.Path) -> np.ndarray:
@@ -362,12 +458,19 @@ def _as_sequence_path(path) -> SequencePath:
 def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
   """Read and validate one sequence folder.
 
+  ``pressure.npz`` and ``smpl.npy`` are required; ``keypoints.npy`` and ``contact.npy`` are read
+  when present (None otherwise: ``prepare`` derives the labels), like the features, frames,
+  camera and subject files.
+
   Args:
     path: a ``SequencePath`` from ``find_sequences``, or the folder (then named by its last three
       path components, subject / date / motion).
     geometry: the mat geometry (preset name, ``MatGeometry`` or dict) the frames must fit.
-    repair: None, or ``"duplicate-first"``: when ``smpl.npy`` has one frame fewer than
-      ``pressure.npz``, duplicate frame 0 of the SMPL-derived streams (the published fix).
+    repair: when ``smpl.npy`` has one frame fewer than ``pressure.npz``: None (an error),
+      ``"drop-last"`` (pressure frame ``f`` with pose frame ``f``, the last frame of every
+      per-pressure-frame stream dropped: the release's training reader) or ``"duplicate-first"``
+      (frame 0 of every SMPL-derived stream that is one short duplicated: the release's
+      contact-label script).
 
   Returns:
     The ``Sequence``.
@@ -387,48 +490,53 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
   folder = seq.path
   if not folder.is_dir():
     raise ValueError(f"{folder}: sequence folder does not exist")
-  for name in ("pressure.npz", "smpl.npy", "keypoints.npy", "contact.npy"):
+  for name in ("pressure.npz", "smpl.npy"):
     if not _present(folder / name):
       raise ValueError(f"{folder / name}: missing (every sequence folder needs it)")
   pressure = _read_pressure(folder / "pressure.npz", geometry)
   n = pressure.shape[0]
   smpl = _read_smpl(folder / "smpl.npy")
-  keypoints = _read_keypoints(folder / "keypoints.npy")
-  contact = _read_contact(folder / "contact.npy")
-  repaired = False
+  keypoints = contact = None
+  if _present(folder / "keypoints.npy"):
+    keypoints = _read_keypoints(folder / "keypoints.npy")
+  if _present(folder / "contact.npy"):
+    contact = _read_contact(folder / "contact.npy")
+  # drop-last keeps n - 1 frames of every stream when the fit is one frame short.
+  drop = repair == "drop-last" and smpl["theta"].shape[0] == n - 1
+  keep = n - 1 if drop else n
+  repaired = drop
 
   def frames_of(file: str, array: np.ndarray, smpl_derived: bool) -> np.ndarray:
     nonlocal repaired
-    if array.shape[0] == n:
+    m = array.shape[0]
+    if m == keep:
       return array
-    where = f"{folder / file} has {array.shape[0]} frames but {folder / 'pressure.npz'} has {n}"
-    if array.shape[0] == n - 1 and smpl_derived:
+    if drop and m == n:
+      return array[:keep]
+    where = f"{folder / file} has {m} frames but {folder / 'pressure.npz'} has {n}"
+    if m == n - 1 and smpl_derived:
       if repair == "duplicate-first":
         repaired = True
         return np.concatenate([array[:1], array], axis=0)
-      raise ValueError(
-        f"{where}: the release's known off-by-one; pass repair='duplicate-first' "
-        "(--repair=duplicate-first) to duplicate frame 0, the published fix"
-      )
+      if repair is None:
+        raise ValueError(
+          f"{where}: the release's known off-by-one; pass repair='drop-last' "
+          "(--repair=drop-last: pressure frame f with pose frame f, the last pressure frame "
+          "dropped, as the release's training reader pairs them) or repair='duplicate-first' "
+          "(--repair=duplicate-first: pose frame 0 duplicated, as the release's contact-label "
+          "script does)"
+        )
+      raise ValueError(f"{where}: repair='drop-last' applies when smpl.npy is one frame short")
     raise ValueError(f"{where}; every stream needs one row per pressure frame")
 
+  pressure = frames_of("pressure.npz", pressure, False)
   theta = frames_of("smpl.npy", smpl["theta"], True)
   transl = frames_of("smpl.npy", smpl["transl"], True)
-  keypoints = frames_of("keypoints.npy", keypoints, True)
-  contact = frames_of("contact.npy", contact, True)
-  features, feature_path = _read_features(folder)
-  if features is not None:
-    features = frames_of(feature_path.name, features, False)
-  frames = None
-  if _present(folder / "frames.npy"):
-    frames = frames_of("frames.npy", _read_frames(folder / "frames.npy"), False)
-  if _present(folder / "camera.json"):
-    camera = camera_from_json(folder / "camera.json")
-  else:
-    camera = default_camera()
-  subject_info = None
-  if _present(folder / "subject.json"):
-    subject_info = _read_subject(folder / "subject.json")
+  if keypoints is not None:
+    keypoints = frames_of("keypoints.npy", keypoints, True)
+  if contact is not None:
+    contact = frames_of("contact.npy", contact, True)
+  features, _, frames, camera, subject_info = _read_side_streams(folder, frames_of)
   return Sequence(
     path=seq,
     pressure=pressure,
@@ -442,4 +550,111 @@ def read_sequence(path, *, geometry, repair: str | None = None) -> Sequence:
     camera=camera,
     subject_info=subject_info,
     repaired=repaired,
+  )
+
+
+def _read_side_streams(folder: pathlib.Path, frames_of):
+  """``(features, feature file, frames, camera, subject_info)`` of a folder.
+
+  ``frames_of(file, array, False)`` checks (and aligns) a per-frame stream against the pressure.
+  """
+  features, feature_path = _read_features(folder)
+  if features is not None:
+    features = frames_of(feature_path.name, features, False)
+  frames = None
+  if _present(folder / "frames.npy"):
+    frames = frames_of("frames.npy", _read_frames(folder / "frames.npy"), False)
+  if _present(folder / "camera.json"):
+    camera = camera_from_json(folder / "camera.json")
+  else:
+    camera = default_camera()
+  subject_info = None
+  if _present(folder / "subject.json"):
+    subject_info = _read_subject(folder / "subject.json")
+  return features, feature_path, frames, camera, subject_info
+
+
+@dataclasses.dataclass
+class Recording:
+  """The inputs of one sequence folder for prediction: no ground truth needed.
+
+  Attributes:
+    path: where it was read from.
+    pressure: ``(T, H, W)`` uint8 raw readings.
+    image_features: ``(T, F)`` float32, or None.
+    feature_file: the file ``image_features`` came from, or None.
+    frames: ``(T, h, w)`` uint8, or None.
+    camera: from ``camera.json``, else the default frontal camera.
+    betas: ``(10,)`` float32 from ``subject.json``'s ``betas``, else ``smpl.npy``'s, else None.
+    betas_file: the file the betas came from, or None.
+  """
+
+  path: SequencePath
+  pressure: np.ndarray
+  image_features: np.ndarray | None
+  feature_file: pathlib.Path | None
+  frames: np.ndarray | None
+  camera: Camera
+  betas: np.ndarray | None
+  betas_file: pathlib.Path | None
+
+  @property
+  def num_frames(self) -> int:
+    return self.pressure.shape[0]
+
+
+def read_recording(path, *, geometry) -> Recording:
+  """Read the inputs of a sequence folder that may hold only ``pressure.npz``.
+
+  Image features (``feature_hrnet.pth`` / ``.npy``), ``frames.npy`` and ``camera.json`` are read
+  when present and must have one row per pressure frame; the subject's betas come from
+  ``subject.json`` (field ``betas``) or, failing that, ``smpl.npy`` (its other fields are not
+  needed and not read into the result).
+
+  Args:
+    path: a ``SequencePath`` or the folder.
+    geometry: the mat geometry the frames must fit.
+
+  Raises:
+    ValueError: naming the file and the field, as ``read_sequence``: a missing or malformed
+      ``pressure.npz``, readings that are not integers in 0..255 (NaN, negative), frames of another
+      shape than the geometry's, streams of another length.
+  """
+  seq = _as_sequence_path(path)
+  folder = seq.path
+  if not folder.is_dir():
+    raise ValueError(f"{folder}: sequence folder does not exist")
+  if not _present(folder / "pressure.npz"):
+    raise ValueError(f"{folder / 'pressure.npz'}: missing (every sequence folder needs it)")
+  pressure = _read_pressure(folder / "pressure.npz", geometry)
+  n = pressure.shape[0]
+
+  def frames_of(file: str, array: np.ndarray, _smpl_derived: bool) -> np.ndarray:
+    if array.shape[0] != n:
+      raise ValueError(
+        f"{folder / file} has {array.shape[0]} frames but {folder / 'pressure.npz'} has {n}; "
+        "every stream needs one row per pressure frame"
+      )
+    return array
+
+  features, feature_file, frames, camera, subject_info = _read_side_streams(folder, frames_of)
+  betas = betas_file = None
+  if subject_info is not None and "betas" in subject_info:
+    betas_file = folder / "subject.json"
+    betas = _betas(str(betas_file), subject_info["betas"])
+  elif _present(folder / "smpl.npy"):
+    betas_file = folder / "smpl.npy"
+    data = load_pickled_npy(betas_file)
+    if not isinstance(data, dict) or "betas" not in data:
+      raise ValueError(f"{betas_file}: expected a pickled dict with key 'betas'")
+    betas = _betas(str(betas_file), data["betas"])
+  return Recording(
+    path=seq,
+    pressure=pressure,
+    image_features=features,
+    feature_file=feature_file,
+    frames=frames,
+    camera=camera,
+    betas=betas,
+    betas_file=betas_file,
   )

@@ -124,8 +124,15 @@ def centered_geometry(
 # from y = 1.099; with our rows along +y that is both flips and the corner y = 1.099 - 110 s.
 _CODE_HEAD_CELL = (0.494 / 37 + 1.422 / 110) / 2
 
+# The authors' first commit, written for (N, 160, 120) frames: cell 2.0 / 160 = 12.5 mm, and after
+# both cv2.flips, flipped cell (row j, col i) at ((i + 1/2) s, -(j + 1/2) s). Undoing the flips, raw
+# cell (r, c) lies at ((119 - c + 1/2) s, -2.0 + (r + 1/2) s): columns reversed, rows along +y from
+# y = -2.0, i.e. flip_h only and the corner (0, -2.0).
 PRESETS = {
   "motionpro_paper": centered_geometry(160, 120, 0.0125, name="motionpro_paper"),
+  "motionpro_code_init": MatGeometry(
+    "motionpro_code_init", 160, 120, 0.0125, origin=(0.0, -2.0), flip_h=True, flip_v=False
+  ),
   "motionpro_code_head": MatGeometry(
     "motionpro_code_head",
     110,

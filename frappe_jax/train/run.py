@@ -59,11 +59,13 @@ def is_prepared(path) -> bool:
   return os.path.isfile(os.path.join(path, "index.json"))
 
 
-def prepare_if_raw(path, workdir, *, body_model, geometry=None, out=print) -> str:
+def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", out=print) -> str:
   """The prepared dataset for ``path``: ``path`` itself when it is one, else the raw
   MotionPRO-layout root prepared into ``<workdir>/prepared`` (prepared once, and reused while it
   was prepared from the same root; another root gets ``<workdir>/prepared-<hash of its path>``,
   so evaluating on other data never reuses the training data).
+
+  ``geometry`` and ``layout`` go to ``prepare`` (``config.data.geometry`` / ``data.layout``).
 
   Returns:
     the prepared dataset's path.
@@ -80,7 +82,7 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, out=print) -> st
     out(f"using {target} (prepared from {source})")
   else:
     out(f"preparing {source} -> {target}")
-    prepare(source, target, body_model=body_model, geometry=geometry)
+    prepare(source, target, body_model=body_model, geometry=geometry, layout=layout, out=out)
   return target
 
 
