@@ -1,15 +1,22 @@
 """``prepare`` (frappe_jax.data.convert): prepared form, split, mean pose, model-mismatch rule."""
 
+import dataclasses
 import json
 import os
 import pathlib
 
 import numpy as np
 import pytest
-from test_motionpro import GEOMETRY, write_sequence  # the raw-layout writer (tests/ is on sys.path)
+from test_motionpro import (  # the raw-layout writer (tests/ is on sys.path)
+  GEOMETRY,
+  fk_joints,
+  write_sequence,
+)
 
+from frappe_jax import mat
 from frappe_jax.body import BODY_DENSITY, body_model_sha256, matrix_to_axis_angle, mesh_volume
-from frappe_jax.data import prepare
+from frappe_jax.data import CONTACT_JOINTS, check_geometry, label_contacts, prepare
+from frappe_jax.data.synthetic import generate_dataset
 
 # (subject, motion, frames, feature file): 7 participants, so the 5 : 1 rule makes P6 validation.
 LAYOUT = [
@@ -211,7 +218,7 @@ def test_body_model_sha256(builtin_model):
 @pytest.fixture
 def small_raw(tmp_path, builtin_model):
   root = tmp_path / "raw"
-  write_sequence(root / "A" / "d" / "m", builtin_model, frames=4, features=None)
+  write_sequence(root / "A" / "20240101" / "m", builtin_model, frames=4, features=None)
   return root
 
 
@@ -304,3 +311,144 @@ def test_npy_header_is_standard(prepared):
     assert f.tell() == 128 and not fortran and dtype == np.float32
   assert shape == (sum(n for _, _, n, _ in LAYOUT), 24, 3)
   assert pathlib.Path(out / "theta.npy").stat().st_size == 128 + 4 * 72 * shape[0]
+
+
+# --------------------------------------------------------------------------- derived files
+
+
+def _rule(w, model):
+  """The paper's contact rule on a written sequence, computed here from its own arrays."""
+  joints = fk_joints(model, w["betas"], w["theta"], w["transl"])
+  labels = mat.contact_labels(w["pressure"], joints[:, list(CONTACT_JOINTS)], GEOMETRY)
+  return np.asarray(labels, np.float64)
+
+
+@pytest.fixture
+def bare_raw(tmp_path, builtin_model):
+  """Two sequences: P1 with every release file, P2 with pressure, smpl and features only."""
+  root = tmp_path / "raw"
+  full = write_sequence(root / "P1" / "d1" / "walk", builtin_model, frames=8, seed=1)
+  bare = write_sequence(root / "P2" / "d1" / "walk", builtin_model, frames=8, seed=2)
+  for name in ("keypoints.npy", "contact.npy"):
+    (root / "P2" / "d1" / "walk" / name).unlink()
+  _synthetic_json(root, builtin_model)
+  return root, full, bare
+
+
+def test_folders_without_keypoints_and_contact_are_prepared(bare_raw, tmp_path, builtin_model):
+  root, full, bare = bare_raw
+  lines = []
+  summary = prepare(root, tmp_path / "out", body_model=builtin_model, out=lines.append)
+  assert summary["derived"] == {"P1/d1/walk": [], "P2/d1/walk": ["contact.npy"]}
+  assert summary["unchecked"] == ["P2/d1/walk"] and summary["layout"] == "subject/date/motion"
+  assert lines[0].startswith("layout subject/date/motion: the generator's")
+  assert any(line.strip().startswith("P2/d1/walk: contact.npy derived") for line in lines)
+  contact = np.load(tmp_path / "out" / "contact.npy")
+  want = _rule(bare, builtin_model)
+  assert 0 < want.sum() < want.size  # the rule fires on some joints and frames, not all
+  np.testing.assert_array_equal(contact[8:], want)
+  np.testing.assert_array_equal(contact[:8], full["contact"])  # P1's own file
+  assert summary["max_keypoint_deviation_m"] < 1e-5 and summary["worst_sequence"] == "P1/d1/walk"
+
+
+def test_label_contacts_writes_the_release_file_and_keeps_existing_ones(bare_raw, builtin_model):
+  root, full, bare = bare_raw
+  lines = []
+  result = label_contacts(root, body_model=builtin_model, out=lines.append)
+  assert result == {"written": ["P2/d1/walk"], "kept": ["P1/d1/walk"]}
+  assert "P1/d1/walk: contact.npy kept (pass --force" in lines[0]
+  written = np.load(root / "P2" / "d1" / "walk" / "contact.npy")
+  assert written.dtype == np.float64 and written.shape == (8, 10)
+  np.testing.assert_array_equal(written, _rule(bare, builtin_model))
+  np.testing.assert_array_equal(
+    np.load(root / "P1" / "d1" / "walk" / "contact.npy"), full["contact"]
+  )
+  result = label_contacts(root, body_model=builtin_model, force=True, out=lambda _: None)
+  assert result["written"] == ["P1/d1/walk", "P2/d1/walk"]
+  np.testing.assert_array_equal(
+    np.load(root / "P1" / "d1" / "walk" / "contact.npy"), _rule(full, builtin_model)
+  )
+  assert not [p for p in root.rglob("*") if p.name.startswith(".")]  # no temporary file left
+  (root / "frappe_synthetic.json").unlink()
+  with pytest.raises(ValueError, match="body-model mismatch"):
+    label_contacts(root, body_model=builtin_model, geometry=GEOMETRY)
+
+
+def test_prepare_finds_the_participant_on_a_date_first_tree(tmp_path, builtin_model):
+  """The release as the authors' config points at it: csy recorded on two dates stays one
+  participant (the validation one of two), lj the other."""
+  root = tmp_path / "raw"
+  for i, parts in enumerate(
+    (("0729", "csy", "walk"), ("0801", "csy", "run"), ("0729", "lj", "walk"))
+  ):
+    write_sequence(root.joinpath(*parts), builtin_model, frames=4, seed=i, features=None)
+  lines = []
+  kwargs = dict(body_model=builtin_model, geometry=GEOMETRY, allow_model_mismatch=True)
+  summary = prepare(root, tmp_path / "out", out=lines.append, **kwargs)
+  assert summary["layout"] == "date/subject/motion"
+  assert lines[0] == (
+    "layout date/subject/motion: level 1 names are dates (0729, 0801), level 2 names are the "
+    "participants (csy, lj)"
+  )
+  index = json.loads((tmp_path / "out" / "index.json").read_text())
+  got = [(s["name"], s["subject"], s["split"]) for s in index["sequences"]]
+  assert got == [
+    ("0729/csy/walk", "csy", "train"),
+    ("0729/lj/walk", "lj", "val"),
+    ("0801/csy/run", "csy", "train"),
+  ]
+  summary = prepare(
+    root, tmp_path / "out", layout="subject/date/motion", out=lines.append, **kwargs
+  )
+  assert lines[-1] == "layout subject/date/motion: as configured"
+  (root / "lab" / "x" / "y").mkdir(parents=True)  # a non-date name on the date level
+  write_sequence(root / "lab" / "x" / "y", builtin_model, frames=4, features=None)
+  with pytest.raises(ValueError, match=r"raw: cannot tell which path level is the participant"):
+    prepare(root, tmp_path / "out", **kwargs)
+
+
+def test_code_init_preset_places_cells_as_the_first_commit():
+  """The authors' first commit: after both flips, cell (row j, col i) of a 160 x 120 frame lies
+  at ((i + 1/2) s, -(j + 1/2) s) with s = 2.0 / 160; raw cell (r, c) is flipped cell
+  (159 - r, 119 - c)."""
+  g = mat.get_geometry("motionpro_code_init")
+  s = 2.0 / 160
+  centres = np.asarray(mat.cell_centers(g), np.float64)
+  for r, c in ((0, 0), (159, 119), (10, 100), (80, 3)):
+    j, i = 159 - r, 119 - c
+    np.testing.assert_allclose(centres[r, c], [(i + 0.5) * s, -(j + 0.5) * s, 0.0], atol=1e-6)
+  assert g.bounds == pytest.approx((0.0, -2.0, 1.5, 0.0))
+
+
+def test_check_geometry_picks_the_placement_the_data_were_made_with(tmp_path, builtin_model):
+  """SYNTHETIC walking and marching on a mat placed like the first commit's (corner (0, -2),
+  columns reversed): the placement itself fits at least 2.5 times better than its mirrors and the
+  centred mat."""
+  placed = mat.MatGeometry("placed", 32, 24, 0.0625, origin=(0.0, -2.0), flip_h=True)
+  generate_dataset(
+    tmp_path / "raw",
+    num_subjects=1,
+    seconds=2.0,
+    motions=["walk", "march"],
+    geometry=placed,
+    body_model=builtin_model,
+    frames=False,
+    features=False,
+  )
+  candidates = [
+    dataclasses.replace(placed, name="unflipped", flip_h=False),
+    mat.centered_geometry(32, 24, 0.0625, name="centred"),
+    placed,
+    dataclasses.replace(placed, name="both_flips", flip_v=True),
+  ]
+  lines = []
+  result = check_geometry(tmp_path / "raw", candidates, body_model=builtin_model, out=lines.append)
+  assert list(result) == ["unflipped", "centred", "placed", "both_flips"]
+  right = result["placed"]
+  assert right["median_m"] < 0.05 and right["on_mat"] == 1.0 and right["count"] > 100
+  for name in ("unflipped", "centred", "both_flips"):
+    assert result[name]["median_m"] > 2.5 * right["median_m"], (name, result)
+    assert result[name]["load_to_joint_m"] > 1.5 * right["load_to_joint_m"], (name, result)
+  assert lines[-1].startswith("best fit: placed")
+  with pytest.raises(ValueError, match="share one frame shape"):
+    check_geometry(tmp_path / "raw", [placed, GEOMETRY], body_model=builtin_model)
