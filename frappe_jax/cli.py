@@ -12,11 +12,14 @@ Subcommands:
   check-geometry which mat placement fits a dataset's SMPL fits (median foot-to-load distance)
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
   humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
+  predict        a trained run on recordings without ground truth: pred_smpl.npz (+ animations)
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 """
 
 import argparse
+import json
+import pathlib
 import sys
 import time
 
@@ -24,6 +27,7 @@ from frappe_jax import _env
 
 _env.apply_speed_settings()
 
+import numpy as np  # noqa: E402
 
 from frappe_jax import body, data, mat, train, vision  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
@@ -243,6 +247,43 @@ def _repair_argument(p) -> None:
   )
 
 
+def parse_betas(text):
+  """``--betas``: up to 10 comma-separated numbers, or a .npy / .json file holding them."""
+  if text is None:
+    return None
+  if text.endswith((".npy", ".json")):
+    if text.endswith(".json"):
+      values = json.loads(pathlib.Path(text).read_text(encoding="utf-8"))
+    else:
+      values = np.load(text, allow_pickle=False)
+  else:
+    try:
+      values = [float(v) for v in text.split(",")]
+    except ValueError:
+      raise ValueError(
+        f"--betas must be up to 10 comma-separated numbers or a .npy / .json file, got {text!r}"
+      ) from None
+  return values
+
+
+def cmd_predict(args):
+  from frappe_jax import predict
+
+  summary = predict.predict(
+    args.workdir,
+    args.data,
+    args.out,
+    checkpoint=args.checkpoint,
+    betas=parse_betas(args.betas),
+    render=args.render,
+    render_stride=args.render_stride,
+  )
+  print(
+    f"predicted {len(summary['sequences'])} sequences with {args.workdir} (step "
+    f"{summary['step']}) -> {args.out}"
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -394,6 +435,36 @@ def build_parser() -> argparse.ArgumentParser:
     help="E_com / E_cop: distance to the support polygon's centroid, or outside it",
   )
   p.set_defaults(fn=cmd_humanoid)
+  p = sub.add_parser(
+    "predict", help="a trained run on recordings without ground truth (pred_smpl.npz per sequence)"
+  )
+  p.add_argument("--workdir", required=True, help="a trained run")
+  p.add_argument(
+    "--data",
+    required=True,
+    help="sequence folders with pressure.npz (and image features for FRAPPE), or one of them",
+  )
+  p.add_argument("--out", required=True, help="where <sequence>/pred_smpl.npz are written")
+  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--betas",
+    default=None,
+    help="the shape for sequences without subject.json betas or smpl.npy: up to 10 "
+    "comma-separated numbers or a .npy / .json file (default: the neutral shape, warned)",
+  )
+  p.add_argument(
+    "--render",
+    nargs="?",
+    const="gif",
+    default=None,
+    choices=["gif", "mp4"],
+    help="also write pred.gif (or pred.mp4, needs PyAV) per sequence: pressure and CoP beside "
+    "the predicted skeleton",
+  )
+  p.add_argument(
+    "--render-stride", type=int, default=1, help="animate every N-th frame (real time is kept)"
+  )
+  p.set_defaults(fn=cmd_predict)
   return parser
 
 

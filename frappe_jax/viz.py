@@ -684,3 +684,142 @@ def save_eval_figures(
   if log is not None:
     paths.append(save_png(plot_training_curves(log), out / f"{stem}_training.png"))
   return paths
+
+
+# --------------------------------------------------------------------------- animation
+
+
+def animate_prediction(
+  path,
+  pressure,
+  joints,
+  *,
+  geometry,
+  parents=body.SMPL_PARENTS,
+  fps=30.0,
+  stride=1,
+  title=None,
+) -> str:
+  """An animation of a predicted sequence: each pressure frame with its centre of pressure
+  (``COP_COLOR``) beside the predicted skeleton (``PRED_COLOR``) over the floor, and a frame
+  counter; written atomically as a GIF (Pillow) or an MP4 (H.264 through PyAV, the ``video``
+  extra; no system ffmpeg), by the suffix of ``path``.
+
+  Args:
+    path: ``*.gif`` or ``*.mp4``.
+    pressure: ``(T, H, W)`` raw readings on ``geometry`` (colour scale fixed over the sequence).
+    joints: ``(T, J, 3)`` world joints in metres (z-up), e.g. the predicted SMPL joints.
+    geometry: the mat geometry (preset name, ``MatGeometry`` or mapping).
+    parents: parent index per joint (root -1) for the bones.
+    fps: frames per second of the recording (30 for MotionPRO).
+    stride: draw every ``stride``-th frame (the animation keeps real time).
+    title: a label above the counter (e.g. the sequence name).
+
+  Returns:
+    ``path`` as a string.
+  """
+  path = pathlib.Path(path)
+  kind = path.suffix.lower()
+  if kind not in (".gif", ".mp4"):
+    raise ValueError(f"{path}: the animation must be a .gif or an .mp4")
+  geometry = mat.get_geometry(geometry)
+  mat.validate_frames(geometry, np.shape(pressure), source="pressure")
+  frames = _array("pressure", pressure, [(None, *geometry.shape)])
+  t = frames.shape[0]
+  pts = _array("joints", joints, [(t, None, 3)])
+  parents = tuple(int(p) for p in parents)
+  if len(parents) != pts.shape[1] or any(not -1 <= p < pts.shape[1] for p in parents):
+    raise ValueError(
+      f"parents must hold {pts.shape[1]} indices in [-1, {pts.shape[1]}), got {parents}"
+    )
+  if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+    raise ValueError(f"stride must be a positive int, got {stride!r}")
+  if isinstance(fps, bool) or not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+    raise ValueError(f"fps must be a positive number, got {fps!r}")
+  if t == 0 or not np.all(np.isfinite(pts)):
+    raise ValueError("joints must hold at least one frame of finite positions")
+  cop = np.asarray(mat.center_of_pressure(frames, geometry), np.float64)
+
+  fig = Figure(figsize=(8.0, 4.2), dpi=DPI)  # 800 x 420 pixels: even sides for H.264
+  canvas = FigureCanvasAgg(fig)
+  left = fig.add_subplot(1, 2, 1)
+  plot_pressure(
+    frames[0],
+    geometry,
+    cop=(np.nan, np.nan),
+    ax=left,
+    vmax=max(frames.max(), 1.0),
+    title="pressure and centre of pressure",
+  )
+  heat = left.images[0]
+  (cop_marker,) = left.plot(
+    [], [], linestyle="none", marker="o", markersize=9, color=COP_COLOR, markeredgecolor="black"
+  )
+  ax = fig.add_subplot(1, 2, 2, projection="3d")
+  ax.computed_zorder = False
+  lo, hi = pts.reshape(-1, 3).min(0), pts.reshape(-1, 3).max(0)
+  side = 1.1 * max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - min(0.0, lo[2]), 0.5)
+  cx, cy = (lo[:2] + hi[:2]) / 2
+  xl, yl = (cx - side / 2, cx + side / 2), (cy - side / 2, cy + side / 2)
+  floor = [[(xl[0], yl[0], 0.0), (xl[1], yl[0], 0.0), (xl[1], yl[1], 0.0), (xl[0], yl[1], 0.0)]]
+  ax.add_collection3d(Poly3DCollection(floor, facecolor=_FLOOR_COLOR, alpha=0.5, zorder=0))
+  bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
+  bone_lines = [ax.plot([], [], [], color=PRED_COLOR, linewidth=1.5, zorder=2)[0] for _ in bones]
+  (joint_marks,) = ax.plot(
+    [], [], [], linestyle="none", marker="o", markersize=3, color=PRED_COLOR, zorder=3
+  )
+  ax.set_xlim(*xl)
+  ax.set_ylim(*yl)
+  ax.set_zlim(min(0.0, lo[2]), min(0.0, lo[2]) + side)
+  ax.set_box_aspect((1.0, 1.0, 1.0))
+  ax.view_init(elev=12.0, azim=-70.0)
+  ax.set_xlabel("x (m)")
+  ax.set_ylabel("y (m)")
+  ax.set_zlabel("z (m)")
+  ax.set_title("predicted skeleton")
+  counter = fig.suptitle("")
+  fig.subplots_adjust(left=0.06, right=0.98, bottom=0.12, top=0.86, wspace=0.25)
+
+  images = []
+  for i in range(0, t, stride):
+    heat.set_data(np.ma.masked_equal(frames[i], 0.0))
+    cop_marker.set_data(cop[i, :1], cop[i, 1:])  # empty frames: NaN, nothing drawn
+    for line, (j, p) in zip(bone_lines, bones):
+      seg = pts[i, [p, j]]
+      line.set_data_3d(seg[:, 0], seg[:, 1], seg[:, 2])
+    joint_marks.set_data_3d(pts[i, :, 0], pts[i, :, 1], pts[i, :, 2])
+    label = f"frame {i + 1} / {t}   {i / fps:.2f} s"
+    counter.set_text(label if title is None else f"{title}   {label}")
+    canvas.draw()
+    images.append(np.asarray(canvas.buffer_rgba())[..., :3].copy())
+  buf = io.BytesIO()
+  if kind == ".gif":
+    from PIL import Image
+
+    gif = [Image.fromarray(a).quantize(colors=255) for a in images]
+    gif[0].save(
+      buf,
+      format="GIF",
+      save_all=True,
+      append_images=gif[1:],
+      duration=1000.0 * stride / fps,
+      loop=0,
+    )
+  else:
+    try:
+      import av
+    except ImportError:
+      raise ImportError(
+        "MP4 animations need PyAV: pip install av (the 'video' extra); or write a .gif"
+      ) from None
+    from fractions import Fraction
+
+    with av.open(buf, mode="w", format="mp4") as container:
+      stream = container.add_stream("libx264", rate=Fraction(fps / stride).limit_denominator(1000))
+      stream.height, stream.width = images[0].shape[:2]
+      stream.pix_fmt = "yuv420p"
+      for a in images:
+        container.mux(stream.encode(av.VideoFrame.from_ndarray(a, format="rgb24")))
+      container.mux(stream.encode())
+  atomic_write_bytes(path, buf.getvalue())
+  return str(path)

@@ -21,7 +21,9 @@ ALLOWED = {
   "humanoid": LEAVES | MIDDLE | {"train"},
   # Applications on top of training (the quickstart, reports), beside the CLI.
   "apps": LEAVES | MIDDLE | {"train", "configs"},
-  "cli": LEAVES | MIDDLE | {"train", "apps", "humanoid", "configs"},
+  # Prediction with trained runs (files, live), beside the apps.
+  "predict": LEAVES | MIDDLE | {"train"},
+  "cli": LEAVES | MIDDLE | {"train", "apps", "humanoid", "predict", "configs"},
   # Configs name the models' and losses' defaults; they never reach data, metrics or training.
   "configs": LEAVES | {"models", "losses"},
 }

@@ -32,7 +32,8 @@ import grain
 import jax
 import numpy as np
 
-from frappe_jax.mat import MatGeometry, get_geometry
+from frappe_jax.mat import MatGeometry, get_geometry, validate_frames
+from frappe_jax.render.camera import default_camera
 
 FORMAT = "frappe_prepared"
 VERSION = 1
@@ -293,6 +294,76 @@ class PreparedDataset:
     return out
 
 
+class InMemoryDataset:
+  """Recordings held in memory with the reading interface of a ``PreparedDataset``, so that
+  ``WindowSource`` and the evaluation windows run on them: prediction on data without ground
+  truth. Only the model inputs given are per-frame arrays (``frame_array_names``); per sequence
+  it holds ``betas``, ``cam_R`` / ``cam_T`` and ``mass`` (NaN: unknown).
+
+  Read it with ``split=None`` (recordings have no split).
+
+  Args:
+    sequences: one mapping per recording: ``pressure`` uint8 ``(L, H, W)``, optionally
+      ``image_features`` float32 ``(L, F)`` or ``frames`` uint8 ``(L, h, w)`` (every recording
+      the same ones), ``betas`` ``(10,)`` (default zeros), ``cam_R`` ``(3, 3)`` / ``cam_T``
+      ``(3,)`` (default: the frontal camera), ``name`` (default ``"0"``, ``"1"``, ...).
+    geometry: the mat geometry of the frames.
+    path: a label for messages.
+  """
+
+  def __init__(self, sequences, geometry, *, path="<in memory>"):
+    sequences = list(sequences)
+    if not sequences:
+      raise ValueError(f"{path}: InMemoryDataset needs at least one sequence")
+    self._path, self._geometry = str(path), get_geometry(geometry)
+    names = [k for k in ("image_features", "frames") if k in sequences[0]]
+    if any([k for k in ("image_features", "frames") if k in s] != names for s in sequences):
+      raise ValueError(f"{path}: every sequence must carry the same inputs ({names or 'none'})")
+    self.frame_array_names = ("pressure", *names)
+    frames = {k: [np.asarray(s[k]) for s in sequences] for k in self.frame_array_names}
+    lengths = [a.shape[0] for a in frames["pressure"]]
+    for k, arrays in frames.items():
+      if [a.shape[0] for a in arrays] != lengths or any(a.shape[0] == 0 for a in arrays):
+        raise ValueError(f"{path}: {k} must have the pressure's frame count per sequence")
+    self._arrays = {k: np.concatenate(v) for k, v in frames.items()}
+    self._arrays["pressure"] = self._arrays["pressure"].astype(np.uint8)
+    camera = default_camera()
+    per_seq = {
+      "betas": [s.get("betas", np.zeros(NUM_BETAS)) for s in sequences],
+      "mass": [np.nan] * len(sequences),
+      "cam_R": [s.get("cam_R", camera.R) for s in sequences],
+      "cam_T": [s.get("cam_T", camera.T) for s in sequences],
+    }
+    for k, (_, tail) in _SEQUENCE_ARRAYS.items():
+      self._arrays[k] = np.asarray(per_seq[k], np.float32).reshape(len(sequences), *tail)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    self._sequences = tuple(
+      SequenceInfo(str(s.get("name", i)), "", "", "val", int(o), int(n))
+      for i, (s, o, n) in enumerate(zip(sequences, offsets, lengths))
+    )
+    validate_frames(self._geometry, self._arrays["pressure"].shape, source=self._path)
+
+  path = property(lambda self: self._path)
+  sequences = property(lambda self: self._sequences)
+  geometry = property(lambda self: self._geometry)
+  num_frames = property(lambda self: int(self._arrays["pressure"].shape[0]))
+
+  @property
+  def feature_dim(self) -> int | None:
+    a = self._arrays.get("image_features")
+    return None if a is None else int(a.shape[1])
+
+  @property
+  def frame_shape(self) -> tuple[int, int] | None:
+    a = self._arrays.get("frames")
+    return None if a is None else tuple(a.shape[1:])
+
+  def array(self, name) -> np.ndarray:
+    if name not in self._arrays:
+      raise ValueError(f"{self._path} holds no {name!r} (it has {sorted(self._arrays)})")
+    return self._arrays[name]
+
+
 def window_starts(length, window, stride) -> np.ndarray:
   """Starts (frames) of the windows covering a sequence of ``length`` frames; int64 ``(n,)``.
 
@@ -311,7 +382,7 @@ class WindowSource(grain.sources.RandomAccessDataSource):
   ``source[i]`` is ``read([i])`` without the batch axis.
 
   Args:
-    dataset: a ``PreparedDataset`` or the path of one.
+    dataset: a ``PreparedDataset``, the path of one, or an ``InMemoryDataset``.
     split: "train", "val", or None for every sequence.
     window: ``T``, frames per window.
     stride: frames between window starts, ``1 <= stride <= window`` (larger would skip frames).
@@ -321,7 +392,7 @@ class WindowSource(grain.sources.RandomAccessDataSource):
   """
 
   def __init__(self, dataset, split="train", window=20, stride=20):
-    if not isinstance(dataset, PreparedDataset):
+    if isinstance(dataset, (str, os.PathLike)):
       dataset = PreparedDataset(dataset)
     self.dataset = dataset
     self.window = _check_int(window, "window", 1, "WindowSource")

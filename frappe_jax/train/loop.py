@@ -4,6 +4,7 @@ checkpoints and exact resume.
 A run's work directory::
 
   config.json          the resolved config (``--resume`` and ``eval`` read it back)
+  run.json             the geometry, body model and image input it was trained on (``runinfo``)
   checkpoints/<step>/  orbax: the TrainState and the Grain iterator state, latest + best
   log.jsonl            one JSON object per line (schema: ``logs.RunLog``)
   tensorboard/         TensorBoard event files (the same scalars)
@@ -24,6 +25,7 @@ from .config import save_config, stored_config
 from .logs import Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
+from .runinfo import run_info, save_run_info
 from .step import TrainState, plateau_update, shard_batch
 
 
@@ -87,6 +89,7 @@ def train(
       _check_resumable(stored_config(workdir), run.config, workdir, out)
     # Only now: a refused run must not overwrite the stored config of the run it was refused.
     save_config(run.config, workdir)
+    save_run_info(workdir, run_info(run.config, run.dataset, run.body_model))
     iterator = run.iterator()
     if latest is None:
       state = run.fresh_state()

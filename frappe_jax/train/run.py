@@ -23,6 +23,7 @@ from frappe_jax import body, losses, metrics
 from frappe_jax.data import pipeline, prepare
 from frappe_jax.models import build_model
 
+from . import runinfo
 from .step import (
   Optimizer,
   TrainState,
@@ -200,7 +201,8 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
 
   Args:
     config: an experiment config (``load_config``).
-    workdir: the run's directory (used for its path only).
+    workdir: the run's directory (read for its ``run.json`` only: a trained run's data must
+      match its geometry, body model and image input, ``runinfo.check_dataset``).
     data: a prepared dataset's path, overriding ``config.data.path``.
     out: where warnings go.
   """
@@ -209,6 +211,9 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
   config = resolve_config(config, data)
   body_model = load_body(config.body_model)
   dataset = open_dataset(config.data.path)
+  stored = runinfo.load_run_info(workdir)
+  if stored is not None:  # a trained run rebuilt: the data must be what it was trained on
+    runinfo.check_dataset(stored, dataset, body_model, workdir=os.path.abspath(workdir))
   if dataset.body_model.get("sha256") != body.body_model_sha256(body_model):
     out(
       f"WARNING: {dataset.path} was prepared with body model "

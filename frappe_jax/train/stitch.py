@@ -16,6 +16,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
 from frappe_jax.data import pipeline
+from frappe_jax.models import batch_inputs
 
 from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
 
@@ -64,7 +65,18 @@ class SequencePredictions:
 
 
 def make_eval_step(model, loss_config, mesh=None):
-  """``eval_step(variables, batch, body_model) -> (rotmat, transl, total, terms, frames)``."""
+  """``eval_step(variables, batch, body_model) -> (rotmat, transl, total, terms, frames)``.
+
+  ``loss_config`` None makes a prediction step for batches without ground truth (recordings):
+  the model's inputs only, ``total`` NaN and ``terms`` empty (``body_model`` is not used).
+  """
+  if loss_config is None:
+
+    def predict_step(variables, batch, body_model):
+      pred = model.apply(variables, **batch_inputs(model, batch))
+      return pred["rotmat"], pred["transl"], jnp.float32(jnp.nan), {}, jnp.sum(batch["mask"])
+
+    return _jit_step(predict_step, mesh)
   loss_config = {k: loss_config[k] for k in ("weights", "rho", "pose_representation")}
 
   def eval_step(variables, batch, body_model):
@@ -81,11 +93,15 @@ def make_eval_step(model, loss_config, mesh=None):
     frames = jnp.sum(batch["mask"])
     return pred["rotmat"], pred["transl"], total, terms, frames
 
+  return _jit_step(eval_step, mesh)
+
+
+def _jit_step(step, mesh):
   if mesh is None:
-    return jax.jit(eval_step)
+    return jax.jit(step)
   repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
   return jax.jit(
-    eval_step, in_shardings=(repl, data, repl), out_shardings=(data, data, repl, repl, repl)
+    step, in_shardings=(repl, data, repl), out_shardings=(data, data, repl, repl, repl)
   )
 
 
@@ -101,16 +117,22 @@ def predict_split(
   batch_size=64,
   mesh=None,
   keys=None,
+  progress=None,
 ) -> SequencePredictions:
   """Slide windows over every sequence of ``split`` and stitch per-frame predictions.
 
   Each frame takes the prediction of the window in which it is most central (``owner_starts``;
-  stride = window reproduces the published non-overlapping windows, DESIGN.md §6).
+  stride = window reproduces the published non-overlapping windows, docs/design.md).
   ``batch_size`` is rounded up to a multiple of the device count.
+
+  Args:
+    dataset: a ``PreparedDataset``, or a ``pipeline.InMemoryDataset`` of recordings.
+    split: ``"train"``, ``"val"`` or None (every sequence).
+    progress: called as ``progress(batches_done, batches)`` after each batch.
   """
   mesh = data_mesh() if mesh is None else mesh
   batch_size = -(-batch_size // mesh.size) * mesh.size
-  seq_ids = dataset.split(split)
+  seq_ids = tuple(range(len(dataset.sequences))) if split is None else dataset.split(split)
   infos = [dataset.sequences[i] for i in seq_ids]
   lengths = np.array([s.length for s in dataset.sequences], np.int64)
   local = np.zeros(len(dataset.sequences), np.int64) - 1
@@ -123,7 +145,8 @@ def predict_split(
   batches = pipeline.make_eval_windows(
     dataset, split=split, window=window, stride=stride, batch_size=batch_size
   )
-  for batch in batches.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=2)):
+  reader = batches.to_iter_dataset(grain.ReadOptions(num_threads=2, prefetch_buffer_size=2))
+  for done, batch in enumerate(reader, 1):
     r, t, loss, terms, n = eval_step(variables, shard_global_batch(batch, mesh, keys), body_model)
     r, t = (np.asarray(multihost_utils.process_allgather(x, tiled=True)) for x in (r, t))
     n = int(n)
@@ -140,6 +163,8 @@ def predict_split(
     take = mask & real[:, None] & (owner == start[:, None])
     rows = (local[np.maximum(sid, 0)][:, None] + frame)[take]
     rot[rows], tr[rows] = r[take], t[take]
+    if progress is not None:
+      progress(done, len(batches))
   frames_sum = max(frames_sum, 1)
   return SequencePredictions(
     seq_ids=tuple(seq_ids),
