@@ -797,14 +797,10 @@ def animate_prediction(
     from PIL import Image
 
     gif = [Image.fromarray(a).quantize(colors=255) for a in images]
-    gif[0].save(
-      buf,
-      format="GIF",
-      save_all=True,
-      append_images=gif[1:],
-      duration=1000.0 * stride / fps,
-      loop=0,
-    )
+    # GIF delays are whole centiseconds: frames of 30 and 40 ms that add up to real time.
+    ends = np.round(np.arange(len(gif) + 1) * (100.0 * stride / fps)) * 10
+    durations = [int(d) for d in np.diff(ends)]
+    gif[0].save(buf, format="GIF", save_all=True, append_images=gif[1:], duration=durations, loop=0)
   else:
     try:
       import av

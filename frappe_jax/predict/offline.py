@@ -78,7 +78,7 @@ def predict(
   sequences = find_sequences(root, "subject/date/motion")
   if not sequences:
     raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
-  step = make_eval_step(trained.model, None, trained.mesh)
+  step = prediction_step(trained)
   records = []
   for path in sequences:
     rec = read_recording(path, geometry=trained.geometry)
@@ -192,8 +192,7 @@ def predict_arrays(
     pressure: ``(T, H, W)`` uint8 readings on the run's geometry.
     betas: ``(10,)`` the subject's shape.
     image_features, frames: FRAPPE's image input (the one the run was trained on).
-    step: a prediction step (``train.stitch.make_eval_step(model, None, mesh)``), to share its
-      compilation across calls; None builds one.
+    step: the prediction step (default ``prediction_step(trained)``).
     progress: ``progress(batches_done, batches)``.
 
   Returns:
@@ -209,7 +208,7 @@ def predict_arrays(
   dataset = InMemoryDataset([seq], trained.geometry)
   data = trained.config.data
   if step is None:
-    step = make_eval_step(trained.model, None, trained.mesh)
+    step = prediction_step(trained)
   preds = predict_split(
     step,
     trained.variables,
@@ -236,6 +235,19 @@ def predict_arrays(
   out = {k: np.asarray(v, np.float32) for k, v in out.items()}
   out["contact"] = out["contact"].astype(np.uint8)
   return {"betas": np.asarray(betas, np.float32), **out}
+
+
+# Compiled prediction steps by model config: runs loaded again (another call, another checkpoint)
+# reuse the compilation.
+_STEPS = {}
+
+
+def prediction_step(trained: Trained):
+  """The jitted prediction step of ``trained``'s model (``make_eval_step`` without a loss)."""
+  key = (trained.config.model.to_json(), tuple(d.id for d in trained.mesh.devices.flat))
+  if key not in _STEPS:
+    _STEPS[key] = make_eval_step(trained.model, None, trained.mesh)
+  return _STEPS[key]
 
 
 def _save_npz(path: pathlib.Path, arrays: dict) -> str:

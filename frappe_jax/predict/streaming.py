@@ -33,7 +33,10 @@ class Streaming:
     self._trained = trained = load_trained(workdir, checkpoint)
     self.window = int(trained.config.data.window)
     self._betas = jnp.asarray(np.zeros(10, np.float32) if betas is None else as_betas(betas))
-    self._buffers = {k: np.zeros(v.shape[1:], v.dtype) for k, v in _inputs(trained).items()}
+    # One window of each input the model reads (batch axis dropped), oldest frame anywhere.
+    self._buffers = {
+      k: np.zeros_like(v[0]) for k, v in trained.example_inputs().items() if k != "mask"
+    }
     self.frames_seen = 0
     model, geometry = trained.model, trained.geometry
 
@@ -77,12 +80,13 @@ class Streaming:
     """
     image = self._trained.image_input
     slot = self.frames_seen % self.window
-    self._buffers["pressure"][slot] = _pressure_frame(pressure_frame, self._trained.geometry.shape)
+    frame = _pressure_frame(pressure_frame, self._trained.geometry.shape)
     if image is None:
       if features is not None:
         raise ValueError("push: field 'features': this pressure-only run reads no image input")
     else:
       self._buffers[image][slot] = _image_frame(features, self._buffers[image], image)
+    self._buffers["pressure"][slot] = frame
     self.frames_seen += 1
     n = min(self.frames_seen, self.window)
     # Oldest first: while filling, slots 0 .. n-1 in order; then the slot after the newest.
@@ -95,10 +99,6 @@ class Streaming:
     out = self._newest(t.variables, t.body_model, window, mask, np.int32(n - 1), self._betas)
     out = {k: np.asarray(v) for k, v in out.items()}
     return {"frame": self.frames_seen - 1, **out}
-
-
-def _inputs(trained) -> dict:
-  return {k: v[0] for k, v in trained.example_inputs().items() if k != "mask"}
 
 
 def _pressure_frame(frame, shape) -> np.ndarray:
