@@ -97,6 +97,32 @@ def test_synth_then_prepare_end_to_end(tmp_path):
   index = json.loads((prepared / "index.json").read_text())
   assert index["synthetic"] and index["num_frames"] == 60 and len(index["sequences"]) == 4
   assert np.load(prepared / "pressure.npy", mmap_mode="r").shape == (60, 40, 30)
+  assert "layout subject/date/motion: the generator's" in r.stdout
+  # The release's contact files: kept where they exist, written where they do not.
+  (raw / "S01" / "synth" / "jump" / "contact.npy").unlink()
+  r = _run("label-contacts", str(raw), cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "wrote 1 contact.npy files" in r.stdout and "kept 3 (--force" in r.stdout
+  labels = np.load(raw / "S01" / "synth" / "jump" / "contact.npy")
+  assert labels.shape == (15, 10) and labels.dtype == np.float64
+  r = _run("check-geometry", str(raw), "--geometry", "40x30@0.05", cwd=tmp_path)
+  assert r.returncode == 0, r.stderr
+  assert "median (mm)" in r.stdout and "best fit: custom_40x30_0.05m" in r.stdout
+  r = _run(
+    "prepare",
+    "--data",
+    str(raw),
+    "--out",
+    str(prepared),
+    "--layout",
+    "date/subject/motion",
+    "--repair",
+    "drop-last",
+    cwd=tmp_path,
+  )
+  assert r.returncode == 0 and "layout date/subject/motion: as configured" in r.stdout, r.stderr
+  r = _run("prepare", "--data", str(raw), "--out", str(prepared), "--layout", "x", cwd=tmp_path)
+  assert r.returncode == 2 and "invalid choice: 'x'" in r.stderr
   r = _run("synth", "--out", str(raw), "--geometry", "40by30", cwd=tmp_path)
   assert r.returncode == 2 and "ROWSxCOLS@CELL" in r.stderr
 
@@ -151,6 +177,29 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   assert (
     r.returncode == 2 and "step 4" in r.stderr
   )  # checkpoints are kept at evaluations (3, 6, 9) only
+  # The trained run on the raw recordings, without their ground truth being read.
+  out = tmp_path / "pred"
+  r = _run(
+    "predict",
+    "--workdir",
+    str(work),
+    "--data",
+    str(raw / "S06"),
+    "--out",
+    str(out),
+    "--checkpoint",
+    "latest",
+    "--render",
+    cwd=tmp_path,
+  )
+  assert r.returncode == 0, r.stderr
+  assert "predicted 2 sequences" in r.stdout and "(step 9)" in r.stdout
+  assert sorted(p.name for p in (out / "synth" / "walk").iterdir()) == ["pred.gif", "pred_smpl.npz"]
+  assert "walk [" in r.stderr  # a progress bar per sequence
+  r = _run(
+    "predict", "--workdir", str(tmp_path), "--data", str(raw), "--out", str(out), cwd=tmp_path
+  )
+  assert r.returncode == 2 and "config.json" in r.stderr and "Traceback" not in r.stderr
   r = _run("train", "--config", "nope", "--workdir", str(tmp_path / "x"), cwd=tmp_path)
   assert r.returncode == 2 and "unknown config" in r.stderr
 
