@@ -222,9 +222,21 @@ class PressureNet(nn.Module):
       self.dropout,
     )
 
-  def _pressure(self, pressure, mask, train):
-    x = self.pressure_encoder(pressure, mask, train)
-    return self.pressure_lsam(x, mask) if self.use_lsam else x
+  def encode(self, pressure, mask, *, train: bool = False) -> dict:
+    """The per-frame stage: ``{"pressure": (B, T, D)}`` encoder features.
+
+    In eval mode a frame's features depend on that frame alone, so a live caller encodes each
+    frame once and runs ``decode`` on a window of them (``__call__`` is ``decode(encode(...))``).
+    """
+    mask = jnp.asarray(mask).astype(bool)
+    return {"pressure": self.pressure_encoder(pressure, mask, train)}
+
+  def decode(self, encoded, mask, *, train: bool = False) -> dict:
+    """The temporal stage on ``encode``'s features of a window: the outputs of ``__call__``."""
+    mask = jnp.asarray(mask).astype(bool)
+    x = encoded["pressure"]
+    x = self.pressure_lsam(x, mask) if self.use_lsam else x
+    return _outputs(*self.regressor(x, train))
 
   def __call__(self, pressure, mask, *, train: bool = False):
     """Per-frame pose and translation.
@@ -238,8 +250,7 @@ class PressureNet(nn.Module):
     Returns:
       ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}``.
     """
-    mask = jnp.asarray(mask).astype(bool)
-    return _outputs(*self.regressor(self._pressure(pressure, mask, train), train))
+    return self.decode(self.encode(pressure, mask, train=train), mask, train=train)
 
 
 class FRAPPE(PressureNet):
@@ -286,11 +297,29 @@ class FRAPPE(PressureNet):
         f"got {image_features.shape}"
       )
     x = image_features.astype(jnp.float32)
-    if x.shape[-1] != self.feature_dim:
-      x = self.image_proj(x)
-    if not self.use_lsam:
-      return x
-    return (self.image_lsam if self.temporal == "separate" else self.pressure_lsam)(x, mask)
+    return self.image_proj(x) if x.shape[-1] != self.feature_dim else x
+
+  def encode(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
+    """The per-frame stage: ``{"pressure", "image"}`` ``(B, T, D)`` features of both streams
+    (see ``PressureNet.encode``)."""
+    mask = jnp.asarray(mask).astype(bool)
+    return {
+      "pressure": self.pressure_encoder(pressure, mask, train),
+      "image": self._image(image_features, frames, mask),
+    }
+
+  def decode(self, encoded, mask, *, train: bool = False) -> dict:
+    """The temporal stage (LSAMs, fusion, regressor) on ``encode``'s features of a window."""
+    mask = jnp.asarray(mask).astype(bool)
+    p, i = encoded["pressure"], encoded["image"]
+    if self.use_lsam:
+      p = self.pressure_lsam(p, mask)
+      i = (self.image_lsam if self.temporal == "separate" else self.pressure_lsam)(i, mask)
+    if self.fusion == "fcam":
+      fused = self.fusion_block(p, i, mask)
+    else:
+      fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
+    return _outputs(*self.regressor(fused, train))
 
   def __call__(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
     """Per-frame pose and translation from pressure and one image input.
@@ -305,14 +334,8 @@ class FRAPPE(PressureNet):
     Returns:
       as ``PressureNet``.
     """
-    mask = jnp.asarray(mask).astype(bool)
-    p = self._pressure(pressure, mask, train)
-    i = self._image(image_features, frames, mask)
-    if self.fusion == "fcam":
-      fused = self.fusion_block(p, i, mask)
-    else:
-      fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
-    return _outputs(*self.regressor(fused, train))
+    encoded = self.encode(pressure, mask, image_features, frames, train=train)
+    return self.decode(encoded, mask, train=train)
 
 
 def batch_inputs(model: nn.Module, batch) -> dict:

@@ -2,9 +2,13 @@
 
 ``Streaming`` keeps the last ``window`` frames in a ring buffer and runs the model on them in
 time order, so the newest frame is the window's last valid frame: before the buffer is full, the
-window holds the frames so far followed by masked zeros, exactly like the single window of an
-offline recording that short. Every call runs the same compiled function (fixed shapes; the
-newest frame's position is a traced index), so nothing recompiles per frame.
+window holds the frames so far followed by masked frames, like the single window of an offline
+recording that short (masked frames reach no valid output). The buffer holds each frame's
+per-frame features (the model's ``encode`` stage, run once per frame) rather than the frames:
+the encoder is nearly all of a window's cost, so each push encodes one frame and runs only the
+temporal stage (``decode``) on the window. Every push runs the same compiled function (fixed
+shapes; the slot, the time order and the newest frame's position are traced arrays), so nothing
+recompiles per frame.
 """
 
 import jax
@@ -33,32 +37,42 @@ class Streaming:
     self._trained = trained = load_trained(workdir, checkpoint)
     self.window = int(trained.config.data.window)
     self._betas = jnp.asarray(np.zeros(10, np.float32) if betas is None else as_betas(betas))
-    # One window of each input the model reads (batch axis dropped), oldest frame anywhere.
-    self._buffers = {
-      k: np.zeros_like(v[0]) for k, v in trained.example_inputs().items() if k != "mask"
-    }
-    self.frames_seen = 0
     model, geometry = trained.model, trained.geometry
+    # One frame of each input the model reads, as a (1, 1, ...) batch.
+    self._frame_shapes = {
+      k: (v.shape[2:], v.dtype) for k, v in trained.example_inputs().items() if k != "mask"
+    }
+    one = {k: np.zeros((1, 1, *shape), dtype) for k, (shape, dtype) in self._frame_shapes.items()}
 
-    def newest(variables, body_model, window, mask, index, betas):
-      pred = model.apply(variables, **batch_inputs(model, {**window, "mask": mask}))
-      take = lambda x: jax.lax.dynamic_index_in_dim(x[0], index, keepdims=True)  # noqa: E731
+    def encode(variables, inputs):
+      batch = {**inputs, "mask": jnp.ones((1, 1), bool)}
+      return model.apply(variables, **batch_inputs(model, batch), method=model.encode)
+
+    shapes = jax.eval_shape(encode, trained.variables, one)
+    self._empty = {k: np.zeros((self.window, v.shape[-1]), v.dtype) for k, v in shapes.items()}
+    self._encoded = self._empty
+    self.frames_seen = 0
+
+    def newest(variables, body_model, encoded, inputs, slot, order, mask, betas):
+      new = encode(variables, inputs)
+      encoded = {k: v.at[slot].set(new[k][0, 0]) for k, v in encoded.items()}
+      window = {k: v[order][None] for k, v in encoded.items()}
+      pred = model.apply(variables, window, mask[None], method=model.decode)
       out = smpl_outputs(
         body_model,
-        take(pred["rotmat"]),
-        take(pred["transl"]),
-        take(window["pressure"]),
+        _at(pred["rotmat"][0], mask),
+        _at(pred["transl"][0], mask),
+        inputs["pressure"][0],
         betas=betas,
         geometry=geometry,
       )
-      return {k: v[0] for k, v in out.items()}
+      return {k: v[0] for k, v in out.items()}, encoded
 
     self._newest = jax.jit(newest)
 
   def reset(self) -> None:
     """Forget every frame pushed (a new recording)."""
-    for buffer in self._buffers.values():
-      buffer[:] = 0
+    self._encoded = self._empty
     self.frames_seen = 0
 
   def push(self, pressure_frame, features=None) -> dict:
@@ -79,26 +93,33 @@ class Streaming:
         readings, missing or mis-shaped image input.
     """
     image = self._trained.image_input
-    slot = self.frames_seen % self.window
-    frame = _pressure_frame(pressure_frame, self._trained.geometry.shape)
+    inputs = {"pressure": _pressure_frame(pressure_frame, self._trained.geometry.shape)}
     if image is None:
       if features is not None:
         raise ValueError("push: field 'features': this pressure-only run reads no image input")
     else:
-      self._buffers[image][slot] = _image_frame(features, self._buffers[image], image)
-    self._buffers["pressure"][slot] = frame
-    self.frames_seen += 1
-    n = min(self.frames_seen, self.window)
+      inputs[image] = _image_frame(features, *self._frame_shapes[image])
+    inputs = {k: v[None, None] for k, v in inputs.items()}
+    slot = self.frames_seen % self.window
+    n = min(self.frames_seen + 1, self.window)
     # Oldest first: while filling, slots 0 .. n-1 in order; then the slot after the newest.
-    order = np.arange(self.window)
-    if self.frames_seen > self.window:
+    order = np.arange(self.window, dtype=np.int32)
+    if self.frames_seen >= self.window:
       order = (order + slot + 1) % self.window
-    window = {k: b[order][None] for k, b in self._buffers.items()}
-    mask = (np.arange(self.window) < n)[None]
+    mask = np.arange(self.window) < n
     t = self._trained
-    out = self._newest(t.variables, t.body_model, window, mask, np.int32(n - 1), self._betas)
-    out = {k: np.asarray(v) for k, v in out.items()}
-    return {"frame": self.frames_seen - 1, **out}
+    out, encoded = self._newest(
+      t.variables, t.body_model, self._encoded, inputs, np.int32(slot), order, mask, self._betas
+    )
+    # Back on the host (a few kB): the next call then sees inputs of the same kind as the first.
+    self._encoded = jax.device_get(encoded)
+    self.frames_seen += 1
+    return {"frame": self.frames_seen - 1, **{k: np.asarray(v) for k, v in out.items()}}
+
+
+def _at(x, mask):
+  """Row ``x[n - 1]`` (kept as a batch of one) of the newest valid frame, ``n = mask.sum()``."""
+  return jax.lax.dynamic_index_in_dim(x, jnp.sum(mask) - 1, keepdims=True)
 
 
 def _pressure_frame(frame, shape) -> np.ndarray:
@@ -120,12 +141,16 @@ def _pressure_frame(frame, shape) -> np.ndarray:
   return a.astype(np.uint8)
 
 
-def _image_frame(value, buffer, key) -> np.ndarray:
+def _image_frame(value, shape, dtype) -> np.ndarray:
   if value is None:
-    raise ValueError(f"push: field 'features' is missing: this FRAPPE run reads {key} per frame")
+    raise ValueError(
+      "push: field 'features' is missing: this FRAPPE run reads an image input per frame"
+    )
   a = np.asarray(value)
-  if a.shape != buffer.shape[1:]:
-    raise ValueError(f"push: field 'features' has shape {a.shape}, expected {buffer.shape[1:]}")
-  if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
-    raise ValueError("push: field 'features' contains NaN or inf")
-  return a.astype(buffer.dtype)
+  if a.shape != tuple(shape):
+    raise ValueError(f"push: field 'features' has shape {a.shape}, expected {tuple(shape)}")
+  if not np.issubdtype(a.dtype, np.number) or (
+    np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a))
+  ):
+    raise ValueError("push: field 'features' must hold finite numbers")
+  return a.astype(dtype)
