@@ -297,36 +297,43 @@ class PreparedDataset:
 class InMemoryDataset:
   """Recordings held in memory with the reading interface of a ``PreparedDataset``, so that
   ``WindowSource`` and the evaluation windows run on them: prediction on data without ground
-  truth. Only the model inputs given are per-frame arrays (``frame_array_names``); per sequence
-  it holds ``betas``, ``cam_R`` / ``cam_T`` and ``mass`` (NaN: unknown).
+  truth. The per-frame arrays are the ones given (``frame_array_names``: model inputs, or their
+  per-frame features); per sequence it holds ``betas``, ``cam_R`` / ``cam_T`` and ``mass`` (NaN:
+  unknown).
 
   Read it with ``split=None`` (recordings have no split).
 
   Args:
-    sequences: one mapping per recording: ``pressure`` uint8 ``(L, H, W)``, optionally
-      ``image_features`` float32 ``(L, F)`` or ``frames`` uint8 ``(L, h, w)`` (every recording
-      the same ones), ``betas`` ``(10,)`` (default zeros), ``cam_R`` ``(3, 3)`` / ``cam_T``
-      ``(3,)`` (default: the frontal camera), ``name`` (default ``"0"``, ``"1"``, ...).
-    geometry: the mat geometry of the frames.
+    sequences: one mapping per recording: per-frame arrays ``(L, ...)`` under any names (every
+      recording the same names, e.g. ``pressure`` uint8 ``(L, H, W)``), plus optionally
+      ``betas`` ``(10,)`` (default zeros), ``cam_R`` ``(3, 3)`` / ``cam_T`` ``(3,)`` (default: the
+      frontal camera) and ``name`` (default ``"0"``, ``"1"``, ...).
+    geometry: the mat geometry (``pressure`` frames, when given, must fit it); None: none.
     path: a label for messages.
   """
 
-  def __init__(self, sequences, geometry, *, path="<in memory>"):
+  _PER_SEQUENCE = ("betas", "cam_R", "cam_T", "name")
+
+  def __init__(self, sequences, geometry=None, *, path="<in memory>"):
     sequences = list(sequences)
     if not sequences:
       raise ValueError(f"{path}: InMemoryDataset needs at least one sequence")
-    self._path, self._geometry = str(path), get_geometry(geometry)
-    names = [k for k in ("image_features", "frames") if k in sequences[0]]
-    if any([k for k in ("image_features", "frames") if k in s] != names for s in sequences):
-      raise ValueError(f"{path}: every sequence must carry the same inputs ({names or 'none'})")
-    self.frame_array_names = ("pressure", *names)
-    frames = {k: [np.asarray(s[k]) for s in sequences] for k in self.frame_array_names}
-    lengths = [a.shape[0] for a in frames["pressure"]]
+    self._path = str(path)
+    self._geometry = None if geometry is None else get_geometry(geometry)
+    names = tuple(k for k in sequences[0] if k not in self._PER_SEQUENCE)
+    if not names or any(
+      tuple(k for k in s if k not in self._PER_SEQUENCE) != names for s in sequences
+    ):
+      raise ValueError(f"{path}: every sequence must carry the same per-frame arrays ({names})")
+    self.frame_array_names = names
+    frames = {k: [np.asarray(s[k]) for s in sequences] for k in names}
+    lengths = [a.shape[0] if a.ndim else 0 for a in frames[names[0]]]
     for k, arrays in frames.items():
-      if [a.shape[0] for a in arrays] != lengths or any(a.shape[0] == 0 for a in arrays):
-        raise ValueError(f"{path}: {k} must have the pressure's frame count per sequence")
+      if [a.shape[0] if a.ndim else 0 for a in arrays] != lengths or 0 in lengths:
+        raise ValueError(f"{path}: {k} must have one row per frame, as many as {names[0]}")
     self._arrays = {k: np.concatenate(v) for k, v in frames.items()}
-    self._arrays["pressure"] = self._arrays["pressure"].astype(np.uint8)
+    if self._geometry is not None and "pressure" in self._arrays:
+      validate_frames(self._geometry, self._arrays["pressure"].shape, source=self._path)
     camera = default_camera()
     per_seq = {
       "betas": [s.get("betas", np.zeros(NUM_BETAS)) for s in sequences],
@@ -341,12 +348,11 @@ class InMemoryDataset:
       SequenceInfo(str(s.get("name", i)), "", "", "val", int(o), int(n))
       for i, (s, o, n) in enumerate(zip(sequences, offsets, lengths))
     )
-    validate_frames(self._geometry, self._arrays["pressure"].shape, source=self._path)
 
   path = property(lambda self: self._path)
   sequences = property(lambda self: self._sequences)
   geometry = property(lambda self: self._geometry)
-  num_frames = property(lambda self: int(self._arrays["pressure"].shape[0]))
+  num_frames = property(lambda self: int(sum(s.length for s in self._sequences)))
 
   @property
   def feature_dim(self) -> int | None:

@@ -1,8 +1,8 @@
 """``predict`` (``frappe-jax predict``): a trained run on recordings that hold no ground truth.
 
-Per sequence folder of the data (``pressure.npz``, plus image features for FRAPPE), the windows
-slide and are stitched as evaluation does (``train.predict_split``: each frame from the window in
-which it is most central), and ``<out>/<sequence>/pred_smpl.npz`` holds the release's
+Per sequence folder of the data (``pressure.npz``, plus image features for FRAPPE), each frame is
+encoded once, the windows of its features slide and are stitched as evaluation does
+(``train.predict_split``: each frame from the window in which it is most central), and ``<out>/<sequence>/pred_smpl.npz`` holds the release's
 ``smpl.npy`` fields and the predicted joints and contact states. Every file is written
 atomically; ``<out>/predict.json`` (the run, the checkpoint, one record per sequence) comes last.
 """
@@ -12,6 +12,7 @@ import json
 import os
 import pathlib
 
+import jax
 import numpy as np
 
 from frappe_jax import _files, body, viz
@@ -20,9 +21,9 @@ from frappe_jax.data.motionpro import read_json_object
 from frappe_jax.data.pipeline import InMemoryDataset
 from frappe_jax.train import predict_split, runinfo
 from frappe_jax.train.logs import Progress
-from frappe_jax.train.stitch import make_eval_step
+from frappe_jax.train.stitch import ENCODED, make_eval_step
 
-from .trained import Trained, as_betas, load_trained, smpl_outputs_jit
+from .trained import Trained, as_betas, encode_frames, load_trained, smpl_outputs_jit
 
 RENDER_FORMATS = ("gif", "mp4")
 OUTPUT_FILE = "pred_smpl.npz"
@@ -78,7 +79,6 @@ def predict(
   sequences = find_sequences(root, "subject/date/motion")
   if not sequences:
     raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
-  step = prediction_step(trained)
   records = []
   for path in sequences:
     rec = read_recording(path, geometry=trained.geometry)
@@ -98,7 +98,6 @@ def predict(
       trained,
       rec.pressure,
       betas=shape,
-      step=step,
       progress=None if bar is None else _bar_update(bar),
       **inputs,
     )
@@ -182,18 +181,21 @@ def predict_arrays(
   betas,
   image_features=None,
   frames=None,
-  step=None,
   progress=None,
 ) -> dict:
   """Predictions of one recording given as arrays (``predict`` without files).
+
+  Each frame is encoded once (the model's per-frame stage, ``encode``, in fixed chunks); then the
+  windows of those features slide and are stitched as evaluation does (``train.predict_split``
+  with the prediction step of ``make_eval_step``, each frame from the window in which it is
+  most central), and the body model gives the joints.
 
   Args:
     trained: from ``load_trained``.
     pressure: ``(T, H, W)`` uint8 readings on the run's geometry.
     betas: ``(10,)`` the subject's shape.
     image_features, frames: FRAPPE's image input (the one the run was trained on).
-    step: the prediction step (default ``prediction_step(trained)``).
-    progress: ``progress(batches_done, batches)``.
+    progress: ``progress(frames_done, frames)`` while encoding.
 
   Returns:
     The ``pred_smpl.npz`` arrays: ``betas (10,)``, ``global_orient (T, 3)``, ``body_pose
@@ -201,33 +203,41 @@ def predict_arrays(
     metres), ``joints (T, 24, 3)`` and ``contact (T, 10)`` uint8 0/1 (the paper's rule on the
     readings and the predicted joints).
   """
-  seq = {"pressure": pressure, "betas": betas}
+  pressure = np.asarray(pressure)
+  inputs = {"pressure": pressure}
   for key, value in (("image_features", image_features), ("frames", frames)):
     if value is not None:
-      seq[key] = value
-  dataset = InMemoryDataset([seq], trained.geometry)
+      inputs[key] = np.asarray(value)
+  encode, step = _stages(trained)
+  names, t = tuple(inputs), pressure.shape[0]
+  encoded = []
+  for start in range(0, t, ENCODE_BLOCK):
+    block = [inputs[k][start : start + ENCODE_BLOCK] for k in names]
+    encoded.append(
+      body.map_frames(encode, trained.variables, *block, chunk=ENCODE_CHUNK, names=names)
+    )
+    if progress is not None:
+      progress(min(start + ENCODE_BLOCK, t), t)
+  windows = {ENCODED + k: np.concatenate([e[k] for e in encoded]) for k in encoded[0]}
   data = trained.config.data
-  if step is None:
-    step = prediction_step(trained)
   preds = predict_split(
     step,
     trained.variables,
-    dataset,
+    InMemoryDataset([{**windows, "betas": betas}]),
     None,
     split=None,
     window=data.window,
     stride=data.eval_stride,
     batch_size=data.eval_batch_size,
     mesh=trained.mesh,
-    keys=trained.keys,
-    progress=progress,
+    keys=(*windows, "mask"),
   )
   out = body.map_frames(
     smpl_outputs_jit,
     trained.body_model,
     preds.rotmat[0],
     preds.transl[0],
-    np.asarray(pressure),
+    pressure,
     chunk=256,
     betas=np.asarray(betas, np.float32),
     geometry=trained.geometry,
@@ -237,17 +247,30 @@ def predict_arrays(
   return {"betas": np.asarray(betas, np.float32), **out}
 
 
-# Compiled prediction steps by model config: runs loaded again (another call, another checkpoint)
-# reuse the compilation.
-_STEPS = {}
+# Frames per compiled encoder call, and per progress update.
+ENCODE_CHUNK = 64
+ENCODE_BLOCK = 8 * ENCODE_CHUNK
+# The compiled stages by model config: a run loaded again (another call, another checkpoint)
+# reuses them.
+_STAGES = {}
 
 
-def prediction_step(trained: Trained):
-  """The jitted prediction step of ``trained``'s model (``make_eval_step`` without a loss)."""
+def _stages(trained: Trained):
+  """``(encode, step)``: the jitted per-frame stage ``encode(variables, *frames, names)``
+  (``(C, ...)`` arrays of the inputs ``names`` -> ``{stream: (C, D)}``) and the prediction step
+  on windows of its features (``make_eval_step`` without a loss)."""
   key = (trained.config.model.to_json(), tuple(d.id for d in trained.mesh.devices.flat))
-  if key not in _STEPS:
-    _STEPS[key] = make_eval_step(trained.model, None, trained.mesh)
-  return _STEPS[key]
+  if key not in _STAGES:
+    model = trained.model
+
+    def encode(variables, *frames, names):
+      return encode_frames(model, variables, dict(zip(names, frames)))
+
+    _STAGES[key] = (
+      jax.jit(encode, static_argnames="names"),
+      make_eval_step(model, None, trained.mesh),
+    )
+  return _STAGES[key]
 
 
 def _save_npz(path: pathlib.Path, arrays: dict) -> str:

@@ -11,13 +11,13 @@ shapes; the slot, the time order and the newest frame's position are traced arra
 recompiles per frame.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from frappe_jax.models import batch_inputs
-
-from .trained import as_betas, load_trained, smpl_outputs
+from .trained import as_betas, encode_frames, load_trained, smpl_outputs
 
 
 class Streaming:
@@ -38,31 +38,26 @@ class Streaming:
     self.window = int(trained.config.data.window)
     self._betas = jnp.asarray(np.zeros(10, np.float32) if betas is None else as_betas(betas))
     model, geometry = trained.model, trained.geometry
-    # One frame of each input the model reads, as a (1, 1, ...) batch.
+    # The shape and dtype of one frame of each input the model reads.
     self._frame_shapes = {
       k: (v.shape[2:], v.dtype) for k, v in trained.example_inputs().items() if k != "mask"
     }
-    one = {k: np.zeros((1, 1, *shape), dtype) for k, (shape, dtype) in self._frame_shapes.items()}
-
-    def encode(variables, inputs):
-      batch = {**inputs, "mask": jnp.ones((1, 1), bool)}
-      return model.apply(variables, **batch_inputs(model, batch), method=model.encode)
-
-    shapes = jax.eval_shape(encode, trained.variables, one)
+    one = {k: np.zeros((1, *shape), dtype) for k, (shape, dtype) in self._frame_shapes.items()}
+    shapes = jax.eval_shape(functools.partial(encode_frames, model), trained.variables, one)
     self._empty = {k: np.zeros((self.window, v.shape[-1]), v.dtype) for k, v in shapes.items()}
     self._encoded = self._empty
     self.frames_seen = 0
 
     def newest(variables, body_model, encoded, inputs, slot, order, mask, betas):
-      new = encode(variables, inputs)
-      encoded = {k: v.at[slot].set(new[k][0, 0]) for k, v in encoded.items()}
+      new = encode_frames(model, variables, inputs)
+      encoded = {k: v.at[slot].set(new[k][0]) for k, v in encoded.items()}
       window = {k: v[order][None] for k, v in encoded.items()}
       pred = model.apply(variables, window, mask[None], method=model.decode)
       out = smpl_outputs(
         body_model,
         _at(pred["rotmat"][0], mask),
         _at(pred["transl"][0], mask),
-        inputs["pressure"][0],
+        inputs["pressure"],
         betas=betas,
         geometry=geometry,
       )
@@ -99,7 +94,7 @@ class Streaming:
         raise ValueError("push: field 'features': this pressure-only run reads no image input")
     else:
       inputs[image] = _image_frame(features, *self._frame_shapes[image])
-    inputs = {k: v[None, None] for k, v in inputs.items()}
+    inputs = {k: v[None] for k, v in inputs.items()}  # one frame: (1, ...)
     slot = self.frames_seen % self.window
     n = min(self.frames_seen + 1, self.window)
     # Oldest first: while filling, slots 0 .. n-1 in order; then the slot after the newest.

@@ -6,11 +6,12 @@ import os
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
 from frappe_jax import body, mat, train
-from frappe_jax.models import build_model
+from frappe_jax.models import batch_inputs, build_model
 from frappe_jax.train import runinfo
 from frappe_jax.train.step import replicated
 
@@ -48,11 +49,6 @@ class Trained:
     """``"image_features"``, ``"frames"`` or None (a pressure-only run)."""
     image = self.info.get("image")
     return None if image is None else image["input"]
-
-  @property
-  def keys(self) -> tuple[str, ...]:
-    """The batch fields the model reads."""
-    return ("pressure", *(() if self.image_input is None else (self.image_input,)), "mask")
 
   def example_inputs(self, batch: int = 1) -> dict:
     """Zero inputs of one batch of windows (shapes and dtypes of the run's data)."""
@@ -110,6 +106,15 @@ def _restore(trained: Trained, checkpoint) -> tuple[dict, int]:
     step = checkpoints.select(checkpoint)
     restored = checkpoints.restore(step, state)
   return train.variables_of(restored), int(step)
+
+
+def encode_frames(model, variables, inputs: dict) -> dict:
+  """The model's per-frame stage on ``C`` frames: inputs ``{name: (C, ...)}`` (``pressure`` and
+  the image input the run reads) -> ``{stream: (C, D)}`` (``model.encode``, eval mode)."""
+  batch = {k: v[None] for k, v in inputs.items()}
+  batch["mask"] = jnp.ones((1, next(iter(inputs.values())).shape[0]), bool)
+  out = model.apply(variables, **batch_inputs(model, batch), method=model.encode)
+  return {k: v[0] for k, v in out.items()}
 
 
 def smpl_outputs(body_model, rotmat, transl, pressure, *, betas, geometry):

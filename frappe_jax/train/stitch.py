@@ -16,9 +16,11 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
 from frappe_jax.data import pipeline
-from frappe_jax.models import batch_inputs
 
 from .step import DATA_AXIS, data_mesh, loss_fn, replicated, shard_global_batch
+
+# The batch fields of a prediction step: ``encoded_`` + the keys of ``model.encode``'s output.
+ENCODED = "encoded_"
 
 
 def owner_starts(frames, length, window: int, stride: int) -> np.ndarray:
@@ -67,13 +69,16 @@ class SequencePredictions:
 def make_eval_step(model, loss_config, mesh=None):
   """``eval_step(variables, batch, body_model) -> (rotmat, transl, total, terms, frames)``.
 
-  ``loss_config`` None makes a prediction step for batches without ground truth (recordings):
-  the model's inputs only, ``total`` NaN and ``terms`` empty (``body_model`` is not used).
+  ``loss_config`` None makes a prediction step for recordings (no ground truth): its windows
+  hold the per-frame features of ``model.encode`` (fields ``encoded_<name>``, computed once per
+  frame rather than once per overlapping window) and it runs ``model.decode`` on them;
+  ``total`` is NaN and ``terms`` empty (``body_model`` is not used).
   """
   if loss_config is None:
 
     def predict_step(variables, batch, body_model):
-      pred = model.apply(variables, **batch_inputs(model, batch))
+      encoded = {k[len(ENCODED) :]: v for k, v in batch.items() if k.startswith(ENCODED)}
+      pred = model.apply(variables, encoded, batch["mask"], method=model.decode)
       return pred["rotmat"], pred["transl"], jnp.float32(jnp.nan), {}, jnp.sum(batch["mask"])
 
     return _jit_step(predict_step, mesh)
