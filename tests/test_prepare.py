@@ -236,6 +236,11 @@ def test_builtin_model_on_unmarked_data_is_refused(small_raw, tmp_path, builtin_
   )
   index = json.loads((out / "index.json").read_text())
   assert summary["model_mismatch"] and index["model_mismatch"] and not index["synthetic"]
+  # Data that record no geometry take the fallback (a trained run's, when it is evaluated).
+  prepare(
+    small_raw, out, body_model=builtin_model, fallback_geometry=GEOMETRY, allow_model_mismatch=True
+  )
+  assert json.loads((out / "index.json").read_text())["geometry"] == GEOMETRY.to_dict()
 
 
 def test_recorded_model_must_match(small_raw, tmp_path, builtin_model):

@@ -203,6 +203,7 @@ def prepare(
   *,
   body_model: BodyModel,
   geometry=None,
+  fallback_geometry=None,
   layout: str = "auto",
   repair: str | None = None,
   allow_model_mismatch: bool = False,
@@ -218,7 +219,9 @@ def prepare(
     out_dir: the output directory (created; earlier prepared files in it are replaced).
     body_model: the body model in use; ground-truth joints are recomputed with it.
     geometry: the mat geometry (preset name, ``MatGeometry`` or dict); None takes the geometry
-      ``frappe_synthetic.json`` records, else ``mat.DEFAULT_GEOMETRY``.
+      ``frappe_synthetic.json`` records, else ``fallback_geometry``.
+    fallback_geometry: the geometry of data that record none (default ``mat.DEFAULT_GEOMETRY``;
+      a trained run's, when it is evaluated on other data).
     layout: which path level is the participant (``sequences_of``): ``"auto"`` (decided from the
       names; printed), ``"subject/date/motion"`` or ``"date/subject/motion"``.
     repair: None, ``"drop-last"`` or ``"duplicate-first"`` (see ``read_sequence``).
@@ -251,7 +254,7 @@ def prepare(
   meta = _read_meta(root)
   sequences, layout, why = sequences_of(root, layout, synthetic=meta is not None)
   out(f"layout {layout}: {why}")
-  geometry = _resolve_geometry(root, meta, geometry)
+  geometry = _resolve_geometry(root, meta, geometry, fallback_geometry)
   used = {"name": body_model.name, "sha256": body_model_sha256(body_model)}
   mismatch = _check_model(root, meta, used, allow_model_mismatch)
   split = split_subjects([s.subject for s in sequences], val_every)
@@ -338,14 +341,19 @@ def sequences_of(root, layout: str = "auto", *, synthetic: bool = False):
   return found, layout, why
 
 
-def _resolve_geometry(root: pathlib.Path, meta: dict | None, geometry) -> mat.MatGeometry:
-  """``geometry`` given, else the one ``frappe_synthetic.json`` records, else the default."""
+def _resolve_geometry(
+  root: pathlib.Path, meta: dict | None, geometry, fallback=None
+) -> mat.MatGeometry:
+  """``geometry`` given, else the one ``frappe_synthetic.json`` records, else ``fallback``, else
+  the default."""
   if geometry is None and meta is not None and "geometry" in meta:
     try:
       geometry = mat.get_geometry(meta["geometry"])
     except (TypeError, ValueError) as e:
       raise ValueError(f"{root / 'frappe_synthetic.json'}: field 'geometry': {e}") from None
-  return mat.get_geometry(mat.DEFAULT_GEOMETRY if geometry is None else geometry)
+  if geometry is None:
+    geometry = mat.DEFAULT_GEOMETRY if fallback is None else fallback
+  return mat.get_geometry(geometry)
 
 
 class _DatasetWriter:

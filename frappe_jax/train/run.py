@@ -66,7 +66,9 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", o
   was prepared from the same root; another root gets ``<workdir>/prepared-<hash of its path>``,
   so evaluating on other data never reuses the training data).
 
-  ``geometry`` and ``layout`` go to ``prepare`` (``config.data.geometry`` / ``data.layout``).
+  ``geometry`` and ``layout`` go to ``prepare`` (``config.data.geometry`` / ``data.layout``);
+  when ``workdir`` is a trained run (its ``run.json``), data that record no geometry are
+  prepared with the run's.
 
   Returns:
     the prepared dataset's path.
@@ -83,7 +85,16 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", o
     out(f"using {target} (prepared from {source})")
   else:
     out(f"preparing {source} -> {target}")
-    prepare(source, target, body_model=body_model, geometry=geometry, layout=layout, out=out)
+    stored = runinfo.load_run_info(workdir)
+    prepare(
+      source,
+      target,
+      body_model=body_model,
+      geometry=geometry,
+      fallback_geometry=None if stored is None else stored["geometry"],
+      layout=layout,
+      out=out,
+    )
   return target
 
 
