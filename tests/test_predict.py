@@ -18,6 +18,7 @@ from PIL import Image
 from frappe_jax import body, mat, predict, train, viz
 from frappe_jax.data import pipeline, read_sequence
 from frappe_jax.data.synthetic import generate_dataset
+from frappe_jax.train import runinfo
 
 GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
 QUIET = dict(progress=False, log=lambda _: None)
@@ -318,3 +319,19 @@ def test_animations_gif_and_mp4(tmp_path, builtin_model):
       tmp_path / "b.gif", pressure.transpose(0, 2, 1), joints, geometry=GEOMETRY
     )
   assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4"]
+
+
+def test_another_body_model_is_refused_naming_both(run, builtin_model):
+  _, work = run
+  info = runinfo.load_run_info(work)
+  moved = builtin_model.replace(
+    name="moved", v_template=builtin_model.v_template.at[0, 0].add(1e-3)
+  )
+  ours, theirs = body.body_model_sha256(builtin_model)[:12], body.body_model_sha256(moved)[:12]
+  with pytest.raises(
+    ValueError,
+    match=rf"body model 'moved' \(sha256 {theirs}\.\.\.\) is not the model 'builtin-v1' "
+    rf"\(sha256 {ours}\.\.\.\) that the run .* was trained with \(run\.json\)",
+  ):
+    runinfo.check_body_model(info, moved, workdir=work)
+  runinfo.check_body_model(info, builtin_model.replace(name="renamed"), workdir=work)
