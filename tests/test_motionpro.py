@@ -28,6 +28,7 @@ from frappe_jax.data import (
   SequencePath,
   detect_layout,
   find_sequences,
+  layout_of,
   read_recording,
   read_sequence,
   split_subjects,
@@ -531,6 +532,15 @@ def test_layout_is_decided_from_the_names():
       ValueError, match=what + r".*choose layout 'subject/date/motion' or 'date/subject/motion'"
     ):
       detect_layout(names)
+
+
+def test_the_generators_tree_needs_no_dates(tmp_path, builtin_model):
+  write_sequence(tmp_path / "S01" / "synth" / "walk", builtin_model, frames=2, features=None)
+  with pytest.raises(ValueError, match="neither looks like dates"):
+    find_sequences(tmp_path)
+  (tmp_path / "frappe_synthetic.json").write_text("{}")
+  assert layout_of(tmp_path, ["S01/synth/walk"])[0] == "subject/date/motion"
+  assert find_sequences(tmp_path)[0].subject == "S01"
 
 
 def test_the_split_follows_the_participant_on_both_layouts(tmp_path, builtin_model):

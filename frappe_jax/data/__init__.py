@@ -17,6 +17,7 @@ from .motionpro import (
   SequencePath,
   detect_layout,
   find_sequences,
+  layout_of,
   read_recording,
   read_sequence,
   split_subjects,

@@ -53,8 +53,8 @@ from .motionpro import (
   CONTACT_JOINTS,
   NUM_BETAS,
   SequencePath,
-  detect_layout,
   find_sequences,
+  layout_of,
   read_json_object,
   read_sequence,
   split_subjects,
@@ -252,7 +252,7 @@ def prepare(
     raise ValueError(f"chunk_frames must be a positive int, got {chunk_frames!r}")
   root, out_path = pathlib.Path(root), pathlib.Path(out_dir)
   meta = _read_meta(root)
-  sequences, layout, why = sequences_of(root, layout, synthetic=meta is not None)
+  sequences, layout, why = sequences_of(root, layout)
   out(f"layout {layout}: {why}")
   geometry = _resolve_geometry(root, meta, geometry, fallback_geometry)
   used = {"name": body_model.name, "sha256": body_model_sha256(body_model)}
@@ -314,25 +314,16 @@ def prepare(
   }
 
 
-def sequences_of(root, layout: str = "auto", *, synthetic: bool = False):
-  """The sequences under ``root`` named by ``layout``: ``(sequences, layout, why)``.
-
-  ``"auto"`` decides with ``detect_layout`` from the names, except on the generator's data
-  (``synthetic``: ``frappe_synthetic.json`` exists), which is ``<subject>/synth/<motion>`` by
-  construction.
+def sequences_of(root, layout: str = "auto"):
+  """The sequences under ``root`` named by ``layout``: ``(sequences, layout, why)`` (``"auto"``
+  decided by ``layout_of``).
 
   Raises:
     ValueError: no sequence under ``root``, or a layout ``find_sequences`` refuses.
   """
   if layout == "auto":
     found = find_sequences(root, "subject/date/motion")
-    if synthetic:
-      layout, why = "subject/date/motion", "the generator's <subject>/synth/<motion> tree"
-    else:
-      try:
-        layout, why = detect_layout([s.name for s in found])
-      except ValueError as e:
-        raise ValueError(f"{root}: {e}") from None
+    layout, why = layout_of(root, [s.name for s in found])
     found = [SequencePath.from_parts(s.path, s.name.split("/"), layout) for s in found]
   else:
     found, why = find_sequences(root, layout), "as configured"

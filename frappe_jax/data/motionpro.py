@@ -52,6 +52,7 @@ __all__ = [
   "SequencePath",
   "detect_layout",
   "find_sequences",
+  "layout_of",
   "read_recording",
   "read_sequence",
   "split_subjects",
@@ -162,7 +163,7 @@ def find_sequences(root, layout: str = "auto") -> list[SequencePath]:
     root: the dataset root.
     layout: which path level is the participant: ``"subject/date/motion"``,
       ``"date/subject/motion"`` (the authors' scripts point at ``MotionPRO/0729/csy/``), or
-      ``"auto"``: decided from the names by ``detect_layout``.
+      ``"auto"``: decided by ``layout_of``.
 
   Raises:
     ValueError: ``root`` is not a directory, an unknown ``layout``, a tree ``"auto"`` cannot
@@ -189,10 +190,7 @@ def find_sequences(root, layout: str = "auto") -> list[SequencePath]:
       rel = pathlib.Path(folder).relative_to(root).parts
       found.append((folder, rel or (root.resolve().name,)))
   if layout == "auto":
-    try:
-      layout = detect_layout(["/".join(parts) for _, parts in found])[0]
-    except ValueError as e:
-      raise ValueError(f"{root}: {e}") from None
+    layout = layout_of(root, ["/".join(parts) for _, parts in found])[0]
   return sorted(
     (SequencePath.from_parts(folder, parts, layout) for folder, parts in found),
     key=lambda s: s.name,
@@ -202,6 +200,24 @@ def find_sequences(root, layout: str = "auto") -> list[SequencePath]:
 def _examples(names, k=3) -> str:
   shown = ", ".join(names[:k])
   return shown + (f", ... ({len(names)} names)" if len(names) > k else "")
+
+
+def layout_of(root, names) -> tuple[str, str]:
+  """The ``"auto"`` layout of the tree under ``root``: ``(layout, why)``.
+
+  The generator's data (``frappe_synthetic.json`` at the root) are ``<subject>/synth/<motion>``
+  by construction; any other tree is decided from its sequences' relative ``names`` by
+  ``detect_layout``.
+
+  Raises:
+    ValueError: naming ``root``, when ``detect_layout`` cannot decide.
+  """
+  if (pathlib.Path(root) / "frappe_synthetic.json").is_file():
+    return "subject/date/motion", "the generator's <subject>/synth/<motion> tree"
+  try:
+    return detect_layout(names)
+  except ValueError as e:
+    raise ValueError(f"{root}: {e}") from None
 
 
 def detect_layout(names) -> tuple[str, str]:
