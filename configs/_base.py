@@ -9,7 +9,9 @@ Fields (a ``ml_collections.ConfigDict``):
     ``<workdir>/prepared``), ``window`` / ``stride`` (training windows), ``batch_size`` (global,
     windows), ``eval_stride`` / ``eval_batch_size``, ``shuffle`` (a new window order every
     epoch; False: sequence then start, the release's), ``seed`` (shuffle), ``worker_count`` /
-    ``read_threads`` (Grain), ``geometry`` (None: as recorded).
+    ``read_threads`` (Grain), ``geometry`` (None: as recorded), ``layout`` (which path level of
+    a raw root is the participant: ``"auto"``, ``"subject/date/motion"`` or
+    ``"date/subject/motion"``; ``frappe_jax.data.find_sequences``).
   loss: ``weights`` (term -> weight, ``frappe_jax.losses.TERMS``), ``rho`` (term -> "squared" |
     "huber", every term), ``pose_representation`` ("chordal" | "axis_angle"), ``betas``
     ("subject" | "predicted": the shape of the predicted joints, for a model that estimates it).
@@ -57,6 +59,7 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       worker_count=0,
       read_threads=4,
       geometry=ml_collections.config_dict.placeholder(str),
+      layout="auto",
     )
   )
   config.loss = ml_collections.ConfigDict(

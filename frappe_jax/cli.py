@@ -8,9 +8,12 @@ Subcommands:
   convert-smpl   convert a licensed SMPL .pkl (or smplx .npz) into frappe_jax's .npz
   synth          write a synthetic dataset in the MotionPRO layout (labelled synthetic)
   prepare        convert a MotionPRO-layout dataset once into the memory-mappable training form
+  label-contacts write contact.npy (the paper's contact rule) into every sequence folder
+  check-geometry which mat placement fits a dataset's SMPL fits (median foot-to-load distance)
   features       per-frame image features of a recording (CLIFF's HRNet-W48, as the release's)
   import-torch   a work directory from a checkpoint of the authors' PyTorch release
   humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
+  predict        a trained run on recordings without ground truth: pred_smpl.npz (+ animations)
 
 The speed settings of DESIGN.md §10 are applied before JAX is imported.
 
@@ -21,8 +24,10 @@ training run failed (its parameters or too many of its steps were not finite); 1
 """
 
 import argparse
+import json
 import math
 import os
+import pathlib
 import signal
 import sys
 import time
@@ -31,6 +36,7 @@ from frappe_jax import _env
 
 _env.apply_speed_settings()
 
+import numpy as np  # noqa: E402
 
 from frappe_jax import _files, body, data, mat, models, train, vision  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
@@ -52,6 +58,7 @@ def _prepared(path, workdir, config) -> str:
     workdir,
     body_model=train.load_body(config.body_model),
     geometry=config.data.geometry,
+    layout=config.data.layout,
   )
 
 
@@ -149,6 +156,7 @@ def cmd_prepare(args):
       args.out,
       body_model=model,
       geometry=parse_geometry(args.geometry),
+      layout=args.layout,
       repair=args.repair,
       allow_model_mismatch=args.allow_model_mismatch,
     )
@@ -166,9 +174,40 @@ def cmd_prepare(args):
       f"  ground-truth joints recomputed with {model.name!r}: largest deviation from "
       f"keypoints.npy {dev * 1000:.2f} mm ({summary['worst_sequence']})"
     )
+  if summary["unchecked"]:
+    print(f"  {len(summary['unchecked'])} sequences have no keypoints.npy to cross-check")
+  derived = sum(bool(files) for files in summary["derived"].values())
+  if derived:
+    print(f"  {derived} sequences without contact.npy: labels derived with the contact rule")
   if summary["model_mismatch"]:
     print(f"  WARNING: the data were not made with {model.name!r}; every table will say so")
   print(f"  {summary['seconds']:.1f} s")
+
+
+def cmd_label_contacts(args):
+  result = data.label_contacts(
+    args.root,
+    body_model=train.load_body(args.model),
+    geometry=parse_geometry(args.geometry),
+    repair=args.repair,
+    force=args.force,
+    allow_model_mismatch=args.allow_model_mismatch,
+  )
+  print(
+    f"wrote {len(result['written'])} contact.npy files under {args.root}"
+    + (f", kept {len(result['kept'])} (--force replaces them)" if result["kept"] else "")
+  )
+
+
+def cmd_check_geometry(args):
+  geometries = None if not args.geometry else [parse_geometry(g) for g in args.geometry]
+  data.check_geometry(
+    args.root,
+    geometries,
+    body_model=train.load_body(args.model),
+    repair=args.repair,
+    allow_model_mismatch=args.allow_model_mismatch,
+  )
 
 
 def cmd_features(args):
@@ -237,6 +276,54 @@ def cmd_humanoid(args):
   data = _prepared(args.data, args.workdir, config) if args.data else None
   humanoid.humanoid_workdir(
     args.workdir, data=data, checkpoint=args.checkpoint, support_mode=args.support_mode
+  )
+
+
+def _repair_argument(p) -> None:
+  p.add_argument(
+    "--repair",
+    choices=[r for r in data.REPAIRS if r],
+    default=None,
+    help="when smpl.npy is one frame short: drop-last pairs pressure frame f with pose frame f "
+    "and drops the last pressure frame (the release's training reader); duplicate-first "
+    "duplicates pose frame 0 (the release's contact-label script)",
+  )
+
+
+def parse_betas(text):
+  """``--betas``: up to 10 comma-separated numbers, or a .npy / .json file holding them."""
+  if text is None:
+    return None
+  if text.endswith((".npy", ".json")):
+    if text.endswith(".json"):
+      values = json.loads(pathlib.Path(text).read_text(encoding="utf-8"))
+    else:
+      values = np.load(text, allow_pickle=False)
+  else:
+    try:
+      values = [float(v) for v in text.split(",")]
+    except ValueError:
+      raise ValueError(
+        f"--betas must be up to 10 comma-separated numbers or a .npy / .json file, got {text!r}"
+      ) from None
+  return values
+
+
+def cmd_predict(args):
+  from frappe_jax import predict
+
+  summary = predict.predict(
+    args.workdir,
+    args.data,
+    args.out,
+    checkpoint=args.checkpoint,
+    betas=parse_betas(args.betas),
+    render=args.render,
+    render_stride=args.render_stride,
+  )
+  print(
+    f"predicted {len(summary['sequences'])} sequences with {args.workdir} (step "
+    f"{summary['step']}) -> {args.out}"
   )
 
 
@@ -327,17 +414,46 @@ def build_parser() -> argparse.ArgumentParser:
     "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
   )
   p.add_argument(
-    "--repair",
-    choices=[r for r in data.REPAIRS if r],
-    default=None,
-    help="duplicate-first: reproduce the published fix for a one-frame-short smpl.npy",
+    "--layout",
+    choices=list(data.LAYOUTS),
+    default="auto",
+    help="which path level is the participant (auto: the level whose names are not dates)",
   )
+  _repair_argument(p)
   p.add_argument(
     "--allow-model-mismatch",
     action="store_true",
     help="prepare even when the data were made with another body model (labelled)",
   )
   p.set_defaults(fn=cmd_prepare)
+  p = sub.add_parser(
+    "label-contacts", help="write contact.npy (the paper's contact rule) into every sequence folder"
+  )
+  p.add_argument("root", help="the raw dataset root (folders with pressure.npz and smpl.npy)")
+  p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
+  p.add_argument(
+    "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
+  )
+  _repair_argument(p)
+  p.add_argument("--force", action="store_true", help="replace existing contact.npy files")
+  p.add_argument("--allow-model-mismatch", action="store_true", help="as for prepare")
+  p.set_defaults(fn=cmd_label_contacts)
+  p = sub.add_parser(
+    "check-geometry", help="which mat placement fits the data (feet over loaded cells)"
+  )
+  p.add_argument("root", help="the raw dataset root (folders with pressure.npz and smpl.npy)")
+  p.add_argument(
+    "--geometry",
+    action="append",
+    default=[],
+    metavar="NAME",
+    help="a candidate preset or ROWSxCOLS@CELL (repeatable; default: every preset of the data's "
+    "frame shape)",
+  )
+  p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
+  _repair_argument(p)
+  p.add_argument("--allow-model-mismatch", action="store_true", help="as for prepare")
+  p.set_defaults(fn=cmd_check_geometry)
   p = sub.add_parser(
     "features", help="per-frame HRNet image features of a recording (feature_hrnet.npy)"
   )
@@ -385,6 +501,36 @@ def build_parser() -> argparse.ArgumentParser:
     help="E_com / E_cop: distance to the support polygon's centroid, or outside it",
   )
   p.set_defaults(fn=cmd_humanoid)
+  p = sub.add_parser(
+    "predict", help="a trained run on recordings without ground truth (pred_smpl.npz per sequence)"
+  )
+  p.add_argument("--workdir", required=True, help="a trained run")
+  p.add_argument(
+    "--data",
+    required=True,
+    help="sequence folders with pressure.npz (and image features for FRAPPE), or one of them",
+  )
+  p.add_argument("--out", required=True, help="where <sequence>/pred_smpl.npz are written")
+  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--betas",
+    default=None,
+    help="the shape for sequences without subject.json betas or smpl.npy: up to 10 "
+    "comma-separated numbers or a .npy / .json file (default: the neutral shape, warned)",
+  )
+  p.add_argument(
+    "--render",
+    nargs="?",
+    const="gif",
+    default=None,
+    choices=["gif", "mp4"],
+    help="also write pred.gif (or pred.mp4, needs PyAV) per sequence: pressure and CoP beside "
+    "the predicted skeleton",
+  )
+  p.add_argument(
+    "--render-stride", type=int, default=1, help="animate every N-th frame (real time is kept)"
+  )
+  p.set_defaults(fn=cmd_predict)
   return parser
 
 

@@ -32,7 +32,8 @@ import grain
 import jax
 import numpy as np
 
-from frappe_jax.mat import MatGeometry, get_geometry
+from frappe_jax.mat import MatGeometry, get_geometry, validate_frames
+from frappe_jax.render.camera import default_camera
 
 FORMAT = "frappe_prepared"
 VERSION = 1
@@ -293,6 +294,82 @@ class PreparedDataset:
     return out
 
 
+class InMemoryDataset:
+  """Recordings held in memory with the reading interface of a ``PreparedDataset``, so that
+  ``WindowSource`` and the evaluation windows run on them: prediction on data without ground
+  truth. The per-frame arrays are the ones given (``frame_array_names``: model inputs, or their
+  per-frame features); per sequence it holds ``betas``, ``cam_R`` / ``cam_T`` and ``mass`` (NaN:
+  unknown).
+
+  Read it with ``split=None`` (recordings have no split).
+
+  Args:
+    sequences: one mapping per recording: per-frame arrays ``(L, ...)`` under any names (every
+      recording the same names, e.g. ``pressure`` uint8 ``(L, H, W)``), plus optionally
+      ``betas`` ``(10,)`` (default zeros), ``cam_R`` ``(3, 3)`` / ``cam_T`` ``(3,)`` (default: the
+      frontal camera) and ``name`` (default ``"0"``, ``"1"``, ...).
+    geometry: the mat geometry (``pressure`` frames, when given, must fit it); None: none.
+    path: a label for messages.
+  """
+
+  _PER_SEQUENCE = ("betas", "cam_R", "cam_T", "name")
+
+  def __init__(self, sequences, geometry=None, *, path="<in memory>"):
+    sequences = list(sequences)
+    if not sequences:
+      raise ValueError(f"{path}: InMemoryDataset needs at least one sequence")
+    self._path = str(path)
+    self._geometry = None if geometry is None else get_geometry(geometry)
+    names = tuple(k for k in sequences[0] if k not in self._PER_SEQUENCE)
+    if not names or any(
+      tuple(k for k in s if k not in self._PER_SEQUENCE) != names for s in sequences
+    ):
+      raise ValueError(f"{path}: every sequence must carry the same per-frame arrays ({names})")
+    self.frame_array_names = names
+    frames = {k: [np.asarray(s[k]) for s in sequences] for k in names}
+    lengths = [a.shape[0] if a.ndim else 0 for a in frames[names[0]]]
+    for k, arrays in frames.items():
+      if [a.shape[0] if a.ndim else 0 for a in arrays] != lengths or 0 in lengths:
+        raise ValueError(f"{path}: {k} must have one row per frame, as many as {names[0]}")
+    self._arrays = {k: np.concatenate(v) for k, v in frames.items()}
+    if self._geometry is not None and "pressure" in self._arrays:
+      validate_frames(self._geometry, self._arrays["pressure"].shape, source=self._path)
+    camera = default_camera()
+    per_seq = {
+      "betas": [s.get("betas", np.zeros(NUM_BETAS)) for s in sequences],
+      "mass": [np.nan] * len(sequences),
+      "cam_R": [s.get("cam_R", camera.R) for s in sequences],
+      "cam_T": [s.get("cam_T", camera.T) for s in sequences],
+    }
+    for k, (_, tail) in _SEQUENCE_ARRAYS.items():
+      self._arrays[k] = np.asarray(per_seq[k], np.float32).reshape(len(sequences), *tail)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    self._sequences = tuple(
+      SequenceInfo(str(s.get("name", i)), "", "", "val", int(o), int(n))
+      for i, (s, o, n) in enumerate(zip(sequences, offsets, lengths))
+    )
+
+  path = property(lambda self: self._path)
+  sequences = property(lambda self: self._sequences)
+  geometry = property(lambda self: self._geometry)
+  num_frames = property(lambda self: int(sum(s.length for s in self._sequences)))
+
+  @property
+  def feature_dim(self) -> int | None:
+    a = self._arrays.get("image_features")
+    return None if a is None else int(a.shape[1])
+
+  @property
+  def frame_shape(self) -> tuple[int, int] | None:
+    a = self._arrays.get("frames")
+    return None if a is None else tuple(a.shape[1:])
+
+  def array(self, name) -> np.ndarray:
+    if name not in self._arrays:
+      raise ValueError(f"{self._path} holds no {name!r} (it has {sorted(self._arrays)})")
+    return self._arrays[name]
+
+
 def window_starts(length, window, stride) -> np.ndarray:
   """Starts (frames) of the windows covering a sequence of ``length`` frames; int64 ``(n,)``.
 
@@ -311,7 +388,7 @@ class WindowSource(grain.sources.RandomAccessDataSource):
   ``source[i]`` is ``read([i])`` without the batch axis.
 
   Args:
-    dataset: a ``PreparedDataset`` or the path of one.
+    dataset: a ``PreparedDataset``, the path of one, or an ``InMemoryDataset``.
     split: "train", "val", or None for every sequence.
     window: ``T``, frames per window.
     stride: frames between window starts, ``1 <= stride <= window`` (larger would skip frames).
@@ -321,7 +398,7 @@ class WindowSource(grain.sources.RandomAccessDataSource):
   """
 
   def __init__(self, dataset, split="train", window=20, stride=20):
-    if not isinstance(dataset, PreparedDataset):
+    if isinstance(dataset, (str, os.PathLike)):
       dataset = PreparedDataset(dataset)
     self.dataset = dataset
     self.window = _check_int(window, "window", 1, "WindowSource")

@@ -309,8 +309,6 @@ class PressureNet(nn.Module):
   def _stream(self, x, mask, lsam, attention, passes):
     """One stream's temporal block: its LSAM, or ``passes`` x ``TE(x) + x``, then ``attention``
     (None: the LSAM's own) as ``SA(x) + x``."""
-    if not self.use_lsam:
-      return x
     if self.temporal == "release":
       for _ in range(passes):
         x = self.temporal_encoder(x, mask) + x
@@ -320,13 +318,26 @@ class PressureNet(nn.Module):
       x = x + attend(attention, x, x, mask, self.attention_axis)
     return x
 
-  def _pressure(self, pressure, mask, train):
-    x = self.pressure_encoder(pressure, mask, train)
+  def _pressure_stream(self, x, mask):
     if not self.use_lsam:
       return x
     attention = self.self_attention if self._top_level_attention() else None
     lsam = None if self.temporal == "release" else self.pressure_lsam
     return self._stream(x, mask, lsam, attention, RELEASE_PRESSURE_PASSES)
+
+  def encode(self, pressure, mask, *, train: bool = False) -> dict:
+    """The per-frame stage: ``{"pressure": (B, T, D)}`` encoder features.
+
+    In eval mode a frame's features depend on that frame alone, so a live caller encodes each
+    frame once and runs ``decode`` on a window of them (``__call__`` is ``decode(encode(...))``).
+    """
+    mask = jnp.asarray(mask).astype(bool)
+    return {"pressure": self.pressure_encoder(pressure, mask, train)}
+
+  def decode(self, encoded, mask, *, train: bool = False) -> dict:
+    """The temporal stage on ``encode``'s features of a window: the outputs of ``__call__``."""
+    mask = jnp.asarray(mask).astype(bool)
+    return _outputs(*self.regressor(self._pressure_stream(encoded["pressure"], mask), train))
 
   def __call__(self, pressure, mask, *, train: bool = False):
     """Per-frame pose and translation.
@@ -341,8 +352,7 @@ class PressureNet(nn.Module):
       ``{"pose6d": (B, T, 24, 6), "rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3)}``, and
       ``"betas": (B, T, 10)`` with ``estimate_shape``.
     """
-    mask = jnp.asarray(mask).astype(bool)
-    return _outputs(*self.regressor(self._pressure(pressure, mask, train), train))
+    return self.decode(self.encode(pressure, mask, train=train), mask, train=train)
 
 
 class FRAPPE(PressureNet):
@@ -408,8 +418,9 @@ class FRAPPE(PressureNet):
         f"got {image_features.shape}"
       )
     x = image_features.astype(jnp.float32)
-    if x.shape[-1] != self.feature_dim:
-      x = self.image_proj(x)
+    return self.image_proj(x) if x.shape[-1] != self.feature_dim else x
+
+  def _image_stream(self, x, mask):
     if not self.use_lsam:
       return x
     attention = lsam = None
@@ -420,6 +431,26 @@ class FRAPPE(PressureNet):
     elif self.temporal == "shared":
       lsam = self.pressure_lsam
     return self._stream(x, mask, lsam, attention, 1)
+
+  def encode(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
+    """The per-frame stage: ``{"pressure", "image"}`` ``(B, T, D)`` features of both streams
+    (see ``PressureNet.encode``)."""
+    mask = jnp.asarray(mask).astype(bool)
+    return {
+      "pressure": self.pressure_encoder(pressure, mask, train),
+      "image": self._image(image_features, frames, mask),
+    }
+
+  def decode(self, encoded, mask, *, train: bool = False) -> dict:
+    """The temporal stage (temporal blocks, fusion, regressor) on ``encode``'s features."""
+    mask = jnp.asarray(mask).astype(bool)
+    p = self._pressure_stream(encoded["pressure"], mask)
+    i = self._image_stream(encoded["image"], mask)
+    if self.fusion == "fcam":
+      fused = self.fusion_block(p, i, mask, train)
+    else:
+      fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
+    return _outputs(*self.regressor(fused, train))
 
   def __call__(self, pressure, mask, image_features=None, frames=None, *, train: bool = False):
     """Per-frame pose and translation from pressure and one image input.
@@ -434,14 +465,8 @@ class FRAPPE(PressureNet):
     Returns:
       as ``PressureNet``.
     """
-    mask = jnp.asarray(mask).astype(bool)
-    p = self._pressure(pressure, mask, train)
-    i = self._image(image_features, frames, mask)
-    if self.fusion == "fcam":
-      fused = self.fusion_block(p, i, mask, train)
-    else:
-      fused = self.fusion_block(jnp.concatenate([p, i], axis=-1))
-    return _outputs(*self.regressor(fused, train))
+    encoded = self.encode(pressure, mask, image_features, frames, train=train)
+    return self.decode(encoded, mask, train=train)
 
 
 def batch_inputs(model: nn.Module, batch) -> dict:

@@ -5,6 +5,7 @@ A run's work directory::
 
   config.json          the resolved config (``--resume`` and ``eval`` read it back)
   .lock                held (``fcntl.flock``) by the one process that trains here; its pid
+  run.json             the geometry, body model and image input it was trained on (``runinfo``)
   checkpoints/<step>/  orbax: the TrainState and the Grain iterator state, latest + best, each
                        with its manifest (``checkpoints``)
   checkpoints.damaged/ checkpoints that failed their manifest, set aside by a resume
@@ -33,6 +34,7 @@ from .config import save_config, stored_config, validate_config
 from .logs import Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
+from .runinfo import run_info, save_run_info
 from .step import TrainState, plateau_update, shard_batch, tree_finite
 
 # Every step of this long a stretch skipped: the parameters (unchanged by skipped steps) fail on
@@ -156,7 +158,7 @@ def workdir_lock(workdir):
 
 def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
   """The state to train from (fresh, or the newest checkpoint that verifies) and the iterator;
-  writes ``config.json`` once the run is accepted."""
+  writes ``config.json`` and ``run.json`` once the run is accepted."""
   workdir = run.workdir
   latest = checkpoints.latest_step()
   if latest is not None:
@@ -168,6 +170,7 @@ def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
     _check_resumable(stored_config(workdir), run.config, workdir, out)
   # Only now: a refused run must not overwrite the stored config of the run it was refused.
   save_config(run.config, workdir)
+  save_run_info(workdir, run_info(run.config, run.dataset, run.body_model))
   iterator = run.iterator()
   if latest is None:
     return run.fresh_state(), iterator

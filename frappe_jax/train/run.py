@@ -23,6 +23,7 @@ from frappe_jax import body, losses, metrics
 from frappe_jax.data import pipeline, prepare
 from frappe_jax.models import build_model, encoder_from_torchvision
 
+from . import runinfo
 from .step import (
   Optimizer,
   TrainState,
@@ -59,11 +60,15 @@ def is_prepared(path) -> bool:
   return os.path.isfile(os.path.join(path, "index.json"))
 
 
-def prepare_if_raw(path, workdir, *, body_model, geometry=None, out=print) -> str:
+def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", out=print) -> str:
   """The prepared dataset for ``path``: ``path`` itself when it is one, else the raw
   MotionPRO-layout root prepared into ``<workdir>/prepared`` (prepared once, and reused while it
   was prepared from the same root; another root gets ``<workdir>/prepared-<hash of its path>``,
   so evaluating on other data never reuses the training data).
+
+  ``geometry`` and ``layout`` go to ``prepare`` (``config.data.geometry`` / ``data.layout``);
+  when ``workdir`` is a trained run (its ``run.json``), data that record no geometry are
+  prepared with the run's.
 
   Returns:
     the prepared dataset's path.
@@ -80,7 +85,16 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, out=print) -> st
     out(f"using {target} (prepared from {source})")
   else:
     out(f"preparing {source} -> {target}")
-    prepare(source, target, body_model=body_model, geometry=geometry)
+    stored = runinfo.load_run_info(workdir)
+    prepare(
+      source,
+      target,
+      body_model=body_model,
+      geometry=geometry,
+      fallback_geometry=None if stored is None else stored["geometry"],
+      layout=layout,
+      out=out,
+    )
   return target
 
 
@@ -199,7 +213,8 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
 
   Args:
     config: an experiment config (``load_config``).
-    workdir: the run's directory (used for its path only).
+    workdir: the run's directory (read for its ``run.json`` only: a trained run's data must
+      match its geometry, body model and image input, ``runinfo.check_dataset``).
     data: a prepared dataset's path, overriding ``config.data.path``.
     out: where warnings go.
   """
@@ -208,6 +223,9 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
   config = resolve_config(config, data)
   body_model = load_body(config.body_model)
   dataset = open_dataset(config.data.path)
+  stored = runinfo.load_run_info(workdir)
+  if stored is not None:  # a trained run rebuilt: the data must be what it was trained on
+    runinfo.check_dataset(stored, dataset, body_model, workdir=os.path.abspath(workdir))
   if dataset.body_model.get("sha256") != body.body_model_sha256(body_model):
     out(
       f"WARNING: {dataset.path} was prepared with body model "
