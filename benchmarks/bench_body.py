@@ -37,7 +37,9 @@ from frappe_jax.body import (
   load_body_model,
 )
 
-INSTALL_HINT = "pip install torch==2.13.0 smplx"
+INSTALL_HINT = (
+  "pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu && pip install smplx"
+)
 FULL_VS_SMPLX_TARGET, FULL_VS_SMPLX_AIM = 3.0, 5.0
 JOINTS_VS_FULL_TARGET = 50.0
 # smplx's vertex_ids keys in the order of its 21 extra joints (= BodyModel.landmark_ids order).

@@ -4,5 +4,6 @@ AdamW 5e-5 / 1e-3, batch 64 x 20, loss weights 1 / 10 / 5 / 1 / 5, reduce-on-pla
 from frappe_jax.configs._base import base_config
 
 
-def get_config():
-  return base_config("frappe", "published")
+def get_config(size: str = "published"):
+  """``frappe:small`` gives the same setup at the CPU-sized ``small`` model size."""
+  return base_config("frappe", size)

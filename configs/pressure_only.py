@@ -3,5 +3,6 @@
 from frappe_jax.configs._base import base_config
 
 
-def get_config():
-  return base_config("pressure", "published")
+def get_config(size: str = "published"):
+  """``pressure_only:small`` gives the same setup at the CPU-sized ``small`` model size."""
+  return base_config("pressure", size)

@@ -7,10 +7,13 @@ workers, notebook kernels, test workers) inherit them. This module must not impo
 import os
 import sys
 
-# jaxlib 0.10.2's CPU backend silently miscomputes a sum-of-products followed by a sum over the
-# last axis once an operand passes 32768 elements (e.g. ``sum((sum(r * x, -1) - y)**2, -1)`` over
-# 20,000 frames: wrong from output 10922 on). Keeping reductions out of YNN fusions avoids it and
-# costs nothing measurable; tests/test_env.py holds the reproducer.
+# jaxlib 0.10.2's CPU backend silently miscomputes a sum-of-products over the last axis whose
+# small operand is broadcast along a long one, once an operand passes 32768 elements (e.g.
+# ``sum((sum(r * x, -1) - y)**2, -1)`` for one 3 x 3 ``r`` and 20,000 points: wrong from output
+# 10922 on). The project's own functions avoid that form (tests/test_unflagged.py runs them
+# without this flag); the flag is the defence for everything else compiled in the process, e.g. a
+# user's code around them. Keeping reductions out of YNN fusions costs nothing measurable;
+# tests/test_env.py holds the reproducer.
 XLA_WORKAROUND = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
 
 

@@ -24,10 +24,12 @@ training run failed (its parameters or too many of its steps were not finite); 1
 """
 
 import argparse
+import importlib.metadata
 import json
 import math
 import os
 import pathlib
+import re
 import signal
 import sys
 import time
@@ -36,6 +38,7 @@ from frappe_jax import _env
 
 _env.apply_speed_settings()
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from frappe_jax import _files, body, data, mat, models, train, vision  # noqa: E402
@@ -71,6 +74,7 @@ def cmd_train(args):
     config = train.load_config(args.config)
   config = train.apply_overrides(config, args.set)
   train.validate_config(config)
+  args.run_config = config  # for the out-of-memory message
   train.initialize_distributed(config)
   with workdir_lock(args.workdir):  # from before a raw root is prepared into it
     data = _prepared(args.data, args.workdir, config)
@@ -86,10 +90,15 @@ def cmd_train(args):
 
 def cmd_eval(args):
   config = train.stored_config(args.workdir)
+  args.run_config = config
   train.initialize_distributed(config)
   data = _prepared(args.data, args.workdir, config) if args.data else None
   train.evaluate_workdir(
-    args.workdir, data=data, checkpoint=args.checkpoint, figures=not args.no_figures
+    args.workdir,
+    data=data,
+    checkpoint=args.checkpoint,
+    figures=not args.no_figures,
+    sequences=args.sequence,
   )
 
 
@@ -129,6 +138,9 @@ def cmd_synth(args):
   motions = (
     None if args.motions is None else [m.strip() for m in args.motions.split(",") if m.strip()]
   )
+  total = args.subjects * len(synthetic.MOTIONS if motions is None else motions)
+  progress = Progress(total, label="synth", unit="sequences")
+  progress.update(0)
   summary = synthetic.generate_dataset(
     args.out,
     num_subjects=args.subjects,
@@ -140,7 +152,9 @@ def cmd_synth(args):
     frames=not args.no_frames,
     features=not args.no_features,
     force=args.force,
+    progress=progress.update,
   )
+  progress.close()
   n_seq = len(summary.get("sequences", []))
   print(
     f"wrote a SYNTHETIC dataset to {args.out}: {args.subjects} subjects, {n_seq} sequences of "
@@ -223,7 +237,7 @@ def cmd_features(args):
       "(one box per frame)"
     )
   model, variables = vision.import_hrnet(args.weights)
-  progress = Progress(len(boxes), label="features")
+  progress = Progress(len(boxes), label="features", unit="frames")
   features = vision.extract_features(
     frames,
     boxes,
@@ -286,7 +300,8 @@ def _repair_argument(p) -> None:
     default=None,
     help="when smpl.npy is one frame short: drop-last pairs pressure frame f with pose frame f "
     "and drops the last pressure frame (the release's training reader); duplicate-first "
-    "duplicates pose frame 0 (the release's contact-label script)",
+    "duplicates pose frame 0 (the release's contact-label script) (default: none; such a sequence "
+    "is an error)",
   )
 
 
@@ -327,16 +342,63 @@ def cmd_predict(args):
   )
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+  """Ends every option's help with its default, unless the text already states one.
+
+  Flags (no value), required options and options whose default is None (their text says what
+  happens then) are left as written; tests/test_cli_help.py checks that every option is covered.
+  """
+
+  def _get_help_string(self, action):
+    text = action.help or ""
+    if (
+      "(default" in text
+      or action.required
+      or not action.option_strings
+      or action.nargs == 0
+      or action.default in (None, argparse.SUPPRESS)
+    ):
+      return text
+    return f"{text} (default: %(default)s)".lstrip()
+
+
+class _Parser(argparse.ArgumentParser):
+  """``ArgumentParser`` with ``_HelpFormatter``; subparsers inherit the class, so every
+  subcommand gets it."""
+
+  def __init__(self, *args, **kwargs):
+    kwargs.setdefault("formatter_class", _HelpFormatter)
+    super().__init__(*args, **kwargs)
+
+
+def _geometry_help(default):
+  presets = ", ".join(
+    f"{name} ({g.rows}x{g.cols}@{g.cell:g})" for name, g in sorted(mat.PRESETS.items())
+  )
+  return (
+    f"mat: a preset ({presets}) or ROWSxCOLS@CELL, cell in metres, e.g. 40x30@0.05 "
+    f"(default: {default})"
+  )
+
+
+def _version() -> str:
+  try:
+    return importlib.metadata.version("frappe_jax")
+  except importlib.metadata.PackageNotFoundError:
+    return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-  parser = argparse.ArgumentParser(prog="frappe-jax", description=__doc__.split("\n")[0])
+  parser = _Parser(prog="frappe-jax", description=__doc__.split("\n")[0])
+  parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
   sub = parser.add_subparsers(dest="command", required=True)
   p = sub.add_parser("quickstart", help="the main job on the built-in defaults")
   p.add_argument(
     "--size",
     choices=list(quickstart_experiment.SIZES),
     default="default",
-    help="default: the README's run (<= 10 min on 2 cores); notebook: shorter; "
-    "smoke: tiny models, a check that everything runs",
+    help="'default' is the README's run (~6 min on 2 CPU cores), 'notebook' a shorter one, "
+    "'smoke' tiny models, a check that everything runs",
   )
   p.add_argument(
     "--workdir",
@@ -349,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     "--config",
     default=None,
     help=f"a config name ({', '.join(train.config_names())}) or a .py file with "
-    "get_config(); NAME:ARG passes ARG to get_config",
+    "get_config(); NAME:ARG passes ARG to get_config (default: the stored config.json of "
+    "--workdir with --resume; required otherwise)",
   )
   p.add_argument("--workdir", required=True, help="checkpoints, logs and config.json go here")
   p.add_argument(
@@ -367,36 +430,56 @@ def build_parser() -> argparse.ArgumentParser:
     action="append",
     default=[],
     metavar="KEY=VALUE",
-    help="override a config field, e.g. --set train.num_steps=1000 (repeatable)",
+    help="override a config field, e.g. --set train.num_steps=1000 (repeatable; default: no "
+    "overrides)",
   )
   p.set_defaults(fn=cmd_train)
   p = sub.add_parser("eval", help="evaluate a trained work directory and the baselines B1-B3")
-  p.add_argument("--workdir", required=True)
+  p.add_argument("--workdir", required=True, help="a trained work directory")
   p.add_argument("--data", default=None, help="the dataset (default: the one it was trained on)")
-  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--checkpoint",
+    default="best",
+    help="best (by the config's train.best_metric), latest, or a step number",
+  )
   p.add_argument("--no-figures", action="store_true", help="skip the PNGs")
+  p.add_argument(
+    "--sequence",
+    action="append",
+    default=None,
+    metavar="NAME",
+    help="draw only this validation sequence, e.g. S06/synth/walk (repeatable) "
+    "(default: every validation sequence)",
+  )
   p.set_defaults(fn=cmd_eval)
   p = sub.add_parser("body", help="report on a body model")
   p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
   p.add_argument("--batch", type=int, default=WINDOW_BATCH, help="frames per timed batch")
-  p.add_argument("--runs", type=int, default=5, help="timed runs per speed figure")
+  p.add_argument(
+    "--runs", type=int, default=5, help="timed runs per speed figure (their median is shown)"
+  )
   p.set_defaults(fn=cmd_body)
   p = sub.add_parser("convert-smpl", help="convert an SMPL .pkl or smplx .npz into our .npz")
-  p.add_argument("input")
+  p.add_argument("input", help="SMPL .pkl (e.g. SMPL_NEUTRAL.pkl) or smplx .npz")
   p.add_argument("output", help="target .npz (written atomically)")
-  p.add_argument("--num-betas", type=int, default=10)
+  p.add_argument("--num-betas", type=int, default=10, help="shape coefficients to keep")
   p.set_defaults(fn=cmd_convert_smpl)
   p = sub.add_parser("synth", help="write a synthetic dataset in the MotionPRO layout")
   p.add_argument("--out", required=True, help="the dataset root to write")
-  p.add_argument("--subjects", type=int, default=6)
-  p.add_argument("--seconds", type=float, default=60.0, help="length of each sequence")
   p.add_argument(
-    "--motions", default=None, help=f"comma-separated subset of: {', '.join(synthetic.MOTIONS)}"
+    "--subjects", type=int, default=6, help="participants (split 5 : 1 train : validation)"
   )
-  p.add_argument("--seed", type=int, default=0)
   p.add_argument(
-    "--geometry", default=None, help="mat preset or ROWSxCOLS@CELL (default motionpro_paper)"
+    "--seconds", type=float, default=60.0, help="length of each sequence in seconds (30 fps)"
   )
+  p.add_argument(
+    "--motions",
+    default=None,
+    help=f"comma-separated subset of: {', '.join(synthetic.MOTIONS)} (default: all "
+    f"{len(synthetic.MOTIONS)}, one sequence each per subject)",
+  )
+  p.add_argument("--seed", type=int, default=0, help="random seed of the whole dataset")
+  p.add_argument("--geometry", default=None, help=_geometry_help(mat.DEFAULT_GEOMETRY))
   p.add_argument("--model", default=None, help="body model file (default: the built-in model)")
   p.add_argument("--no-frames", action="store_true", help="skip frames.npy")
   p.add_argument("--no-features", action="store_true", help="skip feature_hrnet.npy")
@@ -411,7 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--out", required=True, help="the prepared dataset directory")
   p.add_argument("--model", default=None, help="SMPL .pkl / .npz (default: the built-in model)")
   p.add_argument(
-    "--geometry", default=None, help="mat preset (default: as recorded, else motionpro_paper)"
+    "--geometry",
+    default=None,
+    help=_geometry_help(f"as recorded in the data, else {mat.DEFAULT_GEOMETRY}"),
   )
   p.add_argument(
     "--layout",
@@ -468,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     "--weights", required=True, help="CLIFF's hr48-PA43.0_MJE69.0_MVE81.2_3dpw.pt (or an HRNet)"
   )
   p.add_argument("--out", required=True, help="the (T, 2048) float32 .npy (written atomically)")
-  p.add_argument("--batch", type=int, default=16, help="frames per network call")
+  p.add_argument("--batch", type=int, default=16, help="frames (crops) per network call")
   p.set_defaults(fn=cmd_features)
   p = sub.add_parser(
     "import-torch", help="a work directory from the authors' PyTorch checkpoint (no torch needed)"
@@ -491,9 +576,13 @@ def build_parser() -> argparse.ArgumentParser:
   p = sub.add_parser(
     "humanoid", help="the humanoid table (MuJoCo; extra [humanoid]) of a trained work directory"
   )
-  p.add_argument("--workdir", required=True)
+  p.add_argument("--workdir", required=True, help="a trained work directory")
   p.add_argument("--data", default=None, help="the dataset (default: the one it was trained on)")
-  p.add_argument("--checkpoint", default="best", help="best, latest or a step number")
+  p.add_argument(
+    "--checkpoint",
+    default="best",
+    help="best (by the config's train.best_metric), latest, or a step number",
+  )
   p.add_argument(
     "--support-mode",
     choices=["centroid", "outside"],
@@ -525,13 +614,43 @@ def build_parser() -> argparse.ArgumentParser:
     default=None,
     choices=["gif", "mp4"],
     help="also write pred.gif (or pred.mp4, needs PyAV) per sequence: pressure and CoP beside "
-    "the predicted skeleton",
+    "the predicted skeleton (default: no video; --render alone means gif)",
   )
   p.add_argument(
     "--render-stride", type=int, default=1, help="animate every N-th frame (real time is kept)"
   )
   p.set_defaults(fn=cmd_predict)
   return parser
+
+
+def _memory_text() -> str:
+  """What the default device has: its memory limit (accelerators) or the host's RAM (CPU)."""
+  device = jax.devices()[0]
+  if device.platform == "cpu":
+    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    return f"cpu ({ram / 1e9:.1f} GB of RAM)"
+  limit = (device.memory_stats() or {}).get("bytes_limit")
+  size = "" if limit is None else f", {limit / 1e9:.1f} GB"
+  return f"{device.platform} ({device.device_kind}{size})"
+
+
+def out_of_memory_message(error, config=None) -> str | None:
+  """One line for an XLA out-of-memory error (compiling or running), or None for other errors.
+
+  Names the size XLA asked for (from the message, when it says), what the device has, and the
+  knobs that shrink a step: the batch, the model size, the mat.
+  """
+  text = str(error)
+  if "RESOURCE_EXHAUSTED" not in text and "out of memory" not in text.lower():
+    return None
+  asked = re.search(r"(\d{4,})\s*(?:bytes|B\b)", text)
+  need = f"XLA asked for {int(asked.group(1)) / 1e9:.1f} GB" if asked else "XLA ran out"
+  batch = "" if config is None else f" (now {config.data.batch_size}; memory grows with it)"
+  return (
+    f"out of memory on {_memory_text()}: {need}. Turn down --set data.batch_size=N{batch}, "
+    "the model size (--config pressure_only:small or frappe:small) or the mat (a coarser synth "
+    "--geometry, e.g. 40x30@0.05); the README's Training section lists what each config needs"
+  )
 
 
 def main(argv=None) -> int:
@@ -553,6 +672,12 @@ def main(argv=None) -> int:
     return 3
   except (ValueError, OSError) as e:
     print(f"frappe-jax: error: {e}", file=sys.stderr)
+    return 2
+  except jax.errors.JaxRuntimeError as e:
+    message = out_of_memory_message(e, getattr(args, "run_config", None))
+    if message is None:
+      raise
+    print(f"frappe-jax: error: {message}", file=sys.stderr)
     return 2
   return 0
 

@@ -42,10 +42,18 @@ NO_CONTACT_COLOR = "#ffffff"
 _MESH_COLOR = "#9a9a9a"
 _FLOOR_COLOR = "#d9d9d9"
 DPI = 100
+MIN_SPAN_M = 0.2  # the least span of a root-height or trajectory axis (metres)
 
 # Training-log keys by panel (the JSONL contract of frappe_jax.train).
 _TRAIN_LOSS, _VAL_LOSS, _LR = "loss", "val/loss", "lr"
 _LOSS_TERMS = ("pose", "joints3d", "proj2d", "trans", "contact")  # loss/<term>, val/<term>
+_TERM_NAMES = {
+  "pose": "pose",
+  "joints3d": "3D joints",
+  "proj2d": "2D projection",
+  "trans": "translation",
+  "contact": "contact joints",
+}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -108,6 +116,28 @@ def _root_positions(name, x):
   """``(T, J, 3)`` joints or ``(T, 2 or 3)`` pelvis positions -> ``(T, 2 or 3)``, metres."""
   a = _array(name, x, [(None, None, 3), (None, 3), (None, 2)])
   return a[:, 0] if a.ndim == 3 else a
+
+
+def _plain_ticks(ax, axis="both"):
+  """Tick labels as plain numbers: no ``1e-8 + 9.389902e-1`` offset over float noise."""
+  ax.ticklabel_format(axis=axis, style="plain", useOffset=False)
+
+
+def _span_at_least(values, span):
+  """``(lo, hi)`` around the finite ``values`` (5 % margins), at least ``span`` wide, so a steady
+  signal reads as steady rather than as magnified float noise; None when nothing is finite."""
+  values = np.asarray(values, np.float64)
+  values = values[np.isfinite(values)]
+  if not values.size:
+    return None
+  lo, hi = values.min(), values.max()
+  pad = max(span - (hi - lo), 0.0) / 2 + 0.05 * (hi - lo)
+  return lo - pad, hi + pad
+
+
+def _outside_legend(ax):
+  """The legend to the right of the axes, where it covers no data."""
+  ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small")
 
 
 def _masked(values, mask):
@@ -420,7 +450,8 @@ def plot_root_height(
 
   Returns:
     The figure; ``ax.lines`` holds the prediction (``PRED_COLOR``) then the ground truth
-    (``GT_COLOR``, dashed), those given, as (time in seconds, height in metres).
+    (``GT_COLOR``, dashed), those given, as (time in seconds, height in metres). The height axis
+    spans at least ``MIN_SPAN_M`` and its tick labels carry no offset.
   """
 
   def heights(name, x):
@@ -438,6 +469,10 @@ def plot_root_height(
     ax.plot(
       t, _masked(h, m), color=(PRED_COLOR, GT_COLOR)[i], linestyle=("-", "--")[i], label=labels[i]
     )
+  limits = _span_at_least(np.concatenate([h[m] for _, h in series]), MIN_SPAN_M)
+  if limits is not None:
+    ax.set_ylim(*limits)
+  _plain_ticks(ax, "y")
   ax.set_xlabel("time (s)")
   ax.set_ylabel("pelvis height (m)")
   ax.set_title("root height" if title is None else title)
@@ -498,8 +533,13 @@ def plot_trajectory(
   for i, xy in series:
     ax.scatter(*xy[first], marker="o", color=(PRED_COLOR, GT_COLOR)[i], zorder=3)
     ax.scatter(*xy[last], marker="s", color=(PRED_COLOR, GT_COLOR)[i], zorder=3)
+  drawn = np.concatenate([_masked(xy, m) for _, xy in series])
+  spans = [_span_at_least(drawn[:, i], MIN_SPAN_M) for i in range(2)]
+  if None not in spans:
+    ax.update_datalim(np.array(spans).T)  # the corners of the least extent, drawn nowhere
   ax.set_aspect("equal", adjustable="datalim")
   ax.autoscale_view()
+  _plain_ticks(ax)
   ax.set_xlabel("world x (m)")
   ax.set_ylabel("world y (m)")
   ax.set_title("root trajectory (o start, □ end)" if title is None else title)
@@ -522,22 +562,40 @@ def _series(records, kind, key):
   return np.asarray(steps), np.asarray(values)
 
 
-def plot_training_curves(log, *, keys=None, path=None, title=None) -> Figure:
+def _metric_label(key, names, units, panel_unit):
+  """``"val/lower_pa_mpjpe"`` -> ``"lower-body PA-MPJPE"`` (its unit appended when it is not the
+  panel's)."""
+  metric = key[len("val/") :]
+  label = (names or {}).get(metric, metric.replace("_", " "))
+  unit = (units or {}).get(metric)
+  return label if unit is None or unit == panel_unit else f"{label} ({unit})"
+
+
+def plot_training_curves(
+  log, *, keys=None, names=None, units=None, path=None, title=None
+) -> Figure:
   """Training curves from a training log: losses, loss terms, validation metrics, learning rate.
 
-  Four panels against the step: ``loss`` (train) and ``val/loss`` (log y); the loss terms,
-  ``loss/<term>`` (train) and ``val/<term>`` (eval) (log y); every other ``val/...`` value (the
-  metrics, in the units of ``frappe_jax.metrics.UNITS``); ``lr`` (log y). Other keys are ignored;
-  null values are skipped; a panel without data says so.
+  Four panels against the step: the training and validation loss (log y); the loss terms,
+  ``loss/<term>`` (train) and ``val/<term>`` (validation, dashed in the same colour) (log y;
+  squared errors in m², the pose term unitless); every other ``val/...`` value (the metrics, in
+  ``units``); ``lr`` (log y). Lines are named as a person says them (``names``), legends sit
+  beside the panels, off the data. Other keys are ignored; null values are skipped; a panel
+  without data says so.
 
   Args:
     log: the JSONL path or a list of records (``read_log``).
     keys: optional keys to plot (e.g. ``["loss", "val/mpjpe"]``); default: every known key present.
+    names: ``{metric: display name}`` for the metric keys without ``val/`` (e.g.
+      ``frappe_jax.metrics.NAMES``); default: the key with spaces.
+    units: ``{metric: unit}`` (e.g. ``frappe_jax.metrics.UNITS``); the metrics panel's y label is
+      the unit most of them share, and any other unit goes into its line's name.
     path: also save the figure here as a PNG.
     title: figure title (e.g. the run's label).
 
   Returns:
-    The figure; panel ``fig.axes[i]`` has one line per key, labelled with the key.
+    The figure; panel ``fig.axes[i]`` has one line per key, labelled with its display name, the
+    key in ``line.get_gid()``.
 
   Raises:
     ValueError: a bad log (``read_log``), or ``keys`` of which none is in the log.
@@ -547,45 +605,63 @@ def plot_training_curves(log, *, keys=None, path=None, title=None) -> Figure:
   wanted = set(present) if keys is None else set(keys)
   terms = sorted(set(_LOSS_TERMS) | {k[len("loss/") :] for k in present if k.startswith("loss/")})
   val_terms = {f"val/{t}" for t in terms} | {_VAL_LOSS}
+  metric_keys = [k for k in present if k.startswith("val/") and k not in val_terms]
+  shown = [k[len("val/") :] for k in metric_keys if k in wanted]
+  metric_units = [u for u in ((units or {}).get(m) for m in shown) if u is not None]
+  panel_unit = max(set(metric_units), key=metric_units.count) if metric_units else None
+
+  def term(t):
+    return _TERM_NAMES.get(t, t.replace("_", " "))
+
   panels = [
-    ("loss", [("train", _TRAIN_LOSS), ("eval", _VAL_LOSS)], True),
     (
-      "loss terms (train, val dashed)",
-      [("train", f"loss/{t}") for t in terms] + [("eval", f"val/{t}") for t in terms],
+      "loss",
+      "weighted sum of the terms",
+      [("train", _TRAIN_LOSS, "training"), ("eval", _VAL_LOSS, "validation")],
+      True,
+    ),
+    (
+      "loss terms (dashed: validation)",
+      "m² (pose: unitless)",
+      [("train", f"loss/{t}", term(t)) for t in terms]
+      + [("eval", f"val/{t}", f"{term(t)} (validation)") for t in terms],
       True,
     ),
     (
       "validation metrics",
-      [("eval", k) for k in present if k.startswith("val/") and k not in val_terms],
+      panel_unit or "value",
+      [("eval", k, _metric_label(k, names, units, panel_unit)) for k in metric_keys],
       False,
     ),
-    ("learning rate", [("train", _LR)], True),
+    ("learning rate", "learning rate", [("train", _LR, "learning rate")], True),
   ]
-  fig = Figure(figsize=(10.0, 7.0), dpi=DPI, layout="constrained")
+  fig = Figure(figsize=(12.0, 7.0), dpi=DPI, layout="constrained")
   FigureCanvasAgg(fig)
   drawn = 0
-  for i, (name, series, log_y) in enumerate(panels):
+  for i, (name, ylabel, series, log_y) in enumerate(panels):
     ax = fig.add_subplot(2, 2, i + 1)
-    for kind, key in series:
+    for kind, key, label in series:
       data = None if key not in wanted else _series(records, kind, key)
       if data is None:
         continue
       # Evaluations are sparse: markers; a val loss term shares its train term's colour, dashed.
       style = {"marker": "o", "markersize": 3} if kind == "eval" else {}
       if kind == "eval" and name.startswith("loss terms"):
-        partner = [ln for ln in ax.lines if ln.get_label() == "loss/" + key[len("val/") :]]
+        partner = [ln for ln in ax.lines if ln.get_gid() == "loss/" + key[len("val/") :]]
         if partner:
           style.update(color=partner[0].get_color(), linestyle="--")
-      ax.plot(*data, label=key, **style)
+      ax.plot(*data, label=label, gid=key, **style)
       drawn += 1
     if ax.lines:
       if log_y:
         ax.set_yscale("log", nonpositive="mask")
-      ax.legend(fontsize="small")
+      if name != "learning rate":
+        _outside_legend(ax)
     else:
       ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center")
     ax.set_title(name)
     ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
   if title is not None:
     fig.suptitle(title)
@@ -611,14 +687,16 @@ def save_eval_figures(
   fps=30,
   log=None,
   name="sequence",
+  label="prediction",
 ) -> list[str]:
   """The standard figures of one evaluated sequence, as PNGs in ``out_dir``.
 
   ``<name>_pressure.png`` (the frame with the most load, with its CoP and the ground-truth
   contact joints and labels), ``<name>_skeleton.png`` (that frame, prediction against ground
   truth), ``<name>_root_height.png``, ``<name>_trajectory.png``, and ``<name>_training.png`` when
-  ``log`` is given. ``name`` may be a sequence name such as ``"S06/synth/walk"`` (characters
-  other than letters, digits, ``-``, ``_`` and ``.`` become ``_``).
+  ``log`` is given. ``name`` may be a sequence name such as ``"S06/synth/walk"`` (in the file
+  names, characters other than letters, digits, ``-``, ``_`` and ``.`` become ``_``); every
+  title names the sequence, the model (``label``) and, for a snapshot, the frame.
 
   Args:
     out_dir: folder for the figures (created).
@@ -632,7 +710,8 @@ def save_eval_figures(
     faces: ``(F, 3)`` triangles of ``vertices``.
     fps: frames per second.
     log: optional training log (path or records) for the training curves.
-    name: prefix of the file names.
+    name: the sequence's name: the titles' and (sanitised) the file names' prefix.
+    label: the model's name in the titles and legends, e.g. ``"FRAPPE (small, step 400)"``.
 
   Returns:
     The paths written, in the order above.
@@ -655,7 +734,9 @@ def save_eval_figures(
   out.mkdir(parents=True, exist_ok=True)
   stem = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)) or "sequence"
   k = int(np.argmax(np.asarray(mat.total_force(press, geometry))))
-  when = f"frame {k} ({k / fps:.2f} s)"
+  when = f"{name}, frame {k} ({k / fps:.2f} s)"
+  versus = f"{label} vs ground truth"
+  pair = (label, "ground truth")
   paths = [
     save_png(
       plot_pressure(
@@ -663,7 +744,7 @@ def save_eval_figures(
         geometry,
         contact_points=gt[k, list(body.CONTACT_JOINTS)],
         contact=labels[k],
-        title=f"pressure, {when}",
+        title=f"{when}\n{label}\npressure, ground-truth contacts",
       ),
       out / f"{stem}_pressure.png",
     ),
@@ -674,15 +755,28 @@ def save_eval_figures(
         parents=parents,
         vertices=None if verts is None else verts[k],
         faces=faces,
-        title=when,
+        title=f"{when}\n{versus}",
+        labels=pair,
       ),
       out / f"{stem}_skeleton.png",
     ),
-    save_png(plot_root_height(pred, gt, fps=fps), out / f"{stem}_root_height.png"),
-    save_png(plot_trajectory(pred, gt, geometry=geometry), out / f"{stem}_trajectory.png"),
+    save_png(
+      plot_root_height(pred, gt, fps=fps, title=f"{name}: root height\n{versus}", labels=pair),
+      out / f"{stem}_root_height.png",
+    ),
+    save_png(
+      plot_trajectory(
+        pred,
+        gt,
+        geometry=geometry,
+        title=f"{name}: root trajectory (o start, □ end)\n{versus}",
+        labels=pair,
+      ),
+      out / f"{stem}_trajectory.png",
+    ),
   ]
   if log is not None:
-    paths.append(save_png(plot_training_curves(log), out / f"{stem}_training.png"))
+    paths.append(save_png(plot_training_curves(log, title=label), out / f"{stem}_training.png"))
   return paths
 
 

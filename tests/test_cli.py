@@ -172,7 +172,8 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   report = json.loads((work / "eval" / "report.json").read_text())
   assert report["step"] == 9 and report["reports"]["B1 mean pose"]["synthetic"]
   pngs = sorted(p.name for p in (work / "eval").glob("*.png"))
-  assert len(pngs) == 5 and any("training" in p for p in pngs), pngs
+  # training.png, then 4 figures for each of the 2 validation sequences (S06's stand and walk)
+  assert len(pngs) == 1 + 4 * 2 and "training.png" in pngs, pngs
   r = _run("eval", "--workdir", str(work), "--checkpoint", "4", cwd=tmp_path)
   assert (
     r.returncode == 2 and "step 4" in r.stderr

@@ -46,7 +46,9 @@ def check_02(text, images):
 def check_03(text, images):
   assert re.search(r"FRAPPE beats pressure-only: (True|False)", text)
   assert "SYNTHETIC" in text
-  assert images >= 2  # one set of training curves per run
+  (sequences,) = _float(r"(\d+) validation sequences predicted", text)
+  assert sequences >= 1 and "drawn: S06/" in text
+  assert images >= 5  # training curves per run; skeleton, root height, trajectory
 
 
 def check_04(text, images):

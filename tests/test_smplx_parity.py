@@ -6,7 +6,8 @@ vertices of ``vertex_ids["smplh"]``), axis-angle and rotation-matrix poses, beta
 (b) The same on a real SMPL file when ``FRAPPE_SMPL_PATH`` names one.
 
 torch and smplx are not project dependencies; install the CPU build to run these:
-``pip install torch==2.13.0 smplx``.
+``pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu``, then
+``pip install smplx``.
 """
 
 import os
@@ -20,7 +21,10 @@ from frappe_jax._pickle import safe_load_pickle
 from frappe_jax.body import forward, joints_only, load_body_model
 from frappe_jax.body.model import SMPL_LANDMARK_IDS, SMPL_PARENTS
 
-INSTALL = "torch and smplx are not installed: pip install torch==2.13.0 smplx"
+INSTALL = (
+  "torch and smplx are not installed: "
+  "pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu && pip install smplx"
+)
 torch = pytest.importorskip("torch", reason=INSTALL)
 smplx = pytest.importorskip("smplx", reason=INSTALL)
 

@@ -252,6 +252,28 @@ def test_trajectory_lines_markers_and_mat_outline():
   np.testing.assert_allclose(ax.collections[0].get_offsets(), [gt[5, :2]])  # first valid frame
 
 
+def test_steady_root_height_and_trajectory_show_no_float_noise():
+  # A standing pelvis: 0.9389902 m with 1e-8 m of float noise. Matplotlib's default axis would
+  # zoom into the noise and label it "1e-8 + 9.389902e-1".
+  t = 60
+  noise = 1e-8 * np.random.default_rng(3).standard_normal(t)
+  height = 0.9389902 + noise
+  ax = axes()
+  viz.plot_root_height(None, height, ax=ax)
+  ax.figure.canvas.draw()
+  assert ax.yaxis.get_offset_text().get_text() == ""
+  lo, hi = ax.get_ylim()
+  assert hi - lo >= viz.MIN_SPAN_M and lo < 0.9389902 < hi
+  ticks = [float(tick.get_text().replace("\u2212", "-")) for tick in ax.get_yticklabels()]
+  assert all(abs(v - 0.94) < 0.2 for v in ticks)  # plain heights in metres
+  xy = np.stack([1.2345678 + noise, -0.4321 + noise], -1)
+  ax = axes()
+  viz.plot_trajectory(xy, None, ax=ax)
+  ax.figure.canvas.draw()
+  assert ax.xaxis.get_offset_text().get_text() == ax.yaxis.get_offset_text().get_text() == ""
+  assert min(np.ptp(ax.get_xlim()), np.ptp(ax.get_ylim())) >= viz.MIN_SPAN_M
+
+
 LOG = [
   {
     "kind": "train",
@@ -324,8 +346,13 @@ LOG = [
 ]
 
 
-def lines_by_label(ax):
-  return {line.get_label(): np.column_stack(line.get_data()) for line in ax.lines}
+def lines_by_key(ax):
+  """``{log key: (N, 2) data}`` of the lines of a training-curves panel (the key is the gid)."""
+  return {line.get_gid(): np.column_stack(line.get_data()) for line in ax.lines}
+
+
+def labels_by_key(ax):
+  return {line.get_gid(): line.get_label() for line in ax.lines}
 
 
 def test_training_curves_from_jsonl(tmp_path):
@@ -335,11 +362,11 @@ def test_training_curves_from_jsonl(tmp_path):
   assert fig.get_suptitle() == "run"
   assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
   loss, terms, metrics, lr = fig.axes
-  got = lines_by_label(loss)
+  got = lines_by_key(loss)
   np.testing.assert_allclose(got["loss"], [[0, 4.0], [10, 2.0], [20, 1.0]])
   np.testing.assert_allclose(got["val/loss"], [[10, 2.5], [20, 1.5]])
   assert loss.get_yscale() == "log"
-  got = lines_by_label(terms)
+  got = lines_by_key(terms)
   assert set(got) == {
     "loss/pose",
     "loss/joints3d",
@@ -350,17 +377,45 @@ def test_training_curves_from_jsonl(tmp_path):
   }
   np.testing.assert_allclose(got["loss/contact"], [[0, 0.2], [20, 0.1]])  # the null is skipped
   np.testing.assert_allclose(got["val/pose"], [[10, 0.6], [20, 0.4]])
-  pose = {ln.get_label(): ln for ln in terms.lines}
+  pose = {ln.get_gid(): ln for ln in terms.lines}
   assert pose["val/pose"].get_color() == pose["loss/pose"].get_color()
-  got = lines_by_label(metrics)
+  got = lines_by_key(metrics)
   assert set(got) == {"val/mpjpe", "val/pa_mpjpe"}  # val/gtraj is null throughout; no loss term
   np.testing.assert_allclose(got["val/mpjpe"], [[10, 120.0], [20, 100.0]])
-  np.testing.assert_allclose(lines_by_label(lr)["lr"], [[0, 5e-5], [10, 5e-5], [20, 2.5e-5]])
+  np.testing.assert_allclose(lines_by_key(lr)["lr"], [[0, 5e-5], [10, 5e-5], [20, 2.5e-5]])
+
+
+def test_training_curves_speak_plainly_and_keep_legends_off_the_data():
+  from frappe_jax import metrics
+
+  log = LOG + [{"kind": "eval", "step": 30, "val/lower_pa_mpjpe": 50.0, "val/accel": 9.0}]
+  fig = viz.plot_training_curves(log, names=metrics.NAMES, units=metrics.UNITS)
+  loss, terms, panel, lr = fig.axes
+  assert labels_by_key(loss) == {"loss": "training", "val/loss": "validation"}
+  assert labels_by_key(terms)["loss/joints3d"] == "3D joints"
+  assert labels_by_key(terms)["val/pose"] == "pose (validation)"
+  assert labels_by_key(panel) == {
+    "val/mpjpe": "MPJPE",
+    "val/pa_mpjpe": "PA-MPJPE",
+    "val/lower_pa_mpjpe": "lower-body PA-MPJPE",
+    "val/accel": "acceleration error (m/s²)",  # not the panel's unit: said in its name
+  }
+  assert panel.get_ylabel() == "mm"
+  assert terms.get_ylabel() == "m² (pose: unitless)" and lr.get_ylabel() == "learning rate"
+  assert all(ax.get_ylabel() for ax in fig.axes)
+  fig.canvas.draw()
+  for ax in (loss, terms, panel):
+    legend, box = ax.get_legend().get_window_extent(), ax.get_window_extent()
+    assert legend.x0 >= box.x1, "the legend overlaps the axes"
+    assert fig.bbox.x1 >= legend.x1  # and stays on the figure
+  # Without names the key is still readable.
+  fig = viz.plot_training_curves(LOG)
+  assert labels_by_key(fig.axes[2])["val/pa_mpjpe"] == "pa mpjpe"
 
 
 def test_training_curves_key_selection():
   fig = viz.plot_training_curves(LOG, keys=["loss", "val/mpjpe"])
-  assert [sorted(lines_by_label(ax)) for ax in fig.axes] == [["loss"], [], ["val/mpjpe"], []]
+  assert [sorted(lines_by_key(ax)) for ax in fig.axes] == [["loss"], [], ["val/mpjpe"], []]
   with pytest.raises(ValueError, match="none of keys"):
     viz.plot_training_curves(LOG, keys=["val/nothing"])
 
@@ -410,9 +465,21 @@ def test_save_eval_figures_picks_the_most_loaded_frame(tmp_path, monkeypatch):
 
   def spy(frame, geometry, **kw):
     seen.update(frame=np.asarray(frame), **kw)
+    titles_seen.append(kw["title"])
     return original(frame, geometry, **kw)
 
   monkeypatch.setattr(viz, "plot_pressure", spy)
+  titles_seen = []
+
+  def recording(fn):
+    def titled(*args, **kw):
+      titles_seen.append(kw["title"])
+      return fn(*args, **kw)
+
+    return titled
+
+  for name in ("plot_skeleton", "plot_root_height", "plot_trajectory"):
+    monkeypatch.setattr(viz, name, recording(getattr(viz, name)))
   paths = viz.save_eval_figures(
     tmp_path / "figs",
     pressure=pressure,
@@ -422,6 +489,7 @@ def test_save_eval_figures_picks_the_most_loaded_frame(tmp_path, monkeypatch):
     contact=contact,
     log=LOG,
     name="S06/synth/walk",
+    label="FRAPPE (small, step 9)",
   )
   names = ["pressure", "skeleton", "root_height", "trajectory", "training"]
   assert paths == [str(tmp_path / "figs" / f"S06_synth_walk_{n}.png") for n in names]
@@ -431,6 +499,10 @@ def test_save_eval_figures_picks_the_most_loaded_frame(tmp_path, monkeypatch):
   for p in paths:
     with open(p, "rb") as f:
       assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  assert len(titles_seen) == 4  # pressure, skeleton, root height, trajectory
+  for title in titles_seen:  # each names the sequence and the model
+    assert "S06/synth/walk" in title and "FRAPPE (small, step 9)" in title
+  assert "frame 4 (0.13 s)" in titles_seen[0] and "frame 4 (0.13 s)" in titles_seen[1]
   np.testing.assert_array_equal(seen["frame"], pressure[4])
   np.testing.assert_allclose(seen["contact_points"], gt[4, list(body.CONTACT_JOINTS)])
   np.testing.assert_array_equal(seen["contact"], contact[4])

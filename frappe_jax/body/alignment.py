@@ -189,7 +189,7 @@ def similarity_transform(source, target, weights=None, *, scale: bool = True):
     s = jnp.sum(r * c, axis=(-2, -1)) / var
   else:
     s = jnp.ones(lead, dtype)
-  t = mu_y - s[..., None] * jnp.sum(r * mu_x[..., None, :], axis=-1)
+  t = mu_y - s[..., None] * _rotate_points(r, mu_x[..., None, :])[..., 0, :]
   return s, r, t
 
 
@@ -208,5 +208,22 @@ def align(source, target, weights=None, *, scale: bool = True):
   """
   s, r, t = similarity_transform(source, target, weights, scale=scale)
   source = jnp.asarray(source).astype(t.dtype)
-  rotated = jnp.sum(r[..., None, :, :] * source[..., :, None, :], axis=-1)
-  return s[..., None, None] * rotated + t[..., None, :]
+  return s[..., None, None] * _rotate_points(r, source) + t[..., None, :]
+
+
+def _rotate_points(r, x):
+  """``R x_i`` for rotations ``r (..., 3, 3)`` and points ``x (..., N, 3)``, leading dims broadcast.
+
+  Written per component, with no reduction: jaxlib 0.10.2's CPU backend miscompiles the
+  reduction form ``sum(r[..., None, :, :] * x[..., :, None, :], -1)`` once one rotation is
+  broadcast over more than 32768 elements of points (outputs from about point 10922 on are
+  wrong) unless ``frappe_jax._env.XLA_WORKAROUND`` is in ``XLA_FLAGS``.
+  """
+  r = r[..., None, :, :]
+  return jnp.stack(
+    [
+      r[..., i, 0] * x[..., 0] + r[..., i, 1] * x[..., 1] + r[..., i, 2] * x[..., 2]
+      for i in range(3)
+    ],
+    axis=-1,
+  )

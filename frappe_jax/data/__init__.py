@@ -6,7 +6,7 @@ once into the memory-mappable prepared form; ``label_contacts`` and ``check_geom
 release's contact labels and test mat placements against the SMPL fits.
 """
 
-from .convert import derive_contact, prepare
+from .convert import derive_contact, incomplete_reason, prepare
 from .derive import check_geometry, label_contacts
 from .motionpro import (
   CONTACT_JOINTS,

@@ -55,6 +55,7 @@ from ..body.builtin import NAME as BUILTIN_NAME
 from .motionpro import (
   CONTACT_JOINTS,
   NUM_BETAS,
+  SYNTHETIC_INCOMPLETE,
   SequencePath,
   find_sequences,
   layout_of,
@@ -69,6 +70,7 @@ __all__ = ["FORMAT", "VERSION", "derive_contact", "prepare", "sequences_of"]
 _HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) + padded dict
 _OPTIONAL = ("image_features", "frames")
 _TMP_PREFIX = ".prepare-"  # + the writing process's pid + "-" + a random part
+_PER_FRAME = ("pressure", "theta", "transl", "joints", "contact") + _OPTIONAL
 
 
 # --------------------------------------------------------------------------- atomic files
@@ -191,6 +193,33 @@ def _check_model(root: pathlib.Path, meta: dict | None, used: dict, allow: bool)
   return True
 
 
+def incomplete_reason(path) -> str | None:
+  """Why ``path`` is a half-written dataset, or None.
+
+  An interrupted ``prepare`` leaves its ``.prepare-*`` temporary folder (or, killed while
+  renaming, arrays without ``index.json``); an interrupted ``synth`` leaves
+  ``frappe_synthetic.incomplete`` (``frappe_synthetic.json`` is written last).
+  """
+  path = pathlib.Path(path)
+  if (path / SYNTHETIC_INCOMPLETE).exists():
+    return (
+      f"{path} is an incomplete synthetic dataset ({SYNTHETIC_INCOMPLETE} is still there: "
+      "`frappe-jax synth` was interrupted before writing frappe_synthetic.json); run synth "
+      "again into it or into an empty folder"
+    )
+  if (path / "index.json").is_file():
+    return None
+  leftovers = sorted(p.name for p in path.glob(".prepare-*")) + sorted(
+    p.name for p in path.glob("*.npy") if p.stem in _PER_FRAME
+  )
+  if leftovers:
+    return (
+      f"{path} is an incomplete prepared dataset ({', '.join(leftovers[:3])} but no index.json: "
+      "`prepare` was interrupted); prepare the raw dataset into it again"
+    )
+  return None
+
+
 def _read_meta(root: pathlib.Path) -> dict | None:
   path = root / "frappe_synthetic.json"
   if not path.is_file():
@@ -243,7 +272,8 @@ def prepare(
     ``seconds``.
 
   Raises:
-    ValueError: no sequence under ``root``, a body-model mismatch without
+    ValueError: ``root`` is half-written (``incomplete_reason``), no sequence under it, a
+      body-model mismatch without
       ``allow_model_mismatch``, a sequence that fails ``read_sequence``'s checks, or sequences
       that disagree on which optional streams (features, frames) they hold or their shapes.
   """
@@ -255,6 +285,9 @@ def prepare(
   if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
     raise ValueError(f"chunk_frames must be a positive int, got {chunk_frames!r}")
   root, out_path = pathlib.Path(root), pathlib.Path(out_dir)
+  reason = incomplete_reason(root)
+  if reason:
+    raise ValueError(reason)
   meta = _read_meta(root)
   sequences, layout, why = sequences_of(root, layout)
   out(f"layout {layout}: {why}")

@@ -65,6 +65,9 @@ NUM_BETAS = 10
 REPAIRS = (None, "drop-last", "duplicate-first")
 # "auto" decides from the names (detect_layout); the others name the three path levels.
 LAYOUTS = ("auto", "subject/date/motion", "date/subject/motion")
+# Present in a synthetic root while the generator writes it (frappe_synthetic.json comes last):
+# a root that still has it is an interrupted run, not data made with another body model.
+SYNTHETIC_INCOMPLETE = "frappe_synthetic.incomplete"
 _SMPL_KEYS = ("betas", "body_pose", "global_orient", "transl")
 # A folder name that is a date: 4 to 8 digits (0729, 20240729), or YYYY-MM-DD / YYYY_MM_DD.
 _DATE_NAME = re.compile(r"\d{4,8}|\d{4}([-_])\d{2}\1\d{2}")

@@ -29,7 +29,7 @@ from .joints import (
   pa_mpjpe,
   pve,
 )
-from .tables import TABLES, UNITS, EvalReport, markdown_tables, report_from
+from .tables import NAMES, TABLES, UNITS, EvalReport, markdown_tables, report_from
 from .trajectory import gmpjpe, gtraj, jitter, rte, wampjpe, wmpjpe
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
   "FPS",
   "HIP_MIDPOINT",
   "LOWER_BODY",
+  "NAMES",
   "TABLES",
   "UNITS",
   "ContactPRF",

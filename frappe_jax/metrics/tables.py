@@ -70,6 +70,29 @@ TABLES = {
     ),
   ),
 }
+# The metrics as a person names them (figures, logs read by people); the tables keep the paper's
+# column names.
+NAMES = {
+  "mpjpe": "MPJPE",
+  "lower_mpjpe": "lower-body MPJPE",
+  "pa_mpjpe": "PA-MPJPE",
+  "lower_pa_mpjpe": "lower-body PA-MPJPE",
+  "gtraj": "global trajectory error",
+  "gmpjpe": "global MPJPE",
+  "pve": "vertex error (PVE)",
+  "accel": "acceleration error",
+  "wmpjpe": "W-MPJPE (100 frames)",
+  "wampjpe": "WA-MPJPE (100 frames)",
+  "rte": "root translation error",
+  "jitter": "jitter",
+  "wbce": "contact-joint height (WBCE)",
+  "fs": "foot sliding",
+  "mpjpe_r": "humanoid tracking MPJPE",
+  "frechet": "Fréchet distance of the paths",
+  "completeness": "completed frames",
+  "e_com": "centre-of-mass support error",
+  "e_cop": "centre-of-pressure support error",
+}
 UNITS = {
   "mpjpe": "mm",
   "lower_mpjpe": "mm",

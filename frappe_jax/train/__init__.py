@@ -38,6 +38,7 @@ from .report import (
   evaluate_workdir,
   flat_metrics,
   report_of,
+  sequence_arrays,
   targets,
 )
 from .run import Run, build_run, initialize_distributed, load_body, prepare_if_raw
@@ -89,6 +90,7 @@ __all__ = [
   "report_of",
   "restore_variables",
   "save_config",
+  "sequence_arrays",
   "shard_batch",
   "stored_config",
   "targets",

@@ -3,6 +3,7 @@
 
 import ast
 import copy
+import difflib
 import importlib
 import importlib.util
 import json
@@ -31,22 +32,27 @@ def load_config(name_or_path: str) -> ml_collections.ConfigDict:
     spec.loader.exec_module(module)
   else:
     if name.startswith("_") or not name.isidentifier():
-      raise ValueError(
-        f"--config must be a config name ({', '.join(config_names())}) or a "
-        f".py file, got {name_or_path!r}"
-      )
+      raise ValueError(_unknown_config(name, name_or_path))
     try:
       module = importlib.import_module(f"frappe_jax.configs.{name}")
-    except ModuleNotFoundError:
-      raise ValueError(
-        f"unknown config {name!r}; known: {', '.join(config_names())} (or a .py path)"
-      ) from None
+    except ModuleNotFoundError as e:
+      if e.name != f"frappe_jax.configs.{name}":
+        raise  # the config exists but imports something missing
+      raise ValueError(_unknown_config(name, name_or_path)) from None
   if not callable(getattr(module, "get_config", None)):
     raise ValueError(f"config {name_or_path!r} defines no get_config()")
   config = module.get_config(arg) if arg else module.get_config()
   if not isinstance(config, ml_collections.ConfigDict):
     raise TypeError(f"get_config() of {name_or_path!r} must return a ConfigDict")
   return config
+
+
+def _unknown_config(name, given) -> str:
+  """The error for a config name that is not shipped: the closest names first."""
+  known = config_names()
+  close = difflib.get_close_matches(name.replace("-", "_").lower(), known, n=3, cutoff=0.5)
+  hint = f"did you mean {' or '.join(repr(c) for c in close)}? " if close else ""
+  return f"unknown config {given!r}; {hint}known: {', '.join(known)} (or a path to a .py file)"
 
 
 def config_names() -> list[str]:

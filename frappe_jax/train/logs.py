@@ -68,12 +68,15 @@ def _plain(v):
 
 
 class Progress:
-  """A progress bar with steps/s and ETA: redrawn in place on a terminal, a line every
-  ``every_s`` seconds otherwise (logs, notebooks). The rate is measured from the first update,
-  so compilation before it does not count."""
+  """A progress bar with a rate in ``unit``/s (``"steps"``, ``"frames"``, ``"sequences"``) and an
+  ETA: redrawn in place on a terminal, a line every ``every_s`` seconds otherwise (logs,
+  notebooks). The rate is measured from the first update, so compilation before it does not
+  count; ``update`` takes the count done so far."""
 
-  def __init__(self, total: int, *, label="train", stream=None, every_s=15.0, lines=False):
-    self.total, self.label = total, label
+  def __init__(
+    self, total: int, *, label="train", unit="steps", stream=None, every_s=15.0, lines=False
+  ):
+    self.total, self.label, self.unit = total, label, unit
     self.stream = sys.stderr if stream is None else stream
     self.tty = not lines and getattr(self.stream, "isatty", lambda: False)()
     self.every_s, self._last = every_s, -math.inf
@@ -94,7 +97,7 @@ class Progress:
     rate_text = "?" if math.isnan(rate) else f"{rate:.2f}"
     text = (
       f"{self.label} [{'#' * filled}{'-' * (24 - filled)}] {step}/{self.total} "
-      f"{rate_text} steps/s ETA {eta_text}" + (f"  {info}" if info else "")
+      f"{rate_text} {self.unit}/s ETA {eta_text}" + (f"  {info}" if info else "")
     )
     self.stream.write(("\r" + text + "\x1b[K") if self.tty else text + "\n")
     self.stream.flush()

@@ -178,7 +178,9 @@ def baseline_reports(
   return reports, preds
 
 
-def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figures=True) -> dict:
+def evaluate_workdir(
+  workdir, *, data=None, checkpoint="best", out=print, figures=True, sequences=None
+) -> dict:
   """``frappe-jax eval``: restore a run, evaluate it and the baselines, write ``<workdir>/eval``.
 
   Args:
@@ -186,7 +188,9 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
     data: a prepared dataset to evaluate on (default: the one it was trained on).
     checkpoint: ``"best"``, ``"latest"`` or a step number.
     out: where the tables and paths are printed.
-    figures: write the PNGs of ``viz.save_eval_figures``.
+    figures: write ``training.png`` and, per validation sequence, the PNGs of
+      ``viz.save_eval_figures``.
+    sequences: the validation sequences to draw, by name (``"S06/synth/walk"``); None: all.
 
   Returns:
     ``{"step", "checkpoint", "reports": {label: dict}, "markdown", "figures": [paths]}``.
@@ -213,7 +217,7 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
     _files.atomic_write_bytes(os.path.join(eval_dir, "report.md"), markdown.encode())
   result["markdown"] = markdown
   result["figures"] = (
-    _figures(run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"))
+    _figures(run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"), label, sequences)
     if figures and jax.process_index() == 0
     else []
   )
@@ -222,23 +226,69 @@ def evaluate_workdir(workdir, *, data=None, checkpoint="best", out=print, figure
   return result
 
 
-def _figures(run: Run, preds: SequencePredictions, eval_dir, log_path) -> list[str]:
+@jax.jit
+def _joints(model, rotmat, transl, *, betas):
+  return body.joints_only(model, betas, rotmat, transl)
+
+
+def sequence_arrays(run: Run, predictions: SequencePredictions, index: int) -> dict:
+  """What the figures of one predicted sequence need, as NumPy arrays.
+
+  Args:
+    run: the run (``build_run``) whose dataset the predictions are of.
+    predictions: ``run.predict(...)``'s output.
+    index: the position in ``predictions.seq_ids``.
+
+  Returns:
+    ``{"name", "pred_joints" (T, 24, 3), "gt_joints" (T, 24, 3), "pressure" (T, H, W),
+    "contact" (T, 10)}``: world joints in metres, raw readings, ground-truth contact labels.
+  """
+  seq = predictions.seq_ids[index]
+  rows = sequence_rows(run.dataset, seq)
+  pred_joints = body.map_frames(
+    _joints,
+    run.body_model,
+    predictions.rotmat[index],
+    predictions.transl[index],
+    betas=jnp.asarray(run.dataset.array("betas")[seq]),
+  )
+  return {
+    "name": run.dataset.sequences[seq].name,
+    "pred_joints": np.asarray(pred_joints),
+    "gt_joints": np.asarray(run.dataset.array("joints")[rows]),
+    "pressure": np.asarray(run.dataset.array("pressure")[rows]),
+    "contact": np.asarray(run.dataset.array("contact")[rows]),
+  }
+
+
+def _figures(run: Run, preds: SequencePredictions, eval_dir, log_path, label, sequences):
+  """``training.png`` and the figures of every (or each named) validation sequence."""
   from frappe_jax import viz
 
-  i, seq = 0, preds.seq_ids[0]
-  rows = sequence_rows(run.dataset, seq)
-  betas = jnp.asarray(run.dataset.array("betas")[seq])
-  pred_joints = body.joints_only(
-    run.body_model, betas, jnp.asarray(preds.rotmat[i]), jnp.asarray(preds.transl[i])
-  )
-  return viz.save_eval_figures(
-    eval_dir,
-    pressure=np.asarray(run.dataset.array("pressure")[rows]),
-    geometry=run.dataset.geometry,
-    pred_joints=np.asarray(pred_joints),
-    gt_joints=np.asarray(run.dataset.array("joints")[rows]),
-    contact=np.asarray(run.dataset.array("contact")[rows]),
-    parents=run.body_model.parents,
-    log=log_path if os.path.isfile(log_path) else None,
-    name=run.dataset.sequences[seq].name.replace("/", "_"),
-  )
+  names = [run.dataset.sequences[s].name for s in preds.seq_ids]
+  chosen = names if sequences is None else list(sequences)
+  unknown = sorted(set(chosen) - set(names))
+  if unknown:
+    raise ValueError(f"no validation sequence {unknown}; they are: {', '.join(names)}")
+  paths = []
+  if os.path.isfile(log_path):
+    curves = viz.plot_training_curves(
+      log_path, names=metrics.NAMES, units=metrics.UNITS, title=f"{label}: training"
+    )
+    paths.append(viz.save_png(curves, os.path.join(eval_dir, "training.png")))
+  for i, name in enumerate(names):
+    if name not in chosen:
+      continue
+    arrays = sequence_arrays(run, preds, i)
+    paths += viz.save_eval_figures(
+      eval_dir,
+      pressure=arrays["pressure"],
+      geometry=run.dataset.geometry,
+      pred_joints=arrays["pred_joints"],
+      gt_joints=arrays["gt_joints"],
+      contact=arrays["contact"],
+      parents=run.body_model.parents,
+      name=name,
+      label=label,
+    )
+  return paths

@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 
 from frappe_jax import body, losses, metrics
-from frappe_jax.data import pipeline, prepare
+from frappe_jax.data import incomplete_reason, pipeline, prepare
 from frappe_jax.models import build_model, encoder_from_torchvision
 
 from . import runinfo
@@ -111,6 +111,8 @@ def _check_data_path(path) -> None:
 def open_dataset(path) -> pipeline.PreparedDataset:
   """The prepared dataset at ``path`` (a raw root is refused: ``prepare_if_raw`` first)."""
   _check_data_path(path)
+  if incomplete_reason(path):
+    raise ValueError(incomplete_reason(path))
   if not is_prepared(path):
     raise ValueError(
       f"{path} is not a prepared dataset (no index.json); prepare it first "

@@ -6,6 +6,8 @@ with the files of the release (``pressure.npz``, ``smpl.npy``, ``keypoints.npy``
 then ``<root>/frappe_synthetic.json``. Everything is deterministic by seed and written atomically;
 the whole dataset is written next to ``<root>`` and renamed into place at the end, so an earlier
 dataset there is replaced whole (``force``), never mixed with the new one.
+While it is written the new root holds ``frappe_synthetic.incomplete``, so a copy taken mid-way
+is recognised as interrupted.
 
 Per sequence (``generate_sequence``):
 
@@ -42,7 +44,7 @@ import numpy as np
 
 from frappe_jax import body, mat
 from frappe_jax._files import atomic_write_bytes, fsync_dir
-from frappe_jax.data.motionpro import CONTACT_JOINTS
+from frappe_jax.data.motionpro import CONTACT_JOINTS, SYNTHETIC_INCOMPLETE
 from frappe_jax.render import camera as camera_lib
 from frappe_jax.render import encode, encoder_params, rasterize
 
@@ -380,6 +382,7 @@ def generate_dataset(
   features: bool = True,
   dead_cell_fraction: float = 0.0,
   force: bool = False,
+  progress=None,
 ) -> dict:
   """Write a synthetic dataset in the release layout (module docstring).
 
@@ -398,6 +401,8 @@ def generate_dataset(
     features: write ``feature_hrnet.npy`` from the frozen image encoder (renders frames for it).
     dead_cell_fraction: fraction of mat cells that always read 0 (the same cells everywhere).
     force: replace an earlier synthetic dataset at ``out_dir``.
+    progress: optional ``progress(done)`` called with the number of sequences written so far
+      after each one (up to ``num_subjects * len(motions)``), e.g. ``train.logs.Progress.update``.
 
   Returns:
     The summary dict also written to ``frappe_synthetic.json``.
@@ -432,6 +437,7 @@ def generate_dataset(
       frames,
       features,
       dead_cell_fraction,
+      progress,
     )
     _replace(root, target)
   finally:
@@ -476,9 +482,20 @@ def _sibling(target: pathlib.Path, tag: str) -> pathlib.Path:
 
 
 def _write_dataset(
-  root, model, geometry, names, num_subjects, seconds, seed, frames, features, dead_cell_fraction
+  root,
+  model,
+  geometry,
+  names,
+  num_subjects,
+  seconds,
+  seed,
+  frames,
+  features,
+  dead_cell_fraction,
+  progress,
 ) -> dict:
   """``generate_dataset``'s work, into the fresh folder ``root``."""
+  atomic_write_bytes(root / SYNTHETIC_INCOMPLETE, b"frappe-jax synth is writing this dataset\n")
   seeds = np.random.SeedSequence(seed)
   dead_rng, *subject_seeds = (np.random.default_rng(s) for s in seeds.spawn(1 + num_subjects))
   dead = dead_rng.random(geometry.shape) < dead_cell_fraction
@@ -538,6 +555,8 @@ def _write_dataset(
         files["feature_hrnet.npy"] = _npy_bytes(feats.astype(np.float32))
       for name, data in files.items():
         atomic_write_bytes(folder / name, data)
+      if progress is not None:
+        progress(len(sequences) + 1)
       sequences.append(
         {
           "name": f"{sname}/{DATE}/{mname}",
@@ -571,4 +590,5 @@ def _write_dataset(
     "sequences": sequences,
   }
   atomic_write_bytes(root / "frappe_synthetic.json", _json_bytes(summary))
+  (root / SYNTHETIC_INCOMPLETE).unlink()
   return summary
