@@ -1,4 +1,4 @@
-"""Shared benchmark helpers (DESIGN.md §11): warm-run medians, compile timing, a table, one JSON line.
+"""Shared benchmark helpers (docs/design.md#benchmarks): warm-run medians, compile timing, a table, one JSON line.
 
 The caller applies ``frappe_jax._env.apply_speed_settings()`` before JAX is imported; this module
 imports JAX only inside the functions that need it, so importing it first is safe.
@@ -29,7 +29,7 @@ def time_round_robin(fns: dict, runs: int = MIN_RUNS, warmup: int = 1) -> dict:
     time (all threads, user + system) per call, steadier than wall time on a shared machine.
   """
   if runs < MIN_RUNS:
-    raise ValueError(f"runs must be >= {MIN_RUNS} (DESIGN.md §11), got {runs}")
+    raise ValueError(f"runs must be >= {MIN_RUNS} (docs/design.md#benchmarks), got {runs}")
   for _ in range(warmup):
     for fn in fns.values():
       fn()
@@ -60,7 +60,7 @@ def time_runs(fn, runs: int = MIN_RUNS, warmup: int = 1) -> dict:
 def compile_jitted(fn, *args):
   """``(compiled, compile_s)``: ``jax.jit(fn)`` traced, lowered and compiled for ``args``.
 
-  A hit in the persistent compilation cache (DESIGN.md §10) makes ``compile_s`` small.
+  A hit in the persistent compilation cache (docs/design.md#speed-settings) makes ``compile_s`` small.
   """
   import jax
 

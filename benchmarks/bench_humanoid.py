@@ -17,7 +17,7 @@ import time
 
 from frappe_jax import _env
 
-_env.apply_speed_settings()  # before JAX is imported (DESIGN.md §10)
+_env.apply_speed_settings()  # before JAX is imported (docs/design.md#speed-settings)
 
 import jax.numpy as jnp
 import numpy as np

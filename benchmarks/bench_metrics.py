@@ -1,4 +1,4 @@
-"""Metric throughput: frappe_jax.metrics against NumPy vectorised over frames (DESIGN.md §11).
+"""Metric throughput: frappe_jax.metrics against NumPy vectorised over frames (docs/design.md#benchmarks).
 
 Three parts, float32 on both sides:
 
@@ -30,7 +30,7 @@ import time
 
 from frappe_jax import _env
 
-_env.apply_speed_settings()  # before JAX is imported (DESIGN.md §10)
+_env.apply_speed_settings()  # before JAX is imported (docs/design.md#speed-settings)
 
 import jax
 import jax.numpy as jnp
@@ -89,7 +89,7 @@ def np_accel(p, g):
 
 
 def np_align(y, x, scale=True):
-  """METRICS.md §2.2 ``align_pcl`` on ``(N, 3)``: ``s, R, t`` with ``s R x + t ~ y``."""
+  """The ``align_pcl`` of docs/metrics.md#similarity-alignment-umeyama on ``(N, 3)``: ``s, R, t`` with ``s R x + t ~ y``."""
   mu_y, mu_x = y.mean(0), x.mean(0)
   y0, x0 = y - mu_y, x - mu_x
   c = y0.T @ x0

@@ -5,7 +5,7 @@ mat) and 2048-wide precomputed image features (the HRNet features' assumed width
 eval-mode ``apply``; forward+backward is the gradient of ``losses.total_loss`` (FRAPPE weights,
 built-in body model) with respect to all parameters in train mode (BatchNorm batch statistics,
 dropout). The ``small`` size runs everywhere; ``published`` runs only on an accelerator (about 26
-TFLOP per forward of the batch: DESIGN.md §4, STACK.md §0). Parameter counts are printed first.
+TFLOP per forward of the batch: docs/design.md#speed-settings). Parameter counts are printed first.
 
 Run: ``python benchmarks/bench_model.py [--sizes small,published] [--batch 64] [--window 20]
 [--runs 5] [--quick]``.

@@ -1,4 +1,4 @@
-"""Renderer and frozen-encoder throughput on the built-in body (DESIGN.md §11, §13).
+"""Renderer and frozen-encoder throughput on the built-in body (docs/design.md#benchmarks).
 
 ``render`` (128 x 128 frames of randomly posed bodies from the default camera) and ``encode``
 (256 features) at a batch of 64 frames, and the synthetic generator's unit of work: 1800 frames

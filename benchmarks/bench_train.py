@@ -1,8 +1,8 @@
 """Training throughput: compile time, then steps/s and frames/s of the jitted train step.
 
 Runs ``frappe_jax.train.make_train_step`` (AdamW, the full loss, BatchNorm updates, the
-non-finite guard) on random batches of the DESIGN.md §2.3 layout, data parallel over every
-device. Rows (DESIGN.md §11):
+non-finite guard) on random batches of the docs/data.md#the-batch layout, data parallel over every
+device. Rows (docs/design.md#benchmarks):
 
 - ``smoke``: the smoke config's tiny FRAPPE, batch 4 x 8 on a 40 x 30 mat;
 - ``small``: both models at ``small`` size on the quickstart's batch (16 x 20, 40 x 30 mat), and

@@ -1,4 +1,4 @@
-"""The one full config every experiment config starts from (DESIGN.md §5-§6 defaults).
+"""The one full config every experiment config starts from (the defaults of docs/design.md#losses and docs/design.md#the-train-step).
 
 Fields (a ``ml_collections.ConfigDict``):
   model: ``frappe_jax.models.model_config(size, kind)`` (kind, widths, ablation switches).
@@ -40,7 +40,7 @@ from frappe_jax.models import model_config
 
 
 def base_config(kind: str = "frappe", size: str = "published") -> ml_collections.ConfigDict:
-  """The published setup (paper §5, DESIGN.md §6) for a model kind and size."""
+  """The published setup (paper §5, docs/design.md#the-train-step) for a model kind and size."""
   weights = losses.FRAPPE_WEIGHTS if kind == "frappe" else losses.PRESSURE_WEIGHTS
   config = ml_collections.ConfigDict()
   config.model = model_config(size, kind)

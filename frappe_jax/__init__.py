@@ -5,7 +5,7 @@ monocular RGB. The public API lives in the subpackages (``frappe_jax.body`` firs
 package itself does not import JAX, so entry points can apply their speed settings first
 (``frappe_jax._env``).
 
-Conventions (DESIGN.md §1): metres, seconds, kilograms; world frame z-up with the floor at z = 0;
+Conventions (docs/conventions.md): metres, seconds, kilograms; world frame z-up with the floor at z = 0;
 SMPL's canonical body frame y-up, facing +z, body left = +x; batch-first arrays with arbitrary
 leading dimensions.
 """

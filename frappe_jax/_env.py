@@ -1,4 +1,4 @@
-"""Settings every entry point applies before JAX is imported (DESIGN.md §10).
+"""Settings every entry point applies before JAX is imported (docs/design.md#speed-settings).
 
 They are environment variables rather than ``jax.config`` calls so that subprocesses (Grain
 workers, notebook kernels, test workers) inherit them. This module must not import JAX.

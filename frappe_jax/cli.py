@@ -15,7 +15,7 @@ Subcommands:
   humanoid       the humanoid table (MuJoCo) of a trained run, the ground truth and B1
   predict        a trained run on recordings without ground truth: pred_smpl.npz (+ animations)
 
-The speed settings of DESIGN.md §10 are applied before JAX is imported.
+The speed settings (docs/design.md#speed-settings) are applied before JAX is imported.
 
 Exit status: 0 done; 2 a bad argument, input or state (one line on stderr says which); 3 a
 training run failed (its parameters or too many of its steps were not finite); 130 / 143

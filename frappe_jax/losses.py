@@ -1,4 +1,4 @@
-"""Training losses (paper eq. 2-9, DESIGN.md §5): pure, jittable, masked by the padding mask.
+"""Training losses (paper eq. 2-9, docs/design.md#losses): pure, jittable, masked by the padding mask.
 
 Every term is a masked mean over the valid frames of ``rho(error)``, averaged over the elements of
 a frame like torch's ``mean`` (so a term equals torch's ``mean`` over the valid frames' elements),
@@ -208,7 +208,7 @@ def total_loss(
 
   Args:
     pred: the model output, ``{"rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3), ...}``.
-    batch: a DESIGN.md §2.3 batch (``theta``, ``transl``, ``contact``, ``betas``, ``cam_R``,
+    batch: a docs/data.md#the-batch batch (``theta``, ``transl``, ``contact``, ``betas``, ``cam_R``,
       ``mask`` are read).
     weights: mapping of the terms ``TERMS`` to weights (a missing term weighs 0; e.g.
       ``FRAPPE_WEIGHTS``, ``PRESSURE_WEIGHTS``).

@@ -1,4 +1,4 @@
-"""The built-in body model against every numeric criterion of DESIGN.md §12."""
+"""The built-in body model against every numeric criterion of docs/body.md#criteria."""
 
 import collections
 

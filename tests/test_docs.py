@@ -111,7 +111,6 @@ def _outside_pointers():
   return bad
 
 
-@pytest.mark.xfail(strict=True, reason="pointers are rewritten at merge")
 def test_no_file_points_outside_the_repository():
   bad = _outside_pointers()
   assert not bad, f"{len(bad)} lines point at documents outside the repository:\n" + "\n".join(bad)

@@ -77,7 +77,7 @@ def _check(path):
     # may themselves import no other unit.
     allowed = set()
   else:
-    assert unit in ALLOWED, f"{path}: unit {unit!r} has no place in DESIGN.md §9's layers"
+    assert unit in ALLOWED, f"{path}: unit {unit!r} has no layer in docs/design.md#layers"
     allowed = ALLOWED[unit]
   bad = {u for u in _imported_units(path) if u != unit and not u.startswith("_")} - allowed
   return bad
@@ -86,7 +86,7 @@ def _check(path):
 @pytest.mark.parametrize("path", _modules(), ids=lambda p: "/".join(_parts(p)))
 def test_module_imports_only_lower_layers(path):
   bad = _check(path)
-  assert not bad, f"{'/'.join(_parts(path))} imports {sorted(bad)}, which DESIGN.md §9 forbids"
+  assert not bad, f"{'/'.join(_parts(path))} imports {sorted(bad)} (upward, docs/design.md#layers)"
 
 
 def test_checker_catches_a_violation(tmp_path, monkeypatch):

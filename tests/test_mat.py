@@ -18,13 +18,13 @@ EXACT = mat.MatGeometry("exact", 16, 16, 0.125)
 
 
 def paper_center(r, c):
-  """DESIGN.md §3: cell (r, c) of the paper mat."""
+  """docs/data.md#geometry-presets: cell (r, c) of the paper mat."""
   s = 0.0125
   return np.stack([-0.75 + (np.asarray(c) + 0.5) * s, -1.0 + (np.asarray(r) + 0.5) * s], -1)
 
 
 def head_center(r, c):
-  """SMPL.md §8: raw cell (row j, col c) of the authors' latest code."""
+  """docs/data.md#geometry-presets: raw cell (row j, col c) of the authors' latest code."""
   s = S_HEAD
   return np.stack([-0.241 + (36 - np.asarray(c) + 0.5) * s, 1.099 - (np.asarray(r) + 0.5) * s], -1)
 
@@ -51,7 +51,7 @@ def test_code_head_preset_matches_the_authors_mapping():
   assert c.shape == (110, 37, 3)
   r, cc = np.meshgrid(np.arange(110), np.arange(37), indexing="ij")
   np.testing.assert_allclose(c[..., :2], head_center(r, cc), atol=1e-6)
-  # SMPL.md §8: the mat spans x in [-0.241, 0.245], y in [-0.346, 1.099].
+  # docs/data.md#geometry-presets: the mat spans x in [-0.241, 0.245], y in [-0.346, 1.099].
   np.testing.assert_allclose(HEAD.bounds, (-0.241, -0.346, 0.245, 1.099), atol=1e-3)
   assert HEAD.cell == pytest.approx(0.013139, abs=1e-6)
 

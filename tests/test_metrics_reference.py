@@ -1,6 +1,6 @@
-"""frappe_jax.metrics against NumPy ports of the reference evaluators (METRICS.md §2-§5).
+"""frappe_jax.metrics against NumPy ports of the reference evaluators (docs/metrics.md).
 
-The ports follow the prose of METRICS.md step by step (WHAM / GVHMR / TRAM / VIBE loops included)
+The ports follow the references' evaluation loops step by step (WHAM / GVHMR / TRAM / VIBE loops included)
 and run in float64 on random sequences; masks, invariances, vmap and trace counts are checked too.
 """
 
@@ -25,7 +25,7 @@ def x64():
 
 
 def np_align_pcl(y, x, fixed_scale=False):
-  """METRICS.md §2.2 on one ``(N, 3)`` item: ``s, R, t`` with ``s R x + t ~ y``."""
+  """docs/metrics.md#similarity-alignment-umeyama on one ``(N, 3)`` item: ``s, R, t`` with ``s R x + t ~ y``."""
   mu_y, mu_x = y.mean(0), x.mean(0)
   y0, x0 = y - mu_y, x - mu_x
   c = y0.T @ x0 / len(x)
@@ -58,7 +58,7 @@ def np_first_frame_turn(pred, gt):
 
 
 def np_procrustes(s1, s2):
-  """METRICS.md §2.3 (VIBE's batch_compute_similarity_transform): ``(B, J, 3)`` -> aligned s1."""
+  """docs/metrics.md#per-frame-procrustes (VIBE's batch_compute_similarity_transform): ``(B, J, 3)`` -> aligned s1."""
   x1, x2 = s1.transpose(0, 2, 1), s2.transpose(0, 2, 1)
   mu1, mu2 = x1.mean(-1, keepdims=True), x2.mean(-1, keepdims=True)
   x1, x2 = x1 - mu1, x2 - mu2
@@ -108,7 +108,7 @@ def np_w_wa(gt, pred, first, scheme="wham"):
 
 
 def np_rte(target, pred):
-  """compute_rte (METRICS.md §4.4): percent of the ground-truth path length."""
+  """compute_rte (docs/metrics.md#rte): percent of the ground-truth path length."""
   _, r, t = np_align_pcl(target, pred, fixed_scale=True)
   aligned = pred @ r.T + t
   disp = np.sum(np.linalg.norm(target[1:] - target[:-1], axis=-1))
@@ -226,7 +226,7 @@ def test_world_metrics_match_reference(seqs):
 
 
 def test_tram_chunking_rules():
-  """TRAM's remainder rules (METRICS.md §4.1) on sequences padded to 256 frames (one compile):
+  """TRAM's remainder rules (docs/metrics.md#segments-of-100-frames) on sequences padded to 256 frames (one compile):
   T <= 100 evaluates nothing; 101, 150, 250: the remainder merged into the previous chunk and
   the last frame dropped; 200: only [0, 100)."""
   rng = np.random.default_rng(2)

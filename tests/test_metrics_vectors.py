@@ -1,4 +1,4 @@
-"""METRICS.md §7's reference test vectors TV1-TV9, hand-made cases and the NaN-and-flag rules."""
+"""The reference test vectors (docs/metrics.md#reference-test-vectors) TV1-TV9, hand-made cases and the NaN-and-flag rules."""
 
 import jax
 import numpy as np
@@ -231,7 +231,7 @@ def test_completeness_and_accumulator_pooling():
   acc.add("c", M.completeness(np.array([True, False])))
   acc.add("c", M.completeness(np.array([True, True, True])))
   assert acc.result("c") == M.MetricResult(80.0, 5, 0)  # pooled over entries, not per call
-  # Frame-weighted pooling across sequences (METRICS.md §1): concatenate, then one mean.
+  # Frame-weighted pooling across sequences (docs/metrics.md#pooling): concatenate, then one mean.
   acc.add("m", np.array([1.0, 1.0, np.nan]), np.array([True, True, False]))
   acc.add("m", np.array([4.0, 0.0]), np.array([True, False]))
   assert acc.result("m") == M.MetricResult(2.0, 3, 1)

@@ -1,4 +1,4 @@
-"""The Grain pipeline: windows, padding, masks, §2.3 shapes and dtypes, seeds, shards, resume."""
+"""The Grain pipeline: windows, padding, masks, batch shapes and dtypes, seeds, shards, resume."""
 
 import json
 import os
@@ -19,7 +19,7 @@ T = 20
 
 
 def write_prepared(root, sequences=SEQUENCES, features=True, frames=True, seed=0) -> dict:
-  """A prepared dataset in the format of notes/interfaces.md, random contents; returns arrays."""
+  """A prepared dataset in the format of docs/data.md#the-prepared-form, random contents; returns arrays."""
   rng = np.random.default_rng(seed)
   lengths = [n for _, _, n in sequences]
   n, s = sum(lengths), len(sequences)

@@ -1,7 +1,7 @@
 """Similarity alignment (Umeyama / Procrustes / Kabsch), batched over leading dims.
 
 ``similarity_transform`` finds ``s, R, t`` minimising ``sum_i w_i |s R x_i + t - y_i|^2`` for a
-source (prediction) ``x`` and a target (ground truth) ``y`` (METRICS.md §2.2-2.3):
+source (prediction) ``x`` and a target (ground truth) ``y`` (docs/metrics.md#building-blocks):
 
 1. weighted means ``mu_x, mu_y``; centred ``x0 = x - mu_x``, ``y0 = y - mu_y``;
 2. cross-covariance ``C = sum_i w_i y0_i x0_i^T / sum_i w_i`` (3 x 3);
@@ -69,7 +69,7 @@ def kabsch_rotation(c):
     ``max(1e-6, 100 eps) * sigma_max`` (plus the dtype's smallest normal number) the rotation is not
     unique in that plane -- rank-deficient point sets such as collinear points, or coinciding
     singular values in the reflection case -- and that entry of ``Omega'`` is set to 0: the
-    rotation is stop-gradiented there (DESIGN.md §1). The rule is linear in ``dC``, so reverse mode
+    rotation is stop-gradiented there (docs/conventions.md#alignment-and-its-gradient). The rule is linear in ``dC``, so reverse mode
     (``jax.grad``) works by transposition, and it holds under ``jit`` and ``vmap``. Second
     derivatives would differentiate the SVD inside the rule and are not supported.
   """
@@ -111,7 +111,7 @@ def _check_points(name, a):
 def similarity_transform(source, target, weights=None, *, scale: bool = True):
   """Find ``s, R, t`` minimising ``sum_i w_i |s R source_i + t - target_i|^2`` (Umeyama).
 
-  With 0/1 weights (padding masks) this equals METRICS.md's ``align_pcl`` exactly: its ``w^2``
+  With 0/1 weights (padding masks) this equals the references' ``align_pcl`` exactly: its ``w^2``
   trick coincides with ``w`` for 0/1 weights, and points of weight 0 do not influence the result.
   General non-negative weights give the standard weighted Umeyama fit (``align_pcl`` would weight
   the cross-covariance by ``w^2`` instead).

@@ -1,6 +1,6 @@
 """Body-model files: SMPL ``.pkl`` (chumpy inside, chumpy not needed), smplx-style and our ``.npz``.
 
-Reading rules (DESIGN.md §2.1, SMPL.md §1): a file is untrusted. A pickle goes through the
+Reading rules (docs/body.md#file-formats): a file is untrusted. A pickle goes through the
 restricted unpickler of ``frappe_jax._pickle`` (which also bounds what it may allocate by the file's
 size); an ``.npz`` is read member by member without pickle, each header checked against its
 member's size before anything is allocated. Only the seven arrays smplx's SMPL consumes are

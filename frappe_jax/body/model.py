@@ -49,7 +49,7 @@ SMPL_JOINT_NAMES = (
   "left_hand",
   "right_hand",
 )
-# Joint subsets of DESIGN.md §1: the 10 contact joints (left/right hip, knee, ankle, foot, wrist;
+# Joint subsets (docs/conventions.md#joints): the 10 contact joints (left/right hip, knee, ankle, foot, wrist;
 # the column order of contact labels) and the lower body (pelvis, hips, knees, ankles, feet).
 CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
 LOWER_BODY_JOINTS = (0, 1, 2, 4, 5, 7, 8, 10, 11)
@@ -408,7 +408,7 @@ def joints_only(model: BodyModel, betas, pose, transl=None):
 
 
 def forward(model: BodyModel, betas, pose, transl=None, *, num_joints: int = 24) -> BodyOutput:
-  """Posed mesh and joints with smplx's ``SMPL.forward`` semantics (SMPL.md §2).
+  """Posed mesh and joints with smplx's ``SMPL.forward`` semantics (docs/body.md#forward-pass).
 
   1. shape: ``v_shaped = v_template + shapedirs @ betas``, rest joints ``J = J_regressor @ v_shaped``;
   2. pose correctives: ``v_posed = v_shaped + posedirs @ vec(R_1..23 - I)`` (skipped when zero);

@@ -1,6 +1,6 @@
 """Rotation conversions, rank-polymorphic over leading dims and finite under ``grad`` everywhere.
 
-Layouts (DESIGN.md §1, SMPL.md §3):
+Layouts (docs/conventions.md#rotations):
 
 * axis-angle ``(..., 3)``: direction = axis, norm = angle in radians;
 * rotation matrix ``(..., 3, 3)``, acting on column vectors (``x' = R @ x``);

@@ -229,7 +229,7 @@ def kabsch_rotation3(
 
   With ``C = sum_i y_i x_i^T`` the cross-covariance of centred target points ``y`` and source
   points ``x``, ``R`` is the rotation of the least-squares fit ``R x ~ y`` (Kabsch), equal to
-  METRICS.md's ``U diag(1, 1, -1 if det(U) det(Vh) < 0 else 1) Vh``.
+  the references' ``U diag(1, 1, -1 if det(U) det(Vh) < 0 else 1) Vh``.
 
   Args:
     c: ``(..., 3, 3)`` cross-covariance, any float dtype (float16 and bfloat16 are decomposed in

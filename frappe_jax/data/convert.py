@@ -1,6 +1,6 @@
 """``prepare`` (``frappe-jax prepare``): convert a raw dataset once into memory-mappable arrays with an index.
 
-The prepared form (interfaces.md) holds per-frame arrays (``pressure.npy``, ``theta.npy``,
+The prepared form (docs/data.md#the-prepared-form) holds per-frame arrays (``pressure.npy``, ``theta.npy``,
 ``transl.npy``, ``joints.npy``, ``contact.npy``, optional ``image_features.npy`` and
 ``frames.npy``) in which each sequence is a contiguous block of rows, per-sequence arrays
 (``betas.npy``, ``mass.npy``, ``cam_R.npy``, ``cam_T.npy``), ``mean_pose.npz`` and

@@ -1,4 +1,4 @@
-"""The input pipeline: windows of a prepared dataset as the batches of DESIGN.md §2.3 (Grain).
+"""The input pipeline: windows of a prepared dataset as the batches of docs/data.md#the-batch (Grain).
 
 A prepared dataset (written by ``frappe_jax.data.prepare``, module ``data/convert.py``) is a directory of ``.npy`` arrays with
 one row per frame (``pressure``, ``theta``, ``transl``, ``joints``, ``contact``, optional
@@ -10,9 +10,9 @@ Windows: a sequence of ``L`` frames is cut into windows of ``window`` frames sta
 ``0, stride, 2 stride, ...`` up to the first start whose window reaches the end of the sequence,
 so the windows cover every frame and the last one (or the only one, when ``L < window``) may run
 past the end: its missing frames are zero with ``mask`` False. With ``window = stride = 20`` these
-are the published non-overlapping windows; evaluation uses ``stride = 10`` (DESIGN.md §6).
+are the published non-overlapping windows; evaluation uses ``stride = 10`` (docs/data.md#windows).
 
-A window is a dict of NumPy arrays with the shapes of §2.3 less the batch axis, ``T = window``:
+A window is a dict of NumPy arrays with the shapes of docs/data.md#the-batch less the batch axis, ``T = window``:
 ``pressure`` uint8 ``(T, H, W)`` in raw sensor units (it stays uint8 until the device),
 ``image_features`` float32 ``(T, F)`` and ``frames`` uint8 ``(T, h, w)`` when the dataset has
 them, ``theta`` float32 ``(T, 24, 3)`` axis-angle, ``transl`` float32 ``(T, 3)`` metres,
@@ -215,7 +215,7 @@ class PreparedDataset:
 
   @property
   def synthetic(self) -> bool:
-    """Generated data (DESIGN.md §8: results on it are labelled as such)."""
+    """Generated data (results on it are labelled SYNTHETIC)."""
     return self._index["synthetic"]
 
   @property
@@ -442,7 +442,7 @@ class WindowSource(grain.sources.RandomAccessDataSource):
     ``FILLER_SEQ_ID``.
 
     Returns:
-      The §2.3 batch: a dict of NumPy arrays with leading axis ``B``.
+      The batch (docs/data.md#the-batch): a dict of NumPy arrays with leading axis ``B``.
     """
     indices = np.asarray(indices, np.int64)
     filler = indices < 0
@@ -504,7 +504,7 @@ def make_train_dataset(
   split="train",
   worker_buffer=2,
 ) -> grain.IterDataset:
-  """The training windows as a Grain ``IterDataset`` of batches (DESIGN.md §2.3).
+  """The training windows as a Grain ``IterDataset`` of batches (docs/data.md#the-batch).
 
   This process reads the windows ``shard_index, shard_index + shard_count, ...`` of the split's
   window list (so the shards of a multi-host run partition the windows; their sizes differ by at
@@ -521,7 +521,7 @@ def make_train_dataset(
     shuffle: False keeps the window order (sequence, then start).
     num_epochs: passes over the windows, or None for an endless stream.
     worker_count: Grain worker processes (``mp_prefetch``); 0 reads in this process, which on a
-      2-core machine is the fastest (STACK.md §4).
+      2-core machine is the fastest (docs/design.md#speed-settings).
     shard_index, shard_count: this process's shard; both None means ``jax.process_index()`` of
       ``jax.process_count()``.
     drop_remainder: drop a last, incomplete batch (only reached with ``num_epochs``).
@@ -588,14 +588,14 @@ def make_eval_windows(
   return grain.MapDataset.source(indices).batch(batch_size).map(source.read)
 
 
-# World -> camera rotation of the default frontal camera (DESIGN.md §1): x -> x, z -> -y, y -> z.
+# World -> camera rotation of the default frontal camera (docs/conventions.md#cameras): x -> x, z -> -y, y -> z.
 _FRONTAL_R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)
 
 
 def random_batch(
   batch_size, window, frame_shape, *, feature_dim=None, lengths=None, seed=0
 ) -> dict:
-  """A random batch of the DESIGN.md §2.3 layout, for shapes, benchmarks and tests.
+  """A random batch of the docs/data.md#the-batch layout, for shapes, benchmarks and tests.
 
   Values are noise of plausible scale, not motion: pressure uniform uint8, poses ~N(0, 0.3) rad,
   translations ~N(0, 0.3) m, a third of the contact labels set, betas ~N(0, 0.5), the default

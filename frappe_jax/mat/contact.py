@@ -1,6 +1,6 @@
 """Contact labels (the paper's rule), centre of pressure and the total force on the mat.
 
-Contact window (paper §3.4, DESIGN.md §3): the window is ``n = max(1, round(window / cell))``
+Contact window (paper §3.4, docs/data.md#contact-labels): the window is ``n = max(1, round(window / cell))``
 cells on a side (6 for 0.075 m at 0.0125 m, and at the code head's 0.01314 m like the authors'
 6 x 6 slice). It holds the cells whose centres lie in the *half-open* square
 ``[x' - n s/2, x' + n s/2) x [y' - n s/2, y' + n s/2)``, where ``(x', y')`` is the joint's vertical
@@ -85,7 +85,7 @@ def window_sum(pressure, xy, geometry, *, window=0.075):
 
 @functools.partial(jax.jit, static_argnames=("geometry", "window"))
 def contact_labels(pressure, joints, geometry, *, tau1=1.0, tau2=0.15, window=0.075):
-  """The paper's contact rule (§3.4): ``P_j >= tau1`` and ``z_j <= tau2``, on the mat only.
+  """The paper's contact rule (paper §3.4): ``P_j >= tau1`` and ``z_j <= tau2``, on the mat only.
 
   ``P_j`` is ``window_sum`` at the joint's vertical projection. A joint whose projection is off
   the mat (``in_mat`` False) is never in contact, whatever its clipped window holds.
@@ -95,7 +95,7 @@ def contact_labels(pressure, joints, geometry, *, tau1=1.0, tau2=0.15, window=0.
     joints: ``(..., J, 3)`` world joints in metres (z-up, floor at 0); leading dims broadcast
       against the pressure's.
     geometry: ``MatGeometry`` or preset name (static).
-    tau1: threshold on ``P_j`` in raw units (1: any non-zero reading, DESIGN.md §3).
+    tau1: threshold on ``P_j`` in raw units (1: any non-zero reading, docs/data.md#contact-labels).
     tau2: maximum joint height (world z) in metres.
     window: window side in metres (static), converted to whole cells per geometry.
 
@@ -144,7 +144,7 @@ def total_force(pressure, geometry, calibration=0.25):
   Args:
     pressure: raw readings ``(..., H, W)``.
     geometry: ``MatGeometry`` or preset name (checks the frame shape).
-    calibration: newtons per raw unit per cell (0.25 for the synthetic sensor, DESIGN.md §3).
+    calibration: newtons per raw unit per cell (0.25 for the synthetic sensor, docs/data.md#centre-of-pressure-and-load).
   """
   geometry = get_geometry(geometry)
   return jnp.sum(_as_frames(pressure, geometry), axis=(-2, -1)) * calibration

@@ -1,6 +1,6 @@
 """The mat's geometry: presets, validation and the mat <-> world mapping.
 
-Conventions (DESIGN.md §1, §3):
+Conventions (docs/data.md#geometry):
 
 * A pressure frame is the raw ``(..., H, W)`` array as stored in ``pressure.npz``, ``H = rows``,
   ``W = cols``, in raw sensor units (0..255 for uint8 data; nothing here divides by 255).
@@ -111,7 +111,7 @@ def centered_geometry(
   return dataclasses.replace(probe, origin=origin, flip_h=flip_h, flip_v=flip_v)
 
 
-# The authors' latest code (SMPL.md §8): raw cell (row j, col c) of a (110, 37) frame lies at
+# The authors' latest code (docs/data.md#geometry-presets): raw cell (row j, col c) of a (110, 37) frame lies at
 # (-0.241 + (36 - c + 1/2) s, 1.099 - (j + 1/2) s). It flips horizontally and counts rows down
 # from y = 1.099; with our rows along +y that is both flips and the corner y = 1.099 - 110 s.
 _CODE_HEAD_CELL = (0.494 / 37 + 1.422 / 110) / 2

@@ -1,7 +1,7 @@
 """The support polygon of a pressure frame and point-to-polygon distances.
 
 Support polygon: the convex hull of the world-xy *centres* of the cells whose reading is at least
-a threshold (METRICS.md "Project defaults"), exact (integer arithmetic on cell indices), as a
+a threshold (docs/metrics.md#project-defaults), exact (integer arithmetic on cell indices), as a
 fixed number of counter-clockwise vertex slots plus a validity mask.
 
 The polygon routines (``nearest_point_on_polygon``, ``point_polygon_distance``) are general convex

@@ -28,13 +28,13 @@ from frappe_jax.body.svd3 import kabsch_rotation3
 
 FPS = 30.0
 M2MM = 1000.0
-# SMPL joint subsets of DESIGN.md §1 / METRICS.md §5 (CONTACT_JOINTS lives in body).
+# SMPL joint subsets of docs/conventions.md#joints (CONTACT_JOINTS lives in body).
 LOWER_BODY = LOWER_BODY_JOINTS
 FOOT_JOINTS = (7, 8, 10, 11)
 HIP_MIDPOINT = (1, 2)  # WHAM's pelvis for SMPL-24 joints
 # From this many 3 x 3 fits on, the element-wise Jacobi solver (body.svd3, ~10x faster than LAPACK
 # per matrix on CPU); below it the LAPACK SVD (body.alignment), which compiles ~10x faster. Both
-# give METRICS.md's rotation to float rounding.
+# give the references' rotation to float rounding.
 JACOBI_MIN_BATCH = 1024
 
 
@@ -212,7 +212,7 @@ def fit(c, var, *, scale):
 
   Returns:
     ``s (...)`` and ``R (..., 3, 3)``, a proper rotation. ``s`` is NaN where ``var`` is 0 (all
-    source points coincide), as in the references (METRICS.md §2.2).
+    source points coincide), as in the references (docs/metrics.md#similarity-alignment-umeyama).
   """
   r = kabsch_rotation3(c) if math.prod(c.shape[:-2]) >= JACOBI_MIN_BATCH else kabsch_rotation(c)
   if not scale:

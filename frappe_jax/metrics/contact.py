@@ -2,7 +2,7 @@
 
 WBCE and FS return one entry per (frame, point) with a validity mask; only contact entries are
 valid, so the pooled mean over all valid entries is exactly the references' ratio of sums
-(METRICS.md §4.6, §5.4).
+(docs/metrics.md#contact-metrics).
 """
 
 from typing import NamedTuple
@@ -27,7 +27,7 @@ def wbce(pred, contact, mask=None, *, joints=CONTACT_JOINTS, ground=0.0, return_
     contact: ``(..., T, K)`` ground-truth contact labels (bool or 0/1), ``K = len(joints)``.
     mask: optional ``(..., T)`` frame mask.
     joints: indices into ``pred``'s joints of the ``K`` contact channels (default: the 10 contact
-      joints of DESIGN.md §1); None if ``pred`` holds exactly the ``K`` contact joints.
+      joints of docs/conventions.md#contact-joints); None if ``pred`` holds exactly the ``K`` contact joints.
     ground: floor height in metres.
     return_valid: also return the ``(..., T, K)`` validity mask (contact and real frame).
 
@@ -55,7 +55,7 @@ def foot_sliding(pred, target, mask=None, *, points=None, threshold=0.01, return
 
   A (frame pair, point) is a contact entry when the ground-truth point moves less than
   ``threshold`` (strict) between frames ``t`` and ``t + 1``; its value is the predicted point's
-  displacement ``1000 |p_{t+1} - p_t|`` (METRICS.md §4.6, WHAM).
+  displacement ``1000 |p_{t+1} - p_t|`` (docs/metrics.md#foot-sliding, WHAM).
 
   Args:
     pred: ``(..., T, P, 3)`` predicted world points (vertices or joints), metres.

@@ -3,7 +3,7 @@
 MPJPE-H and MPJPE-R are ``mpjpe`` on the human and on the robot keypoints (``evaluate`` wires
 them). E_com and E_cop measure a ground point against the support region of the same frame: the
 convex hull, in world xy, of the mat cells whose reading reaches a threshold
-(``frappe_jax.mat.support_polygon``; METRICS.md "Project defaults", §5.4).
+(``frappe_jax.mat.support_polygon``; docs/metrics.md#e_com-and-e_cop).
 """
 
 import jax
@@ -16,7 +16,7 @@ from . import _common as c
 
 @c.jitted()
 def frechet(p, q, *, p_len=None, q_len=None):
-  """Discrete Fréchet distance between curves ``P (..., n, d)`` and ``Q (..., m, d)`` (§5.5).
+  """Discrete Fréchet distance between curves ``P (..., n, d)`` and ``Q (..., m, d)`` (docs/metrics.md#discrete-frechet-distance).
 
   Eiter and Mannila's coupling recurrence ``ca[i, j] = max(min(ca[i-1, j], ca[i-1, j-1],
   ca[i, j-1]), |P_i - Q_j|)``, evaluated one anti-diagonal ``i + j = k`` per ``lax.scan`` step:
@@ -129,7 +129,7 @@ def com_support_error(
     support_valid: ``(..., T, K)`` which vertex slots are used.
     mask: optional ``(..., T)`` frame mask.
     mode: ``"outside"`` (default): 0 inside the polygon, else the distance to it;
-      ``"centroid"``: distance to the polygon's area centroid (METRICS.md §5.4 leaves it open).
+      ``"centroid"``: distance to the polygon's area centroid (the paper leaves it open).
     return_valid: also return the validity mask.
 
   Returns:

@@ -2,7 +2,7 @@
 
 All take ``(..., T, J, 3)`` joints (or ``(..., T, V, 3)`` vertices) in metres (float16 and bfloat16
 are computed in float32), an optional frame mask ``(..., T)`` (1 = a real frame, 0 = padding), and
-return per-frame entries in the reported unit (METRICS.md §3, "Project defaults"). The MotionPRO tables evaluate these in the world (mat)
+return per-frame entries in the reported unit (docs/metrics.md#pose-metrics). The MotionPRO tables evaluate these in the world (mat)
 frame after subtracting each body's own root, without rotation, so heading errors count; fed with
 camera-frame joints of both bodies they give the camera-frame numbers of WHAM (the computation
 does not depend on the frame, only on which coordinates are passed).
@@ -89,7 +89,7 @@ def heading_alignment(pred, target, mask=None, *, root=0):
 def mpjpe(pred, target, mask=None, *, root=0, joints=None, align=None, return_valid=False):
   """Mean per-joint position error after root alignment, per frame, in mm.
 
-  ``e_t = 1000 / J' sum_j |(p_tj - root(p_t)) - (g_tj - root(g_t))|`` (METRICS.md §2.4, §3).
+  ``e_t = 1000 / J' sum_j |(p_tj - root(p_t)) - (g_tj - root(g_t))|`` (docs/metrics.md#mpjpe).
 
   Args:
     pred: ``(..., T, J, 3)`` predicted joints, metres.
@@ -141,7 +141,7 @@ def _procrustes_error(p, g, fit_ids, eval_ids):
 
 @c.jitted("joints", "fit_on", "return_valid")
 def pa_mpjpe(pred, target, mask=None, *, joints=None, fit_on="subset", return_valid=False):
-  """Procrustes-aligned MPJPE, per frame, in mm (METRICS.md §2.3).
+  """Procrustes-aligned MPJPE, per frame, in mm (docs/metrics.md#pa-mpjpe).
 
   Each frame's prediction is mapped onto the ground truth by its own least-squares similarity
   (scale, proper rotation, translation; reflections excluded) before the MPJPE.
@@ -156,7 +156,7 @@ def pa_mpjpe(pred, target, mask=None, *, joints=None, fit_on="subset", return_va
 
   Returns:
     ``(..., T)`` errors in mm. A frame whose fitted joints all coincide has no defined scale: NaN
-    and invalid (as in the references, METRICS.md §2.2).
+    and invalid (as in the references, docs/metrics.md#valid-invalid-and-na).
   """
   p, g = (c.components(x) for x in c.pair(pred, target))
   ids = c.joint_ids(joints, p.shape[-1])
@@ -186,7 +186,7 @@ def pve(
   align=None,
   return_valid=False,
 ):
-  """Per-vertex error (MPVPE), per frame, in mm (METRICS.md §3).
+  """Per-vertex error (MPVPE), per frame, in mm (docs/metrics.md#pve).
 
   Each mesh is shifted by the root of its own *joints* (not by its vertex centroid).
 
@@ -237,7 +237,7 @@ def accel_error(
   align=None,
   return_valid=False,
 ):
-  """Acceleration error of the root-aligned joints (METRICS.md §3 "Accel error").
+  """Acceleration error of the root-aligned joints (docs/metrics.md#accel).
 
   ``a_i = x_i - 2 x_{i+1} + x_{i+2}`` for both bodies; ``e_i = 1/J sum_j |a_pred - a_gt|``, scaled
   by ``fps^2`` (m/s^2, WHAM / GVHMR) or by 1000 (``unit="mm/frame^2"``, VIBE).

@@ -127,7 +127,7 @@ class EvalReport:
     tables: ``{table: {column: MetricResult or None}}`` (None: n/a, the inputs were not given).
     units: ``{metric key: unit}``; ``columns`` maps ``(table, column)`` to the metric key.
     columns: ``{table: ((column, metric key), ...)}``.
-    synthetic: the data are synthetic (every table is labelled SYNTHETIC, DESIGN.md §2.2).
+    synthetic: the data are synthetic (every table is labelled SYNTHETIC).
     label: the method's row label.
     notes: remarks printed under the tables (e.g. the body-model mismatch).
   """

@@ -1,4 +1,4 @@
-"""World-frame metrics: GTraj, GMPJPE, W-MPJPE, WA-MPJPE, RTE and jitter (METRICS.md §4, §5.4).
+"""World-frame metrics: GTraj, GMPJPE, W-MPJPE, WA-MPJPE, RTE and jitter (docs/metrics.md#world-frame-metrics).
 
 Inputs are ``(..., T, J, 3)`` world joints (or ``(..., T, 3)`` root trajectories for RTE) in metres,
 with an optional frame mask ``(..., T)``; float16 and bfloat16 are computed in float32. Outputs are
@@ -163,7 +163,7 @@ def _segment_errors(pred, target, mask, *, first, segment, chunking, joints, ret
 def wmpjpe(
   pred, target, mask=None, *, segment=100, chunking="wham", joints=None, return_valid=False
 ):
-  """W-MPJPE (WHAM's W-MPJPE_100), per frame, mm (METRICS.md §4.1-4.2).
+  """W-MPJPE (WHAM's W-MPJPE_100), per frame, mm (docs/metrics.md#w-mpjpe).
 
   The sequence is cut into segments of ``segment`` frames; each segment's prediction is mapped
   by the similarity (with scale) fitted on the joints of its **first two** frames, then the MPJPE
@@ -207,7 +207,7 @@ def wmpjpe(
 def wampjpe(
   pred, target, mask=None, *, segment=100, chunking="wham", joints=None, return_valid=False
 ):
-  """WA-MPJPE (WHAM's WA-MPJPE_100), per frame, mm (METRICS.md §4.3).
+  """WA-MPJPE (WHAM's WA-MPJPE_100), per frame, mm (docs/metrics.md#wa-mpjpe).
 
   As ``wmpjpe``, but each segment's similarity is fitted on **all** its (real) frames' joints.
   """
@@ -225,7 +225,7 @@ def wampjpe(
 
 @c.jitted("normalize", "return_valid")
 def rte(pred_root, target_root, mask=None, *, normalize=None, return_valid=False):
-  """Root translation error after a rigid fit over the whole sequence (METRICS.md §4.4).
+  """Root translation error after a rigid fit over the whole sequence (docs/metrics.md#rte).
 
   The predicted root trajectory is rigidly aligned (rotation and translation, no scale) to the
   ground truth over all real frames; the per-frame error is ``|g_t - (R p_t + t)|``.
@@ -267,7 +267,7 @@ def rte(pred_root, target_root, mask=None, *, normalize=None, return_valid=False
 
 @c.jitted("fps", "joints", "return_valid")
 def jitter(pred, mask=None, *, fps=c.FPS, joints=None, return_valid=False):
-  """Jitter of the predicted world joints (METRICS.md §4.5), in units of 10 m/s^3.
+  """Jitter of the predicted world joints (docs/metrics.md#jitter), in units of 10 m/s^3.
 
   ``j_t = x_{t+3} - 3 x_{t+2} + 3 x_{t+1} - x_t``; ``e_t = fps^3 / 10 * 1/J sum_j |j_tj|``. Not an
   error: only the prediction enters, without alignment, so root motion counts.

@@ -1,6 +1,6 @@
 """Models (a middle layer): the pressure encoder, LSAM, FCAM, the regressor, PressureNet and FRAPPE.
 
-Flax Linen modules used as pure functions through ``init`` / ``apply`` (DESIGN.md §4); the
+Flax Linen modules used as pure functions through ``init`` / ``apply`` (docs/design.md#models); the
 release's temporal encoder (``temporal``) and the torch-free import of the authors' weights and
 of torchvision's ResNet-18 (``torch_import``).
 """

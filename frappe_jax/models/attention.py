@@ -96,7 +96,7 @@ class FCAM(nn.Module):
   ``a = MHA(q = pressure, k = v = image)``; ``x = LN(pressure + image + a)`` (residuals from both
   streams; the release has no LayerNorm there: ``norm=False``); ``x = LN(x + Dropout(FF(x)))``
   with ``FF = Dense(ff_dim) -> activation -> Dense(D)``; the output is ``Dense(D)([x, pressure])``
-  (DESIGN.md §4). LayerNorms use Flax's epsilon 1e-6, the release's FFN's.
+  (docs/design.md#fcam). LayerNorms use Flax's epsilon 1e-6, the release's FFN's.
 
   Attributes:
     num_heads: attention heads.

@@ -1,4 +1,4 @@
-"""PressureNet and FRAPPE assembled from a config (DESIGN.md §4), parameter counts.
+"""PressureNet and FRAPPE assembled from a config (docs/design.md#models), parameter counts.
 
 Both models map a window to per-frame SMPL pose and translation::
 
@@ -41,7 +41,7 @@ FUSIONS = ("fcam", "concat")
 TEMPORALS = ("separate", "shared", "release")
 RELEASE_GRU_LAYERS = 2
 RELEASE_PRESSURE_PASSES = 2  # the release runs its temporal encoder twice on pressure, once on RGB
-# DESIGN.md §4. The published width of FCAM's feed-forward block is not stated; we assume D.
+# docs/design.md#sizes. The published width of FCAM's feed-forward block is not stated; we assume D.
 SIZES = {
   "published": {
     "encoder_width": 64,
@@ -470,7 +470,7 @@ class FRAPPE(PressureNet):
 
 
 def batch_inputs(model: nn.Module, batch) -> dict:
-  """The keyword arguments of ``model`` taken from a DESIGN.md §2.3 batch.
+  """The keyword arguments of ``model`` taken from a docs/data.md#the-batch batch.
 
   FRAPPE takes ``image_features`` when the batch has them, else ``frames``.
   """

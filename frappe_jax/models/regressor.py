@@ -1,4 +1,4 @@
-"""The iterative pose and translation regressor (VIBE/HMR style, DESIGN.md §4)."""
+"""The iterative pose and translation regressor (VIBE/HMR style, docs/design.md#regressor)."""
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -16,7 +16,7 @@ class Regressor(nn.Module):
   pose, shape and translation, starting from ``init_pose6d`` / ``init_betas`` / ``init_transl``
   (constants, not parameters). The decoders of pose and shape start near zero (Xavier-uniform
   with gain 0.01, as VIBE), so an untrained network predicts the initial pose. By default shape
-  is neither an input nor an output: it is fixed per subject (DESIGN.md §4); ``estimate_shape``
+  is neither an input nor an output: it is fixed per subject (docs/design.md#regressor); ``estimate_shape``
   adds it (the release's ``decshape``) and the predicted betas are returned.
 
   Attributes:

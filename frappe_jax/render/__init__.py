@@ -3,7 +3,7 @@
 ``camera``: pinhole cameras (world -> camera ``x_c = R x_w + T``, OpenCV axes), projection,
 ``look_at``, ``camera.json`` I/O. ``rasterize``: a z-buffered triangle rasteriser of posed meshes
 to ``(..., H, W)`` uint8 grey-level frames and silhouettes. ``encoder``: a small CNN with fixed
-seeded weights, ``frames (..., h, w) uint8 -> (..., F) float32`` features (DESIGN.md §4, §13).
+seeded weights, ``frames (..., h, w) uint8 -> (..., F) float32`` features (docs/design.md#frames-and-features).
 """
 
 from .camera import (

@@ -1,6 +1,6 @@
 """Pinhole cameras: extrinsics, intrinsics, projection, ``look_at`` and ``camera.json`` I/O.
 
-Conventions (DESIGN.md §1): world z-up, metres. Extrinsics map world to camera,
+Conventions (docs/conventions.md#cameras): world z-up, metres. Extrinsics map world to camera,
 ``x_c = R x_w + T``, with OpenCV camera axes (x right, y down, z forward). Pixel coordinates are
 ``(u, v)`` = (column, row) in pixels; pixel ``(row i, column j)`` covers ``[j, j + 1) x [i, i + 1)``
 so its centre is ``(j + 0.5, i + 0.5)``, and ``K`` holds the focal lengths and principal point in
@@ -16,7 +16,7 @@ from flax import struct
 
 from frappe_jax import _checks
 
-# The default frontal camera (interfaces.md): at (0, -3.5, 1.0) looking along world +y. The focal
+# The default frontal camera (docs/conventions.md#cameras): at (0, -3.5, 1.0) looking along world +y. The focal
 # length, as a multiple of the image size, makes the vertical field of view 2.24 m at 3.5 m: a 2 m
 # person standing at the origin fits with a 12 % margin, so the near edge of the feet (z = 0, about
 # 0.15 m in front of the origin) stays inside the bottom row of the image.

@@ -1,6 +1,6 @@
 """The frozen image encoder: a small convolutional network with fixed, seeded weights.
 
-It stands in for the paper's frozen HRNet backbone on synthetic frames (DESIGN.md §4, §13):
+It stands in for the paper's frozen HRNet backbone on synthetic frames (docs/design.md#frames-and-features):
 ``frames (..., h, w) uint8 -> (..., F) float32``. Architecture: pixels / 255, three 3 x 3 or
 5 x 5 stride-2 convolutions with ReLU, average pooling of the last feature map onto a coarse
 ``grid x grid`` layout (so the features keep where in the image things are, not only what), then

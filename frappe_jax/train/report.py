@@ -38,7 +38,7 @@ def targets(dataset, seq_ids) -> dict:
 
 
 def baseline_predictions(dataset, body_model, seq_ids, kind: str) -> SequencePredictions:
-  """The trivial baselines of DESIGN.md §6 on ``seq_ids``.
+  """The trivial baselines (docs/design.md#baselines) on ``seq_ids``.
 
   ``"B1"``: the training-set mean pose (root included, ``mean_pose.npz``) with the pelvis at the
   mat centre and the training set's mean pelvis height; ``"B3"``: B1 with the pelvis xy at each
@@ -82,7 +82,7 @@ def report_of(
 ) -> metrics.EvalReport:
   """``metrics.evaluate`` of stitched predictions against the dataset's ground truth.
 
-  Shape is not estimated (DESIGN.md §4): predictions use the subjects' betas.
+  Shape is not estimated (docs/design.md#regressor): predictions use the subjects' betas.
   """
   truth = targets(dataset, predictions.seq_ids) if truth is None else truth
   pred = [

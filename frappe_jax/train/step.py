@@ -124,7 +124,7 @@ def loss_fn(
   Args:
     model: ``PressureNet`` or ``FRAPPE``.
     params, batch_stats: the model's variables.
-    batch: a DESIGN.md §2.3 batch (pressure stays uint8: the model scales it).
+    batch: a docs/data.md#the-batch batch (pressure stays uint8: the model scales it).
     rng: the dropout key (unused when ``train`` is False).
     body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
     loss_config: ``weights`` and the options ``LOSS_OPTIONS`` (``loss_config_of(config.loss)``).
@@ -149,7 +149,7 @@ def loss_fn(
 
 
 def data_mesh(devices=None) -> jax.sharding.Mesh:
-  """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto (STACK.md §5)."""
+  """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto (docs/design.md#speed-settings)."""
   devices = jax.devices() if devices is None else list(devices)
   return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices)
 

@@ -1,4 +1,4 @@
-"""The synthetic MotionPRO generator (DESIGN.md §2.1, §2.2, §13; ``frappe-jax synth``).
+"""The synthetic MotionPRO generator (docs/design.md#the-synthetic-generator; ``frappe-jax synth``).
 
 ``generate_dataset`` writes one folder per (subject, motion), ``<root>/<subject>/synth/<motion>/``,
 with the files of the release (``pressure.npz``, ``smpl.npy``, ``keypoints.npy``, ``contact.npy``,

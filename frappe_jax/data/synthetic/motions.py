@@ -1,4 +1,4 @@
-"""The synthetic motion library (DESIGN.md §13): joint-angle trajectories, smooth in time.
+"""The synthetic motion library (docs/design.md#motions): joint-angle trajectories, smooth in time.
 
 A motion maps frame times and sampled parameters to local joint rotations in SMPL's canonical
 frame (y-up, facing +z, body left = +x) for a body with rest joints ``J``: the root rotation is the

@@ -1,4 +1,4 @@
-"""Pressure physics of the synthetic generator (DESIGN.md §13): vertical dynamics, ground reaction,
+"""Pressure physics of the synthetic generator (docs/design.md#placement-and-pressure-physics): vertical dynamics, ground reaction,
 centre of pressure at the zero moment point, rasterisation onto the mat and the sensor model.
 
 World frame z-up, floor at z = 0, metres, seconds, newtons; 30 fps unless ``dt`` says otherwise.
@@ -30,7 +30,7 @@ import numpy as np
 from frappe_jax import mat
 
 G = 9.81  # m/s^2
-CALIBRATION = 0.25  # newtons per raw unit per cell (DESIGN.md §3)
+CALIBRATION = 0.25  # newtons per raw unit per cell (docs/data.md#centre-of-pressure-and-load)
 CONTACT_BAND = 0.01  # metres: vertices this close to the floor carry load
 NOISE_STD = 0.3  # raw units, on loaded cells only
 DEAD_BAND = 0.5  # raw units: a lower value reads 0 (so rounding is unbiased above it)
