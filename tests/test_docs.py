@@ -7,8 +7,12 @@ bare section sign and 2.3 pointed at one of those notes).
 (b) Every ``docs/<page>.md#<anchor>`` reference anywhere in the repository, and every relative
 link between the docs pages, names an existing page and one of its headings' anchors (GitHub's
 slugs: lower case, punctuation dropped, spaces to hyphens, ``-1``, ``-2`` for repeats).
+(c) The README follows the tree: its Layout section names every package and module of
+``frappe_jax`` and nothing that does not exist, its Command line section every subcommand of
+``cli.build_parser``, its Benchmarks section every ``benchmarks/bench_*.py``.
 """
 
+import ast
 import pathlib
 import re
 
@@ -156,3 +160,85 @@ def test_docs_references_name_existing_pages_and_anchors():
         bad.append(f"{rel}: docs/{page}#{anchor} names no heading of docs/{page}")
   assert count > 0
   assert not bad, "\n".join(bad)
+
+
+def _readme_section(title: str) -> str:
+  """The text of the README's ``## <title>`` section (up to the next ``## `` heading)."""
+  text = (ROOT / "README.md").read_text(encoding="utf-8")
+  m = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, flags=re.M | re.S)
+  assert m, f"README.md has no '## {title}' section"
+  return m.group(1)
+
+
+PATH_TOKEN = re.compile(r"`([\w.-]+(?:/[\w.-]*)*)`")
+
+
+def layout_paths(section: str) -> list[str]:
+  """The repository paths a Layout section names, relative to the root.
+
+  A block is a bullet (with its indented continuation lines) or a paragraph. A backticked token
+  is a path when it holds a ``/`` or ends in ``.py``. A block whose first path is a package
+  folder (``frappe_jax/body/``) names its modules relative to it (``model.py``); any other path
+  is relative to the root."""
+  blocks = re.split(r"\n(?=- )|\n\s*\n", section)
+  found = []
+  for block in blocks:
+    tokens = [t for t in PATH_TOKEN.findall(block) if "/" in t or t.endswith(".py")]
+    base = (
+      tokens[0]
+      if tokens and tokens[0].startswith("frappe_jax/") and tokens[0].endswith("/")
+      else ""
+    )
+    for i, token in enumerate(tokens):
+      relative = base and i > 0 and not token.startswith("frappe_jax/")
+      found.append(base + token if relative else token)
+  return found
+
+
+def test_layout_parser_resolves_modules_against_their_package():
+  section = (
+    "Leaves:\n\n- `frappe_jax/body/`: `model.py` (a `.pkl` reader), `io.py`.\n"
+    "- `frappe_jax/cli.py`: the CLI, `get_config()`.\n\nBeside: `configs/`, `tests/x.py`.\n"
+  )
+  assert layout_paths(section) == [
+    "frappe_jax/body/",
+    "frappe_jax/body/model.py",
+    "frappe_jax/body/io.py",
+    "frappe_jax/cli.py",
+    "configs/",
+    "tests/x.py",
+  ]
+
+
+def test_readme_layout_matches_the_tree():
+  listed = layout_paths(_readme_section("Layout"))
+  missing = [p for p in listed if not (ROOT / p).exists()]
+  assert not missing, f"README.md's Layout names paths that do not exist: {missing}"
+  package = ROOT / "frappe_jax"
+  expected = {
+    f"{p.parent.relative_to(ROOT).as_posix()}/"
+    for p in package.rglob("__init__.py")
+    if p.parent != package
+  } | {p.relative_to(ROOT).as_posix() for p in package.rglob("*.py") if p.name != "__init__.py"}
+  unlisted = sorted(expected - set(listed))
+  assert not unlisted, f"README.md's Layout leaves out: {unlisted}"
+
+
+def test_readme_lists_every_command_and_benchmark():
+  tree = ast.parse((ROOT / "frappe_jax" / "cli.py").read_text(encoding="utf-8"))
+  commands = {
+    node.args[0].value
+    for node in ast.walk(tree)
+    if isinstance(node, ast.Call)
+    and getattr(node.func, "attr", None) == "add_parser"
+    and node.args
+    and isinstance(node.args[0], ast.Constant)
+  }
+  assert {"train", "eval", "synth", "prepare"} <= commands
+  rows = set(re.findall(r"^\| `([\w-]+)` \|", _readme_section("Command line"), flags=re.M))
+  assert rows == commands, (
+    f"README.md's Command line: missing {sorted(commands - rows)}, extra {sorted(rows - commands)}"
+  )
+  benchmarks = {p.name for p in (ROOT / "benchmarks").glob("bench_*.py")}
+  named = set(re.findall(r"`(bench_\w+\.py)`", _readme_section("Benchmarks")))
+  assert benchmarks <= named, f"README.md's Benchmarks leaves out {sorted(benchmarks - named)}"
