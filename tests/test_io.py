@@ -33,6 +33,7 @@ from frappe_jax._pickle import (
   load_pickled_npy,
   load_pth,
   safe_load_pickle,
+  state_dict_of,
 )
 from frappe_jax.body.io import load_body_model, save_body_model
 from frappe_jax.body.model import (
@@ -949,3 +950,19 @@ def test_pth_tensors_and_storages_are_checked_before_they_are_read(tmp_path):
   _assert_refused(
     lambda: load_pth(boom), OversizeError, r"boom\.pth: member 'archive/data/0' needs"
   )
+
+
+def test_state_dict_of_peels_the_first_wrapper_and_checks_names_and_tensors():
+  w = np.zeros((2, 3), np.float32)
+  wrappers = ("model_state_dict", "model")
+  got = state_dict_of({"model": {"fc.weight": w}}, "ck.pth", wrappers=wrappers, wrapped="W")
+  assert list(got) == ["fc.weight"] and got["fc.weight"] is w
+  assert state_dict_of({"a": w}, "ck.pth", wrappers=wrappers, wrapped="W") == {"a": w}
+  with pytest.raises(
+    ValueError, match=r"ck\.pth: expected a torch state dict \(or W\), got dict \(empty\)"
+  ):
+    state_dict_of({"model": {}}, "ck.pth", wrappers=wrappers, wrapped="W")
+  with pytest.raises(ValueError, match=r"ck\.pth: expected .* got list"):
+    state_dict_of([w], "ck.pth", wrappers=wrappers, wrapped="W")
+  with pytest.raises(ValueError, match=r"ck\.pth: .* but 'step' holds a int"):
+    state_dict_of({"a": w, "step": 3}, "ck.pth", wrappers=wrappers, wrapped="W")

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from frappe_jax._pickle import load_pth
+from frappe_jax._pickle import load_pth, state_dict_of
 
 from .hrnet import HRNet
 
@@ -72,24 +72,6 @@ def _layout(model: HRNet):
       shape = (shape[3], shape[2], shape[0], shape[1])
     layout[".".join((*path[1:-1], name))] = (path, tuple(shape))
   return tuple(layout.items())
-
-
-def _state_dict(obj, source: str) -> dict[str, np.ndarray]:
-  for wrapper in ("model", "state_dict"):
-    if isinstance(obj, dict) and isinstance(obj.get(wrapper), dict):
-      obj = obj[wrapper]
-      break
-  if not isinstance(obj, dict) or not obj:
-    raise ValueError(
-      f"{source}: expected a torch state dict (or CLIFF's {{'model': state_dict}}), got "
-      f"{type(obj).__name__}{' (empty)' if isinstance(obj, dict) else ''}"
-    )
-  for key, value in obj.items():
-    if not isinstance(key, str) or not isinstance(value, np.ndarray):
-      raise ValueError(
-        f"{source}: a state dict maps names to tensors, but {key!r} holds a {type(value).__name__}"
-      )
-  return obj
 
 
 def _backbone(state: dict[str, np.ndarray], source: str) -> dict[str, tuple[str, np.ndarray]]:
@@ -184,7 +166,10 @@ def hrnet_variables(
       lacks or keys it has that the model does not (the first of each are named; a checkpoint
       of another network fails here), a tensor of the wrong shape or a non-float dtype.
   """
-  weights = _backbone(_state_dict(state, source), source)
+  state = state_dict_of(
+    state, source, wrappers=("model", "state_dict"), wrapped="CLIFF's {'model': state_dict}"
+  )
+  weights = _backbone(state, source)
   if model is None:
     model = infer_config({k: v.shape for k, (_, v) in weights.items()}) or HRNet()
   layout = dict(_layout(model))
