@@ -65,7 +65,6 @@ __all__ = [
   "open_regular",
   "pickle_limit",
   "safe_load_pickle",
-  "state_dict_of",
   "zip_limit",
 ]
 
@@ -935,33 +934,6 @@ def load_pth(path) -> object:
       ) from e
     with archive:
       return _read_pth(archive, source, size)
-
-
-def state_dict_of(obj, source: str, *, wrappers: tuple[str, ...], wrapped: str) -> dict:
-  """The ``{name: array}`` state dict in a loaded checkpoint (``load_pth``'s result).
-
-  The first of ``wrappers`` under which ``obj`` holds a mapping is peeled off (a training script's
-  ``{"model_state_dict": ...}``); what is left must map string names to arrays.
-
-  Raises:
-    ValueError: naming ``source``: not a (non-empty) mapping (``wrapped`` says which wrapped form
-      was also accepted), or a name or value of another type.
-  """
-  for wrapper in wrappers:
-    if isinstance(obj, Mapping) and isinstance(obj.get(wrapper), Mapping):
-      obj = obj[wrapper]
-      break
-  if not isinstance(obj, Mapping) or not obj:
-    raise ValueError(
-      f"{source}: expected a torch state dict (or {wrapped}), "
-      f"got {type(obj).__name__}{' (empty)' if isinstance(obj, Mapping) else ''}"
-    )
-  for key, value in obj.items():
-    if not isinstance(key, str) or not isinstance(value, np.ndarray):
-      raise ValueError(
-        f"{source}: a state dict maps names to tensors, but {key!r} holds a {type(value).__name__}"
-      )
-  return dict(obj)
 
 
 def _read_pth(archive, source: str, size: int) -> object:

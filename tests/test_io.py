@@ -33,8 +33,8 @@ from frappe_jax._pickle import (
   load_pickled_npy,
   load_pth,
   safe_load_pickle,
-  state_dict_of,
 )
+from frappe_jax._torch import state_dict_of
 from frappe_jax.body.io import load_body_model, save_body_model
 from frappe_jax.body.model import (
   SMPL_FOOT_IDS,

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from frappe_jax._pickle import load_pth, state_dict_of
+from frappe_jax._pickle import load_pth
+from frappe_jax._torch import LEAF_NAMES, quote_keys, state_dict_of
 
 from .hrnet import HRNet
 
@@ -40,14 +41,6 @@ CLIFF_REGRESSOR = (
   "init_shape",
   "init_cam",
 )
-_SHOWN = 5  # keys quoted per list in an error
-_LEAVES = {
-  ("params", "kernel"): "weight",
-  ("params", "scale"): "weight",
-  ("params", "bias"): "bias",
-  ("batch_stats", "mean"): "running_mean",
-  ("batch_stats", "var"): "running_var",
-}
 
 
 def torch_layout(model: HRNet) -> dict[str, tuple[tuple[str, ...], tuple[int, ...]]]:
@@ -66,7 +59,7 @@ def _layout(model: HRNet):
   )
   layout = {}
   for path, leaf in traverse_util.flatten_dict(shapes).items():
-    name = _LEAVES[(path[0], path[-1])]
+    name = LEAF_NAMES[(path[0], path[-1])]
     shape = leaf.shape
     if len(shape) == 4:  # HWIO -> OIHW
       shape = (shape[3], shape[2], shape[0], shape[1])
@@ -85,7 +78,7 @@ def _backbone(state: dict[str, np.ndarray], source: str) -> dict[str, tuple[str,
       raise ValueError(
         f"{source}: a CLIFF checkpoint holds the HRNet under '{prefix}encoder.' and its "
         f"regressor ({', '.join(CLIFF_REGRESSOR)}); {len(unknown)} keys are neither: "
-        f"{_quote(keys[k] for k in unknown)}"
+        f"{quote_keys(keys[k] for k in unknown)}"
       )
     keys = {k[len("encoder.") :]: full for k, full in keys.items() if k.startswith("encoder.")}
   else:
@@ -93,12 +86,6 @@ def _backbone(state: dict[str, np.ndarray], source: str) -> dict[str, tuple[str,
   return {
     k: (full, state[full]) for k, full in keys.items() if not k.endswith(".num_batches_tracked")
   }
-
-
-def _quote(keys, limit=_SHOWN) -> str:
-  keys = list(keys)
-  shown = ", ".join(repr(k) for k in keys[:limit])
-  return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
 
 
 def infer_config(shapes: dict[str, tuple[int, ...]]) -> HRNet | None:
@@ -178,9 +165,11 @@ def hrnet_variables(
   if missing or unknown:
     parts = []
     if missing:
-      parts.append(f"it lacks {len(missing)} of the {len(layout)} keys needed: {_quote(missing)}")
+      parts.append(
+        f"it lacks {len(missing)} of the {len(layout)} keys needed: {quote_keys(missing)}"
+      )
     if unknown:
-      parts.append(f"it has {len(unknown)} keys the network does not: {_quote(unknown)}")
+      parts.append(f"it has {len(unknown)} keys the network does not: {quote_keys(unknown)}")
     raise ValueError(
       f"{source}: not the weights of {_describe(model)}: {'; '.join(parts)}"
       + (" (a checkpoint of another network?)" if 2 * len(missing) > len(layout) else "")

@@ -1,0 +1,54 @@
+"""torch checkpoint conventions shared by the weight importers (a private helper, no JAX).
+
+``models.torch_import`` (the authors' FRAPPE) and ``vision.weights`` (CLIFF's HRNet) both read a
+``load_pth`` result into Flax variables: the state dict unwrapped and checked, Flax leaves named
+as torch names them, and the keys that do not fit quoted in the error.
+"""
+
+from collections.abc import Mapping
+
+import numpy as np
+
+# (collection, Flax leaf) -> the torch parameter or buffer name.
+LEAF_NAMES = {
+  ("params", "kernel"): "weight",
+  ("params", "scale"): "weight",
+  ("params", "bias"): "bias",
+  ("batch_stats", "mean"): "running_mean",
+  ("batch_stats", "var"): "running_var",
+}
+SHOWN = 5  # keys quoted per list in an error
+
+
+def state_dict_of(obj, source: str, *, wrappers: tuple[str, ...], wrapped: str) -> dict:
+  """The ``{name: array}`` state dict in a loaded checkpoint (``_pickle.load_pth``'s result).
+
+  The first of ``wrappers`` under which ``obj`` holds a mapping is peeled off (a training script's
+  ``{"model_state_dict": ...}``); what is left must map string names to arrays.
+
+  Raises:
+    ValueError: naming ``source``: not a (non-empty) mapping (``wrapped`` says which wrapped form
+      was also accepted), or a name or value of another type.
+  """
+  for wrapper in wrappers:
+    if isinstance(obj, Mapping) and isinstance(obj.get(wrapper), Mapping):
+      obj = obj[wrapper]
+      break
+  if not isinstance(obj, Mapping) or not obj:
+    raise ValueError(
+      f"{source}: expected a torch state dict (or {wrapped}), "
+      f"got {type(obj).__name__}{' (empty)' if isinstance(obj, Mapping) else ''}"
+    )
+  for key, value in obj.items():
+    if not isinstance(key, str) or not isinstance(value, np.ndarray):
+      raise ValueError(
+        f"{source}: a state dict maps names to tensors, but {key!r} holds a {type(value).__name__}"
+      )
+  return dict(obj)
+
+
+def quote_keys(keys, limit: int = SHOWN) -> str:
+  """The first ``limit`` keys, quoted, and how many more there are."""
+  keys = list(keys)
+  shown = ", ".join(repr(k) for k in keys[:limit])
+  return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
