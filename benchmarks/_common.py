@@ -1,4 +1,5 @@
-"""Shared benchmark helpers (docs/design.md#benchmarks): warm-run medians, compile timing, a table, one JSON line.
+"""Shared benchmark helpers (docs/design.md#benchmarks): warm-run medians, compile timing, a table,
+one JSON line.
 
 The caller applies ``frappe_jax._env.apply_speed_settings()`` before JAX is imported; this module
 imports JAX only inside the functions that need it, so importing it first is safe.
@@ -60,7 +61,8 @@ def time_runs(fn, runs: int = MIN_RUNS, warmup: int = 1) -> dict:
 def compile_jitted(fn, *args):
   """``(compiled, compile_s)``: ``jax.jit(fn)`` traced, lowered and compiled for ``args``.
 
-  A hit in the persistent compilation cache (docs/design.md#speed-settings) makes ``compile_s`` small.
+  A hit in the persistent compilation cache (docs/design.md#speed-settings) makes ``compile_s``
+  small.
   """
   import jax
 

@@ -1,4 +1,5 @@
-"""Metric throughput: frappe_jax.metrics against NumPy vectorised over frames (docs/design.md#benchmarks).
+"""Metric throughput: frappe_jax.metrics against NumPy vectorised over frames
+(docs/design.md#benchmarks).
 
 Three parts, float32 on both sides:
 
@@ -89,7 +90,8 @@ def np_accel(p, g):
 
 
 def np_align(y, x, scale=True):
-  """The ``align_pcl`` of docs/metrics.md#similarity-alignment-umeyama on ``(N, 3)``: ``s, R, t`` with ``s R x + t ~ y``."""
+  """The ``align_pcl`` of docs/metrics.md#similarity-alignment-umeyama on ``(N, 3)``: ``s, R, t``
+  with ``s R x + t ~ y``."""
   mu_y, mu_x = y.mean(0), x.mean(0)
   y0, x0 = y - mu_y, x - mu_x
   c = y0.T @ x0

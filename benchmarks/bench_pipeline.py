@@ -47,7 +47,8 @@ def _write(root, name, shape, dtype, fill) -> None:
 
 
 def write_dataset(root, num_frames, feature_dim=None, share=None) -> None:
-  """A prepared dataset (docs/data.md#the-prepared-form) tiling one generated sequence to ``num_frames``.
+  """A prepared dataset (docs/data.md#the-prepared-form) tiling one generated sequence to
+  ``num_frames``.
 
   ``share``: a dataset directory whose arrays are linked instead of written again.
   """

@@ -1,4 +1,5 @@
-"""The one full config every experiment config starts from (the defaults of docs/design.md#losses and docs/design.md#the-train-step).
+"""The one full config every experiment config starts from (the defaults of docs/design.md#losses
+and docs/design.md#the-train-step).
 
 Fields (a ``ml_collections.ConfigDict``):
   model: ``frappe_jax.models.model_config(size, kind)`` (kind, widths, ablation switches).

@@ -5,9 +5,9 @@ monocular RGB. The public API lives in the subpackages (``frappe_jax.body`` firs
 package itself does not import JAX, so entry points can apply their speed settings first
 (``frappe_jax._env``).
 
-Conventions (docs/conventions.md): metres, seconds, kilograms; world frame z-up with the floor at z = 0;
-SMPL's canonical body frame y-up, facing +z, body left = +x; batch-first arrays with arbitrary
-leading dimensions.
+Conventions (docs/conventions.md): metres, seconds, kilograms; world frame z-up with the floor at
+z = 0; SMPL's canonical body frame y-up, facing +z, body left = +x; batch-first arrays with
+arbitrary leading dimensions.
 """
 
 __version__ = "0.1.0"

@@ -1,4 +1,5 @@
-"""Training losses (paper eq. 2-9, docs/design.md#losses): pure, jittable, masked by the padding mask.
+"""Training losses (paper eq. 2-9, docs/design.md#losses): pure, jittable, masked by the padding
+mask.
 
 Every term is a masked mean over the valid frames of ``rho(error)``, averaged over the elements of
 a frame like torch's ``mean`` (so a term equals torch's ``mean`` over the valid frames' elements),

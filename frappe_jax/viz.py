@@ -1,17 +1,17 @@
 """Figures: pressure heatmaps, skeletons, root height, trajectories, training curves (matplotlib).
 
-A middle unit (docs/design.md#layers): it imports the leaves ``body`` and ``mat`` only (and the private
-``_files`` and ``_log``). Figures are built
-with matplotlib's object API (``matplotlib.figure.Figure`` on an Agg canvas), never pyplot's global
-state, so they work headless and from threads. Every plotting function returns its ``Figure``
-(the one holding ``ax`` when an axes is given) and, given ``path``, also writes it as a PNG
-atomically (``frappe_jax._files``: a reader never sees half a file).
+A middle unit (docs/design.md#layers): it imports the leaves ``body`` and ``mat`` only (and the
+private ``_files`` and ``_log``). Figures are built with matplotlib's object API
+(``matplotlib.figure.Figure`` on an Agg canvas), never pyplot's global state, so they work headless
+and from threads. Every plotting function returns its ``Figure`` (the one holding ``ax`` when an
+axes is given) and, given ``path``, also writes it as a PNG atomically (``frappe_jax._files``: a
+reader never sees half a file).
 
-Conventions (docs/conventions.md, docs/data.md#the-mat): world frame z-up, floor at z = 0, metres, 30 fps; pressure frames
-are raw ``(H, W)`` readings as stored in ``pressure.npz`` (``H`` = the geometry's rows), drawn where
-their cells physically lie (the geometry's origin, cell size and flips). Inputs are NumPy or JAX
-arrays. The drawing colours are module constants (``PRED_COLOR``, ``COP_COLOR``, ...), so tests and
-callers can find what was drawn.
+Conventions (docs/conventions.md, docs/data.md#the-mat): world frame z-up, floor at z = 0, metres,
+30 fps; pressure frames are raw ``(H, W)`` readings as stored in ``pressure.npz`` (``H`` = the
+geometry's rows), drawn where their cells physically lie (the geometry's origin, cell size and
+flips). Inputs are NumPy or JAX arrays. The drawing colours are module constants (``PRED_COLOR``,
+``COP_COLOR``, ...), so tests and callers can find what was drawn.
 """
 
 import io

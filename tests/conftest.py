@@ -1,4 +1,5 @@
-"""Test-session settings: the speed settings (docs/design.md#speed-settings) before JAX is imported, shared fixtures."""
+"""Test-session settings: the speed settings (docs/design.md#speed-settings) before JAX is imported,
+shared fixtures."""
 
 from frappe_jax import _env
 

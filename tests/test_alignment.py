@@ -1,4 +1,5 @@
-"""Tests for frappe_jax.body.alignment against a float64 NumPy port of the references' ``align_pcl``."""
+"""Tests for frappe_jax.body.alignment against a float64 NumPy port of the references'
+``align_pcl``."""
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,8 @@ N = 24
 
 
 def np_align_pcl(x, y, w=None, scale=True):
-  """``align_pcl`` (docs/metrics.md#similarity-alignment-umeyama) literally, float64, on one ``(N, 3)`` item (x -> y)."""
+  """``align_pcl`` (docs/metrics.md#similarity-alignment-umeyama) literally, float64, on one
+  ``(N, 3)`` item (x -> y)."""
   x = np.asarray(x, np.float64)
   y = np.asarray(y, np.float64)
   w = np.ones(len(x)) if w is None else np.asarray(w, np.float64)

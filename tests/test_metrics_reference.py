@@ -1,7 +1,8 @@
 """frappe_jax.metrics against NumPy ports of the reference evaluators (docs/metrics.md).
 
-The ports follow the references' evaluation loops step by step (WHAM / GVHMR / TRAM / VIBE loops included)
-and run in float64 on random sequences; masks, invariances, vmap and trace counts are checked too.
+The ports follow the references' evaluation loops step by step (WHAM / GVHMR / TRAM / VIBE loops
+included) and run in float64 on random sequences; masks, invariances, vmap and trace counts are
+checked too.
 """
 
 import chex
@@ -25,7 +26,8 @@ def x64():
 
 
 def np_align_pcl(y, x, fixed_scale=False):
-  """docs/metrics.md#similarity-alignment-umeyama on one ``(N, 3)`` item: ``s, R, t`` with ``s R x + t ~ y``."""
+  """docs/metrics.md#similarity-alignment-umeyama on one ``(N, 3)`` item: ``s, R, t`` with
+  ``s R x + t ~ y``."""
   mu_y, mu_x = y.mean(0), x.mean(0)
   y0, x0 = y - mu_y, x - mu_x
   c = y0.T @ x0 / len(x)
@@ -58,7 +60,8 @@ def np_first_frame_turn(pred, gt):
 
 
 def np_procrustes(s1, s2):
-  """docs/metrics.md#per-frame-procrustes (VIBE's batch_compute_similarity_transform): ``(B, J, 3)`` -> aligned s1."""
+  """docs/metrics.md#per-frame-procrustes (VIBE's batch_compute_similarity_transform):
+  ``(B, J, 3)`` -> aligned s1."""
   x1, x2 = s1.transpose(0, 2, 1), s2.transpose(0, 2, 1)
   mu1, mu2 = x1.mean(-1, keepdims=True), x2.mean(-1, keepdims=True)
   x1, x2 = x1 - mu1, x2 - mu2
@@ -226,9 +229,9 @@ def test_world_metrics_match_reference(seqs):
 
 
 def test_tram_chunking_rules():
-  """TRAM's remainder rules (docs/metrics.md#segments-of-100-frames) on sequences padded to 256 frames (one compile):
-  T <= 100 evaluates nothing; 101, 150, 250: the remainder merged into the previous chunk and
-  the last frame dropped; 200: only [0, 100)."""
+  """TRAM's remainder rules (docs/metrics.md#segments-of-100-frames) on sequences padded to 256
+  frames (one compile): T <= 100 evaluates nothing; 101, 150, 250: the remainder merged into the
+  previous chunk and the last frame dropped; 200: only [0, 100)."""
   rng = np.random.default_rng(2)
   gt = _motion(rng, 256, 6)
   pred = gt + rng.normal(size=gt.shape) * 0.02

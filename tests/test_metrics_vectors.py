@@ -1,4 +1,5 @@
-"""The reference test vectors (docs/metrics.md#reference-test-vectors) TV1-TV9, hand-made cases and the NaN-and-flag rules."""
+"""The reference test vectors (docs/metrics.md#reference-test-vectors) TV1-TV9, hand-made cases and
+the NaN-and-flag rules."""
 
 import jax
 import numpy as np

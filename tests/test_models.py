@@ -38,7 +38,8 @@ TINY = {
 }
 B, T, H, W, F = 3, 6, 16, 12, 10
 LENGTHS = (6, 4, 0)  # a full window, a padded one, one of padding only
-# World -> camera rotation of the default frontal camera (docs/conventions.md#cameras): x -> x, z -> -y, y -> z.
+# World -> camera rotation of the default frontal camera (docs/conventions.md#cameras):
+# x -> x, z -> -y, y -> z.
 FRONTAL_R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], np.float32)
 RX90 = FRONTAL_R  # the same matrix: Rx(+90 deg) maps canonical y to world z
 

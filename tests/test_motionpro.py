@@ -1,8 +1,8 @@
 """The MotionPRO reader (frappe_jax.data.motionpro) and torch-free ``.pth`` reading (load_pth).
 
-Raw datasets are written here with NumPy in the layout of docs/data.md#layout; the ``.pth`` fixtures in
-tests/data/ were written once with torch (tests/data/make_pth_fixtures.py) and are read with torch
-made unimportable.
+Raw datasets are written here with NumPy in the layout of docs/data.md#layout; the ``.pth`` fixtures
+in tests/data/ were written once with torch (tests/data/make_pth_fixtures.py) and are read with
+torch made unimportable.
 """
 
 import builtins

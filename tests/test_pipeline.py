@@ -19,7 +19,8 @@ T = 20
 
 
 def write_prepared(root, sequences=SEQUENCES, features=True, frames=True, seed=0) -> dict:
-  """A prepared dataset in the format of docs/data.md#the-prepared-form, random contents; returns arrays."""
+  """A prepared dataset in the format of docs/data.md#the-prepared-form, random contents; returns
+  arrays."""
   rng = np.random.default_rng(seed)
   lengths = [n for _, _, n in sequences]
   n, s = sum(lengths), len(sequences)

@@ -1,4 +1,5 @@
-"""Cameras, the z-buffered rasteriser and the frozen encoder (frappe_jax.render, docs/design.md#frames-and-features)."""
+"""Cameras, the z-buffered rasteriser and the frozen encoder (frappe_jax.render,
+docs/design.md#frames-and-features)."""
 
 import functools
 import json
@@ -306,7 +307,8 @@ def test_encoder_shape_determinism_and_frozen():
 
 
 def test_ridge_probe_recovers_pose_from_features(builtin_model):
-  """docs/design.md#checks: a ridge probe from features to pelvis-relative joints beats the mean by >= 30 %."""
+  """docs/design.md#checks: a ridge probe from features to pelvis-relative joints beats the mean
+  by >= 30 %."""
   n_train, n_test = 200, 100
   n = n_train + n_test
   rng = np.random.default_rng(0)

@@ -172,7 +172,8 @@ def test_rot6d_degenerate_input_has_finite_gradient():
 
 
 def test_rotation_about_axis_conventions():
-  # Rx(+90 deg) takes SMPL's canonical up (+y) to the world's up (+z) (docs/conventions.md#the-smpl-body-frame-and-global_orient).
+  # Rx(+90 deg) takes SMPL's canonical up (+y) to the world's up (+z)
+  # (docs/conventions.md#the-smpl-body-frame-and-global_orient).
   rx = np.asarray(rot.rotation_about_axis("x", np.pi / 2))
   np.testing.assert_allclose(rx @ [0, 1, 0], [0, 0, 1], atol=1e-7)
   np.testing.assert_allclose(rx @ [0, 0, 1], [0, -1, 0], atol=1e-7)  # facing +z -> facing -y

@@ -1,4 +1,5 @@
-"""Parity of ``forward`` and ``joints_only`` with smplx's ``SMPL`` (docs/body.md#forward-pass), float32 both sides.
+"""Parity of ``forward`` and ``joints_only`` with smplx's ``SMPL`` (docs/body.md#forward-pass),
+float32 both sides.
 
 (a) On a random 6890-vertex SMPL-layout model written to a temporary ``SMPL_NEUTRAL.pkl`` that
 both libraries read: vertices and smplx's 45 joints (24 kinematic joints, then the 21 landmark

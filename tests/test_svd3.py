@@ -13,7 +13,8 @@ _kabsch_refl = jax.jit(lambda c: s3.kabsch_rotation3(c, allow_reflection=True))
 
 
 def np_kabsch(c):
-  """The references' rotation (docs/metrics.md#similarity-alignment-umeyama): ``U diag(1, 1, -1 if det(U) det(Vh) < 0 else 1) Vh``, float64."""
+  """The references' rotation (docs/metrics.md#similarity-alignment-umeyama):
+  ``U diag(1, 1, -1 if det(U) det(Vh) < 0 else 1) Vh``, float64."""
   u, _, vh = np.linalg.svd(c)
   sign = np.ones(c.shape[:-1])
   sign[..., 2] = np.where(np.linalg.det(u) * np.linalg.det(vh) < 0, -1.0, 1.0)

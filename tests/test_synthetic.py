@@ -1,4 +1,5 @@
-"""Synthetic generator: subjects, motion signatures, pressure physics, sensor, files (docs/design.md#checks).
+"""Synthetic generator: subjects, motion signatures, pressure physics, sensor, files
+(docs/design.md#checks).
 
 Every physical check recomputes its reference from the *saved* SMPL parameters with the body
 model (``forward``, ``center_of_mass``) and reads forces from the uint8 readings x calibration,

@@ -1,8 +1,8 @@
 """Body model: rotations, alignment, kinematics, skinning, model I/O, centre of mass (a leaf).
 
-Conventions (docs/conventions.md): metres; SMPL's canonical body frame (y-up, facing +z, left = +x) until
-``global_orient`` and ``transl`` place the body in the world; rotations act on column vectors; 6D is
-the interleaved layout; arrays take arbitrary leading dims.
+Conventions (docs/conventions.md): metres; SMPL's canonical body frame (y-up, facing +z, left = +x)
+until ``global_orient`` and ``transl`` place the body in the world; rotations act on column vectors;
+6D is the interleaved layout; arrays take arbitrary leading dims.
 """
 
 from .alignment import align, kabsch_rotation, similarity_transform

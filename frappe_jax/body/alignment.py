@@ -59,19 +59,19 @@ def kabsch_rotation(c):
     source frame to the target frame.
 
   .. note::
-    The derivative is that of the special orthogonal polar factor, not of the SVD. Write
-    ``C = R P`` with ``P = V S D V^T`` symmetric (``V = Vh^T``) and signed singular values
-    ``sigma~ = S D``. Differentiating, ``R^T dC - dC^T R = Omega P + P Omega`` for ``dR = R Omega``;
-    in the basis ``V`` with ``X = U^T dC V`` and ``M = S X - X^T S`` this reads
+    The derivative is that of the special orthogonal polar factor, not of the SVD. Write ``C = R P``
+    with ``P = V S D V^T`` symmetric (``V = Vh^T``) and signed singular values ``sigma~ = S D``.
+    Differentiating, ``R^T dC - dC^T R = Omega P + P Omega`` for ``dR = R Omega``; in the basis
+    ``V`` with ``X = U^T dC V`` and ``M = S X - X^T S`` this reads
     ``M_ij = (sigma~_i + sigma~_j) Omega'_ij``, so ``dR = R V Omega' V^T`` with
     ``Omega'_ij = M_ij / (sigma~_i + sigma~_j)``. That is finite where singular values coincide
     (where the SVD's own derivative is NaN). Where ``|sigma~_i + sigma~_j|`` is below
     ``max(1e-6, 100 eps) * sigma_max`` (plus the dtype's smallest normal number) the rotation is not
     unique in that plane -- rank-deficient point sets such as collinear points, or coinciding
-    singular values in the reflection case -- and that entry of ``Omega'`` is set to 0: the
-    rotation is stop-gradiented there (docs/conventions.md#alignment-and-its-gradient). The rule is linear in ``dC``, so reverse mode
-    (``jax.grad``) works by transposition, and it holds under ``jit`` and ``vmap``. Second
-    derivatives would differentiate the SVD inside the rule and are not supported.
+    singular values in the reflection case -- and that entry of ``Omega'`` is set to 0: the rotation
+    is stop-gradiented there (docs/conventions.md#alignment-and-its-gradient). The rule is linear in
+    ``dC``, so reverse mode (``jax.grad``) works by transposition, and it holds under ``jit`` and
+    ``vmap``. Second derivatives would differentiate the SVD inside the rule and are not supported.
   """
   c = jnp.asarray(c)
   if jnp.issubdtype(c.dtype, jnp.floating) and jnp.finfo(c.dtype).bits < 32:

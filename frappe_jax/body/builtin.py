@@ -1,4 +1,5 @@
-"""The built-in body model (docs/body.md#the-built-in-model): SMPL's layout and skeleton, generated in code.
+"""The built-in body model (docs/body.md#the-built-in-model): SMPL's layout and skeleton, generated
+in code.
 
 What it is: a deterministic, closed-surface human stand-in with SMPL's 24-joint tree, joint names,
 array shapes and conventions (canonical frame y-up, facing +z, body left = +x, zero pose = T-pose),

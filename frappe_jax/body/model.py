@@ -49,8 +49,9 @@ SMPL_JOINT_NAMES = (
   "left_hand",
   "right_hand",
 )
-# Joint subsets (docs/conventions.md#joints): the 10 contact joints (left/right hip, knee, ankle, foot, wrist;
-# the column order of contact labels) and the lower body (pelvis, hips, knees, ankles, feet).
+# Joint subsets (docs/conventions.md#joints): the 10 contact joints (left/right hip, knee, ankle,
+# foot, wrist; the column order of contact labels) and the lower body (pelvis, hips, knees, ankles,
+# feet).
 CONTACT_JOINTS = (1, 2, 4, 5, 7, 8, 10, 11, 20, 21)
 LOWER_BODY_JOINTS = (0, 1, 2, 4, 5, 7, 8, 10, 11)
 # smplx's 21 vertex joints appended after the 24 (joints 24..44 of its 45-joint output).

@@ -1,10 +1,10 @@
 """``prepare`` (``frappe-jax prepare``): convert a raw dataset once into memory-mappable arrays with an index.
 
-The prepared form (docs/data.md#the-prepared-form) holds per-frame arrays (``pressure.npy``, ``theta.npy``,
-``transl.npy``, ``joints.npy``, ``contact.npy``, optional ``image_features.npy`` and
+The prepared form (docs/data.md#the-prepared-form) holds per-frame arrays (``pressure.npy``,
+``theta.npy``, ``transl.npy``, ``joints.npy``, ``contact.npy``, optional ``image_features.npy`` and
 ``frames.npy``) in which each sequence is a contiguous block of rows, per-sequence arrays
-(``betas.npy``, ``mass.npy``, ``cam_R.npy``, ``cam_T.npy``), ``mean_pose.npz`` and
-``index.json``. Training memory-maps the arrays and never loads whole sequences per epoch.
+(``betas.npy``, ``mass.npy``, ``cam_R.npy``, ``cam_T.npy``), ``mean_pose.npz`` and ``index.json``.
+Training memory-maps the arrays and never loads whole sequences per epoch.
 
 Conversion streams sequence by sequence: per-frame rows are appended to ``.npy`` files whose
 header (a fixed 128 bytes) is completed once the row count is known, so no more than one raw

@@ -1,4 +1,5 @@
-"""The input pipeline: windows of a prepared dataset as the batches of docs/data.md#the-batch (Grain).
+"""The input pipeline: windows of a prepared dataset as the batches of docs/data.md#the-batch
+(Grain).
 
 A prepared dataset (written by ``frappe_jax.data.prepare``, module ``data/convert.py``) is a directory of ``.npy`` arrays with
 one row per frame (``pressure``, ``theta``, ``transl``, ``joints``, ``contact``, optional
@@ -12,15 +13,15 @@ so the windows cover every frame and the last one (or the only one, when ``L < w
 past the end: its missing frames are zero with ``mask`` False. With ``window = stride = 20`` these
 are the published non-overlapping windows; evaluation uses ``stride = 10`` (docs/data.md#windows).
 
-A window is a dict of NumPy arrays with the shapes of docs/data.md#the-batch less the batch axis, ``T = window``:
-``pressure`` uint8 ``(T, H, W)`` in raw sensor units (it stays uint8 until the device),
-``image_features`` float32 ``(T, F)`` and ``frames`` uint8 ``(T, h, w)`` when the dataset has
-them, ``theta`` float32 ``(T, 24, 3)`` axis-angle, ``transl`` float32 ``(T, 3)`` metres,
-``joints`` float32 ``(T, 24, 3)`` metres, ``contact`` float32 ``(T, 10)`` 0/1,
-``betas`` float32 ``(10,)``, ``mass`` float32 ``()`` kg, ``cam_R`` float32 ``(3, 3)``,
-``cam_T`` float32 ``(3,)``, ``mask`` bool ``(T,)``, ``seq_id`` int32 ``()`` (the sequence's
-position in ``PreparedDataset.sequences``) and ``start`` int32 ``()`` (its first frame within the
-sequence). A batch (``WindowSource.read``, the pipelines) stacks windows along a leading ``B``.
+A window is a dict of NumPy arrays with the shapes of docs/data.md#the-batch less the batch axis,
+``T = window``: ``pressure`` uint8 ``(T, H, W)`` in raw sensor units (it stays uint8 until the
+device), ``image_features`` float32 ``(T, F)`` and ``frames`` uint8 ``(T, h, w)`` when the dataset
+has them, ``theta`` float32 ``(T, 24, 3)`` axis-angle, ``transl`` float32 ``(T, 3)`` metres,
+``joints`` float32 ``(T, 24, 3)`` metres, ``contact`` float32 ``(T, 10)`` 0/1, ``betas`` float32
+``(10,)``, ``mass`` float32 ``()`` kg, ``cam_R`` float32 ``(3, 3)``, ``cam_T`` float32 ``(3,)``,
+``mask`` bool ``(T,)``, ``seq_id`` int32 ``()`` (the sequence's position in
+``PreparedDataset.sequences``) and ``start`` int32 ``()`` (its first frame within the sequence). A
+batch (``WindowSource.read``, the pipelines) stacks windows along a leading ``B``.
 """
 
 import copy
@@ -588,7 +589,8 @@ def make_eval_windows(
   return grain.MapDataset.source(indices).batch(batch_size).map(source.read)
 
 
-# World -> camera rotation of the default frontal camera (docs/conventions.md#cameras): x -> x, z -> -y, y -> z.
+# World -> camera rotation of the default frontal camera (docs/conventions.md#cameras):
+# x -> x, z -> -y, y -> z.
 _FRONTAL_R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)
 
 

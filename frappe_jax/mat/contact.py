@@ -1,14 +1,14 @@
 """Contact labels (the paper's rule), centre of pressure and the total force on the mat.
 
-Contact window (paper §3.4, docs/data.md#contact-labels): the window is ``n = max(1, round(window / cell))``
-cells on a side (6 for 0.075 m at 0.0125 m, and at the code head's 0.01314 m like the authors'
-6 x 6 slice). It holds the cells whose centres lie in the *half-open* square
-``[x' - n s/2, x' + n s/2) x [y' - n s/2, y' + n s/2)``, where ``(x', y')`` is the joint's vertical
-projection moved by a thousandth of a cell towards -x and -y: exactly ``n x n`` cells wherever the
-projection falls (a closed square would take ``n + 1`` per axis above a cell centre), then clipped
-to the mat. The shift only decides the case of a projection exactly above a cell centre, which
-for an even ``n`` has the window's edges on cell centres: it then takes ``n/2`` cells on the
--x/-y side and ``n/2 - 1`` on the other, like the authors' ``[p - 3, p + 3)`` slice.
+Contact window (paper §3.4, docs/data.md#contact-labels): the window is
+``n = max(1, round(window / cell))`` cells on a side (6 for 0.075 m at 0.0125 m, and at the code
+head's 0.01314 m like the authors' 6 x 6 slice). It holds the cells whose centres lie in the
+*half-open* square ``[x' - n s/2, x' + n s/2) x [y' - n s/2, y' + n s/2)``, where ``(x', y')`` is
+the joint's vertical projection moved by a thousandth of a cell towards -x and -y: exactly ``n x n``
+cells wherever the projection falls (a closed square would take ``n + 1`` per axis above a cell
+centre), then clipped to the mat. The shift only decides the case of a projection exactly above a
+cell centre, which for an even ``n`` has the window's edges on cell centres: it then takes ``n/2``
+cells on the -x/-y side and ``n/2 - 1`` on the other, like the authors' ``[p - 3, p + 3)`` slice.
 """
 
 import functools
@@ -144,7 +144,8 @@ def total_force(pressure, geometry, calibration=0.25):
   Args:
     pressure: raw readings ``(..., H, W)``.
     geometry: ``MatGeometry`` or preset name (checks the frame shape).
-    calibration: newtons per raw unit per cell (0.25 for the synthetic sensor, docs/data.md#centre-of-pressure-and-load).
+    calibration: newtons per raw unit per cell (0.25 for the synthetic sensor,
+      docs/data.md#centre-of-pressure-and-load).
   """
   geometry = get_geometry(geometry)
   return jnp.sum(_as_frames(pressure, geometry), axis=(-2, -1)) * calibration

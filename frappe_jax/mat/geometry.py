@@ -111,9 +111,10 @@ def centered_geometry(
   return dataclasses.replace(probe, origin=origin, flip_h=flip_h, flip_v=flip_v)
 
 
-# The authors' latest code (docs/data.md#geometry-presets): raw cell (row j, col c) of a (110, 37) frame lies at
-# (-0.241 + (36 - c + 1/2) s, 1.099 - (j + 1/2) s). It flips horizontally and counts rows down
-# from y = 1.099; with our rows along +y that is both flips and the corner y = 1.099 - 110 s.
+# The authors' latest code (docs/data.md#geometry-presets): raw cell (row j, col c) of a (110, 37)
+# frame lies at (-0.241 + (36 - c + 1/2) s, 1.099 - (j + 1/2) s). It flips horizontally and counts
+# rows down from y = 1.099; with our rows along +y that is both flips and the corner
+# y = 1.099 - 110 s.
 _CODE_HEAD_CELL = (0.494 / 37 + 1.422 / 110) / 2
 
 # The authors' first commit, written for (N, 160, 120) frames: cell 2.0 / 160 = 12.5 mm, and after

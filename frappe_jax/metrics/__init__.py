@@ -1,11 +1,12 @@
 """Evaluation metrics of MotionPRO and the WHAM family: exact, jitted, vmappable (a middle layer).
 
 Every metric is a pure function on arrays with arbitrary leading dims
-(docs/metrics.md#project-defaults): ``metric(pred, target, mask=None, **options)`` on ``(..., T, J, 3)`` metres returns
-per-frame (or per-entry) values in the reported unit; ``return_valid=True`` adds the mask of the
-entries that enter the mean. Entries outside the metric's support (padding, neighbours of
-padding, joints out of contact) are 0 and invalid; undefined entries are NaN and invalid, and
-``MetricAccumulator`` counts them. ``evaluate`` turns SMPL parameters into the paper's tables.
+(docs/metrics.md#project-defaults): ``metric(pred, target, mask=None, **options)`` on
+``(..., T, J, 3)`` metres returns per-frame (or per-entry) values in the reported unit;
+``return_valid=True`` adds the mask of the entries that enter the mean. Entries outside the metric's
+support (padding, neighbours of padding, joints out of contact) are 0 and invalid; undefined entries
+are NaN and invalid, and ``MetricAccumulator`` counts them. ``evaluate`` turns SMPL parameters into
+the paper's tables.
 
 Modules: ``joints`` (MPJPE, PA-MPJPE, lower-body variants, PVE, Accel), ``trajectory`` (GTraj,
 GMPJPE, W-/WA-MPJPE, RTE, Jitter), ``contact`` (WBCE, FS, contact P/R/F1), ``humanoid`` (Fréchet,

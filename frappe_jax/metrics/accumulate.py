@@ -1,8 +1,8 @@
 """Pooling of metric entries across sequences, as the reference evaluators do.
 
 WHAM, GVHMR and TRAM concatenate the per-frame arrays of all sequences and take one mean, so a
-dataset number is weighted by frame count (docs/metrics.md#pooling). ``MetricAccumulator`` keeps running
-float64 sums on the host, which gives the same number without holding the arrays.
+dataset number is weighted by frame count (docs/metrics.md#pooling). ``MetricAccumulator`` keeps
+running float64 sums on the host, which gives the same number without holding the arrays.
 """
 
 from typing import NamedTuple

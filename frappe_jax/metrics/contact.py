@@ -27,7 +27,8 @@ def wbce(pred, contact, mask=None, *, joints=CONTACT_JOINTS, ground=0.0, return_
     contact: ``(..., T, K)`` ground-truth contact labels (bool or 0/1), ``K = len(joints)``.
     mask: optional ``(..., T)`` frame mask.
     joints: indices into ``pred``'s joints of the ``K`` contact channels (default: the 10 contact
-      joints of docs/conventions.md#contact-joints); None if ``pred`` holds exactly the ``K`` contact joints.
+      joints of docs/conventions.md#contact-joints); None if ``pred`` holds exactly the ``K``
+      contact joints.
     ground: floor height in metres.
     return_valid: also return the ``(..., T, K)`` validity mask (contact and real frame).
 

@@ -16,7 +16,8 @@ from . import _common as c
 
 @c.jitted()
 def frechet(p, q, *, p_len=None, q_len=None):
-  """Discrete Fréchet distance between curves ``P (..., n, d)`` and ``Q (..., m, d)`` (docs/metrics.md#discrete-frechet-distance).
+  """Discrete Fréchet distance between curves ``P (..., n, d)`` and ``Q (..., m, d)``
+  (docs/metrics.md#discrete-frechet-distance).
 
   Eiter and Mannila's coupling recurrence ``ca[i, j] = max(min(ca[i-1, j], ca[i-1, j-1],
   ca[i, j-1]), |P_i - Q_j|)``, evaluated one anti-diagonal ``i + j = k`` per ``lax.scan`` step:

@@ -2,10 +2,10 @@
 
 All take ``(..., T, J, 3)`` joints (or ``(..., T, V, 3)`` vertices) in metres (float16 and bfloat16
 are computed in float32), an optional frame mask ``(..., T)`` (1 = a real frame, 0 = padding), and
-return per-frame entries in the reported unit (docs/metrics.md#pose-metrics). The MotionPRO tables evaluate these in the world (mat)
-frame after subtracting each body's own root, without rotation, so heading errors count; fed with
-camera-frame joints of both bodies they give the camera-frame numbers of WHAM (the computation
-does not depend on the frame, only on which coordinates are passed).
+return per-frame entries in the reported unit (docs/metrics.md#pose-metrics). The MotionPRO tables
+evaluate these in the world (mat) frame after subtracting each body's own root, without rotation, so
+heading errors count; fed with camera-frame joints of both bodies they give the camera-frame numbers
+of WHAM (the computation does not depend on the frame, only on which coordinates are passed).
 
 ``align="first_frame"`` (MPJPE, LMPJPE, PVE, Accel) adds the paper's orientation alignment of its
 pose table (``heading_alignment``); PA-MPJPE fits a rotation per frame and needs none.

@@ -1,4 +1,5 @@
-"""World-frame metrics: GTraj, GMPJPE, W-MPJPE, WA-MPJPE, RTE and jitter (docs/metrics.md#world-frame-metrics).
+"""World-frame metrics: GTraj, GMPJPE, W-MPJPE, WA-MPJPE, RTE and jitter
+(docs/metrics.md#world-frame-metrics).
 
 Inputs are ``(..., T, J, 3)`` world joints (or ``(..., T, 3)`` root trajectories for RTE) in metres,
 with an optional frame mask ``(..., T)``; float16 and bfloat16 are computed in float32. Outputs are

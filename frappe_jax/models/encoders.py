@@ -1,9 +1,9 @@
 """The pressure encoder: a ResNet-18 with a small stem, padded frames out of BatchNorm statistics.
 
-docs/design.md#pressure-encoder: the paper shrinks the first convolution so that sparse foot contacts keep detail; we
-use a 3 x 3 stride-2 convolution and a 2 x 2 stride-1 max-pool in place of ResNet's 7 x 7 stride-2
-convolution and 3 x 3 stride-2 max-pool, then the usual four stages of two basic blocks, a mean
-over the cells and a linear head to the feature width ``D``.
+docs/design.md#pressure-encoder: the paper shrinks the first convolution so that sparse foot
+contacts keep detail; we use a 3 x 3 stride-2 convolution and a 2 x 2 stride-1 max-pool in place of
+ResNet's 7 x 7 stride-2 convolution and 3 x 3 stride-2 max-pool, then the usual four stages of two
+basic blocks, a mean over the cells and a linear head to the feature width ``D``.
 """
 
 from functools import partial

@@ -11,13 +11,13 @@ ACTIVATIONS = {None: lambda x: x, "relu": nn.relu}
 class Regressor(nn.Module):
   """Features -> 6D pose and translation (and shape) by ``iterations`` residual refinements.
 
-  Each iteration maps ``[feature, pose6d (144), (betas (10),) transl (3)]`` through ``fc1 ->
-  activation -> dropout -> fc2 -> activation -> dropout`` and adds the decoded updates to the
-  pose, shape and translation, starting from ``init_pose6d`` / ``init_betas`` / ``init_transl``
-  (constants, not parameters). The decoders of pose and shape start near zero (Xavier-uniform
-  with gain 0.01, as VIBE), so an untrained network predicts the initial pose. By default shape
-  is neither an input nor an output: it is fixed per subject (docs/design.md#regressor); ``estimate_shape``
-  adds it (the release's ``decshape``) and the predicted betas are returned.
+  Each iteration maps ``[feature, pose6d (144), (betas (10),) transl (3)]`` through
+  ``fc1 -> activation -> dropout -> fc2 -> activation -> dropout`` and adds the decoded updates to
+  the pose, shape and translation, starting from ``init_pose6d`` / ``init_betas`` / ``init_transl``
+  (constants, not parameters). The decoders of pose and shape start near zero (Xavier-uniform with
+  gain 0.01, as VIBE), so an untrained network predicts the initial pose. By default shape is
+  neither an input nor an output: it is fixed per subject (docs/design.md#regressor);
+  ``estimate_shape`` adds it (the release's ``decshape``) and the predicted betas are returned.
 
   Attributes:
     init_pose6d: ``(24, 6)`` nested tuple, the initial per-joint 6D rotation (interleaved layout).

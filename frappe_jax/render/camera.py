@@ -16,10 +16,10 @@ from flax import struct
 
 from frappe_jax import _checks
 
-# The default frontal camera (docs/conventions.md#cameras): at (0, -3.5, 1.0) looking along world +y. The focal
-# length, as a multiple of the image size, makes the vertical field of view 2.24 m at 3.5 m: a 2 m
-# person standing at the origin fits with a 12 % margin, so the near edge of the feet (z = 0, about
-# 0.15 m in front of the origin) stays inside the bottom row of the image.
+# The default frontal camera (docs/conventions.md#cameras): at (0, -3.5, 1.0) looking along world
+# +y. The focal length, as a multiple of the image size, makes the vertical field of view 2.24 m at
+# 3.5 m: a 2 m person standing at the origin fits with a 12 % margin, so the near edge of the feet
+# (z = 0, about 0.15 m in front of the origin) stays inside the bottom row of the image.
 DEFAULT_EYE = (0.0, -3.5, 1.0)
 DEFAULT_FOCAL_PER_PIXEL = 3.5 / 2.24
 

@@ -1,10 +1,10 @@
 """The frozen image encoder: a small convolutional network with fixed, seeded weights.
 
-It stands in for the paper's frozen HRNet backbone on synthetic frames (docs/design.md#frames-and-features):
-``frames (..., h, w) uint8 -> (..., F) float32``. Architecture: pixels / 255, three 3 x 3 or
-5 x 5 stride-2 convolutions with ReLU, average pooling of the last feature map onto a coarse
-``grid x grid`` layout (so the features keep where in the image things are, not only what), then
-a fixed linear projection to ``F`` features.
+It stands in for the paper's frozen HRNet backbone on synthetic frames
+(docs/design.md#frames-and-features): ``frames (..., h, w) uint8 -> (..., F) float32``.
+Architecture: pixels / 255, three 3 x 3 or 5 x 5 stride-2 convolutions with ReLU, average pooling of
+the last feature map onto a coarse ``grid x grid`` layout (so the features keep where in the image
+things are, not only what), then a fixed linear projection to ``F`` features.
 
 The weights are random (He-uniform) but deterministic across machines and JAX settings: they come
 from ``jax.random`` with a fixed key under the non-partitionable threefry implementation, and a

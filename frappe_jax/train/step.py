@@ -149,7 +149,8 @@ def loss_fn(
 
 
 def data_mesh(devices=None) -> jax.sharding.Mesh:
-  """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto (docs/design.md#speed-settings)."""
+  """A one-axis ``"data"`` mesh over ``devices`` (default: all), axis type Auto
+  (docs/design.md#speed-settings)."""
   devices = jax.devices() if devices is None else list(devices)
   return jax.make_mesh((len(devices),), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices)
 

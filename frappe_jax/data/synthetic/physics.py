@@ -1,5 +1,6 @@
-"""Pressure physics of the synthetic generator (docs/design.md#placement-and-pressure-physics): vertical dynamics, ground reaction,
-centre of pressure at the zero moment point, rasterisation onto the mat and the sensor model.
+"""Pressure physics of the synthetic generator (docs/design.md#placement-and-pressure-physics):
+vertical dynamics, ground reaction, centre of pressure at the zero moment point, rasterisation onto
+the mat and the sensor model.
 
 World frame z-up, floor at z = 0, metres, seconds, newtons; 30 fps unless ``dt`` says otherwise.
 
