@@ -4,8 +4,8 @@ Batch 64 windows x 20 frames (FRAPPE's training step) of 160 x 120 pressure fram
 mat) and 2048-wide precomputed image features (the HRNet features' assumed width). Forward is the
 eval-mode ``apply``; forward+backward is the gradient of ``losses.total_loss`` (FRAPPE weights,
 built-in body model) with respect to all parameters in train mode (BatchNorm batch statistics,
-dropout). The ``small`` size runs everywhere; ``published`` runs only on an accelerator (about 26
-TFLOP per forward of the batch: docs/design.md#speed-settings). Parameter counts are printed first.
+dropout). The ``small`` size runs everywhere; ``published`` runs only on an accelerator (about 6.4
+TFLOP per forward of a 64 x 20 batch: docs/design.md#speed-settings). Parameter counts are printed first.
 
 Run: ``python benchmarks/bench_model.py [--sizes small,published] [--batch 64] [--window 20]
 [--runs 5] [--quick]``.
