@@ -37,6 +37,7 @@ import numpy as np
 from flax import traverse_util
 
 from frappe_jax._pickle import load_pth
+from frappe_jax._torch import LEAF_NAMES, quote_keys, state_dict_of
 
 from .nets import _check, abstract_variables
 from .regressor import NUM_BETAS, NUM_JOINTS
@@ -47,7 +48,6 @@ REGRESSOR_BUFFERS = {
   "init_shape": ("init_betas", (1, NUM_BETAS)),
   "init_trans": ("init_transl", (1, 3)),
 }
-_SHOWN = 5  # keys quoted per list in an error
 _TOP = {
   "pressure_encoder": "resnet",
   "temporal_encoder": "gru",
@@ -72,13 +72,6 @@ _BLOCK = {
 }
 _REGRESSOR = {"dec_pose": "decpose", "dec_shape": "decshape", "dec_transl": "dectrans"}
 _ATTENTION_PARTS = ("query", "key", "value")
-_LEAVES = {
-  ("params", "kernel"): "weight",
-  ("params", "scale"): "weight",
-  ("params", "bias"): "bias",
-  ("batch_stats", "mean"): "running_mean",
-  ("batch_stats", "var"): "running_var",
-}
 
 
 def _module_name(path: tuple[str, ...]) -> str:
@@ -127,7 +120,7 @@ def _torch_entries(config) -> dict[str, tuple[tuple[int, ...], list]]:
 
 def _plain_entry(path, shape):
   """``(torch key, torch shape, flax path, convert)`` of a Dense, Conv or norm leaf."""
-  key = f"{_module_name(path[1:-1])}.{_LEAVES[(path[0], path[-1])]}"
+  key = f"{_module_name(path[1:-1])}.{LEAF_NAMES[(path[0], path[-1])]}"
   if len(shape) == 4:  # HWIO <- OIHW
     return key, (shape[3], shape[2], shape[0], shape[1]), path, _from_oihw
   return key, shape[::-1], path, _transpose
@@ -163,28 +156,11 @@ def _from_oihw(x):
   return np.asarray(x).transpose(2, 3, 1, 0)
 
 
-def _quote(keys, limit=_SHOWN) -> str:
-  keys = list(keys)
-  shown = ", ".join(repr(k) for k in keys[:limit])
-  return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
-
-
 def _state_dict(obj, source: str) -> dict[str, np.ndarray]:
   """The ``{name: array}`` inside ``obj``: wrappers and a common ``module.`` prefix peeled off."""
-  for wrapper in WRAPPERS:
-    if isinstance(obj, Mapping) and isinstance(obj.get(wrapper), Mapping):
-      obj = obj[wrapper]
-      break
-  if not isinstance(obj, Mapping) or not obj:
-    raise ValueError(
-      f"{source}: expected a torch state dict (or the release's {{'model_state_dict': ...}}), "
-      f"got {type(obj).__name__}{' (empty)' if isinstance(obj, Mapping) else ''}"
-    )
-  for key, value in obj.items():
-    if not isinstance(key, str) or not isinstance(value, np.ndarray):
-      raise ValueError(
-        f"{source}: a state dict maps names to tensors, but {key!r} holds a {type(value).__name__}"
-      )
+  obj = state_dict_of(
+    obj, source, wrappers=WRAPPERS, wrapped="the release's {'model_state_dict': ...}"
+  )
   prefix = "module." if all(k.startswith("module.") for k in obj) else ""
   return {k[len(prefix) :]: v for k, v in obj.items() if not k.endswith(".num_batches_tracked")}
 
@@ -216,9 +192,11 @@ def _check_keys(have, need, source, what) -> None:
   if missing or unexpected:
     parts = []
     if missing:
-      parts.append(f"it lacks {len(missing)} of the {len(need)} keys it needs: {_quote(missing)}")
+      parts.append(
+        f"it lacks {len(missing)} of the {len(need)} keys it needs: {quote_keys(missing)}"
+      )
     if unexpected:
-      parts.append(f"{len(unexpected)} of its keys are not in it: {_quote(unexpected)}")
+      parts.append(f"{len(unexpected)} of its keys are not in it: {quote_keys(unexpected)}")
     hint = " (a state dict of another architecture?)" if 2 * len(missing) > len(need) else ""
     raise ValueError(f"{source}: not the weights of {what}: {'; '.join(parts)}{hint}")
 
