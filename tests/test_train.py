@@ -296,12 +296,12 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   with pytest.raises(ValueError, match="data.batch_size"):
     train.train(other, parted, data=dataset.path, progress=False, resume=True)
   assert (parted / "config.json").read_text() == stored  # refused runs leave it alone
-  # A save killed half-way leaves an orbax temporary directory: it must be ignored.
+  # A save killed half-way leaves an orbax temporary directory: it must be ignored and cleaned.
   junk = parted / "checkpoints" / "4.orbax-checkpoint-tmp"
   junk.mkdir()
   (junk / "_CHECKPOINT_METADATA").write_text("{")
   second = train.train(config, parted, data=dataset.path, progress=False, resume=True)
-  assert second.steps == 6 and straight.steps == 6
+  assert second.steps == 6 and straight.steps == 6 and not junk.exists()  # ignored, then removed
   a, b = _final_state(tmp_path / "straight"), _final_state(parted)
   for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
     assert _leaves_equal(getattr(a, field), getattr(b, field)), field

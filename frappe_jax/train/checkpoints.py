@@ -16,6 +16,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import shutil
 import time
 
 import grain
@@ -29,6 +31,7 @@ from frappe_jax import _files
 from .step import TrainState
 
 MANIFEST = "frappe_manifest.json"
+_UNFINISHED = re.compile(r"\d+\.orbax-checkpoint-tmp.*")
 
 
 class DamagedCheckpoint(ValueError):
@@ -50,9 +53,14 @@ class Checkpoints:
     self.directory = os.path.join(self.workdir, "checkpoints")
     self.best_metric = best_metric
     self.out = out
+    if jax.process_index() == 0:
+      _remove_unfinished(self.directory)
     options = ocp.CheckpointManagerOptions(
       enable_async_checkpointing=False,
-      cleanup_tmp_directories=True,
+      # Orbax's own clean-up runs in a thread that ``close`` does not join: a process that opens
+      # and exits at once (a refused run) tore it down mid-work. ``_remove_unfinished`` does it
+      # in place, under the work directory's lock.
+      cleanup_tmp_directories=False,
       best_fn=self._rank,
       best_mode="min",
       preservation_policy=checkpoint_managers.AnyPreservationPolicy(
@@ -255,6 +263,17 @@ class Checkpoints:
     if step not in steps:
       raise ValueError(f"no checkpoint at step {step} in {self.directory}; have {steps}")
     return step
+
+
+def _remove_unfinished(directory) -> None:
+  """Delete the temporary folders of orbax saves that never finished (``<step>.orbax-checkpoint-tmp*``)."""
+  try:
+    names = os.listdir(directory)
+  except FileNotFoundError:
+    return
+  for name in names:
+    if _UNFINISHED.fullmatch(name):
+      shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
 
 
 def _step_folders(directory) -> list[int]:
