@@ -41,7 +41,8 @@ from frappe_jax.models import model_config
 
 def base_config(kind: str = "frappe", size: str = "published") -> ml_collections.ConfigDict:
   """The published setup (paper §5, DESIGN.md §6) for a model kind and size."""
-  weights = losses.FRAPPE_WEIGHTS if kind == "frappe" else losses.PRESSURE_WEIGHTS
+  # The image-only model trains like FRAPPE (2D and contact terms supervise its joints).
+  weights = losses.PRESSURE_WEIGHTS if kind == "pressure" else losses.FRAPPE_WEIGHTS
   config = ml_collections.ConfigDict()
   config.model = model_config(size, kind)
   config.init_pose = "mean"

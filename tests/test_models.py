@@ -16,6 +16,7 @@ from frappe_jax.models import (
   FCAM,
   FRAPPE,
   LSAM,
+  ImageNet,
   PressureEncoder,
   PressureNet,
   abstract_variables,
@@ -338,3 +339,41 @@ def test_frames_go_through_the_frozen_encoder():
   blocks = {"pressure_encoder", "pressure_lsam", "image_lsam", "fusion_block", "regressor"}
   assert set(params) - {"image_proj"} == blocks
   assert params["image_proj"]["kernel"].shape == (256, TINY["feature_dim"])  # the encoder's F
+
+
+def test_image_only_model_has_no_pressure_path_and_ignores_pressure():
+  """ImageNet = FRAPPE's image branch, its LSAM and the regressor: hand count from FRAPPE's blocks;
+  its outputs do not change with the pressure (which ``batch_inputs`` does not even pass)."""
+  config = _tiny("image")
+  model = build_model(config)
+  assert type(model) is ImageNet
+  batch = _batch()
+  assert "pressure" not in batch_inputs(model, batch)
+  params, out = _abstract_apply(config)
+  assert set(params) == {"image_proj", "image_lsam", "regressor"}
+  assert {k: v.shape for k, v in out.items()} == {
+    "pose6d": (B, T, 24, 6),
+    "rotmat": (B, T, 24, 3, 3),
+    "transl": (B, T, 3),
+  }
+  frappe_counts = param_counts(_abstract_apply(_tiny())[0])
+  d = TINY["feature_dim"]
+  assert param_counts(params)["image_proj"] == F * d + d
+  assert param_counts(params)["total"] == sum(
+    frappe_counts[k] for k in ("image_proj", "image_lsam", "regressor")
+  )
+  variables = jax.jit(model.init)(jax.random.key(0), **batch_inputs(model, batch))
+  apply = jax.jit(lambda v, x: model.apply(v, **batch_inputs(model, x)))
+  a = apply(variables, batch)
+  b = apply(variables, {**batch, "pressure": 255 - batch["pressure"]})
+  _valid_equal(a, b, np.asarray(batch["mask"]), atol=0)
+  counts = param_counts(abstract_variables(model_config("published", "image"), (16, 12))["params"])
+  published = param_counts(
+    abstract_variables(model_config("published", "frappe"), (16, 12))["params"]
+  )
+  assert set(counts) == {"image_lsam", "regressor", "total"}  # F = D: no projection
+  assert counts["total"] == published["image_lsam"] + published["regressor"]
+  release, _ = _abstract_apply(_tiny("image", temporal="release", gru_hidden=16))
+  assert set(release) == {"image_proj", "temporal_encoder", "self_attention", "regressor"}
+  with pytest.raises(ValueError, match="ImageNet batch needs"):
+    _abstract_apply(config, {k: v for k, v in batch.items() if k != "image_features"})

@@ -1,4 +1,5 @@
-"""Models (a middle layer): the pressure encoder, LSAM, FCAM, the regressor, PressureNet and FRAPPE.
+"""Models (a middle layer): the pressure encoder, LSAM, FCAM, the regressor, PressureNet, ImageNet
+and FRAPPE.
 
 Flax Linen modules used as pure functions through ``init`` / ``apply`` (DESIGN.md §4); the
 release's temporal encoder (``temporal``) and the torch-free import of the authors' weights and
@@ -10,6 +11,7 @@ from .encoders import BasicBlock, PressureEncoder
 from .nets import (
   FRAPPE,
   SIZES,
+  ImageNet,
   PressureNet,
   abstract_variables,
   batch_inputs,
@@ -27,6 +29,7 @@ from .torch_import import encoder_from_torchvision, import_torch_state_dict, tor
 __all__ = [
   "FCAM",
   "FRAPPE",
+  "ImageNet",
   "LSAM",
   "SIZES",
   "BasicBlock",

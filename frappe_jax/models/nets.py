@@ -1,8 +1,9 @@
-"""PressureNet and FRAPPE assembled from a config (DESIGN.md §4), parameter counts.
+"""PressureNet, ImageNet and FRAPPE assembled from a config (DESIGN.md §4), parameter counts.
 
-Both models map a window to per-frame SMPL pose and translation::
+The models map a window to per-frame SMPL pose and translation::
 
   PressureNet: pressure -> PressureEncoder -> LSAM -> Regressor
+  ImageNet:    features | frames -> frozen encoder -> [Dense] -> LSAM -> Regressor
   FRAPPE:      pressure -> PressureEncoder -> LSAM ----------------------\\
                features | frames -> frozen encoder -> [Dense] -> LSAM -> FCAM -> Regressor
 
@@ -36,7 +37,7 @@ from .encoders import PressureEncoder
 from .regressor import ACTIVATIONS, NUM_BETAS, NUM_JOINTS, Regressor
 from .temporal import TemporalEncoder
 
-KINDS = ("pressure", "frappe")
+KINDS = ("pressure", "image", "frappe")
 FUSIONS = ("fcam", "concat")
 TEMPORALS = ("separate", "shared", "release")
 RELEASE_GRU_LAYERS = 2
@@ -117,7 +118,8 @@ def model_config(
   ``overrides`` replace any field (ablations included); ``build_model`` turns the config into
   modules, which have no defaults of their own. Fields:
 
-  - ``kind``: "pressure" (PressureNet) or "frappe"; ``size``: the name of the ``SIZES`` row.
+  - ``kind``: "pressure" (PressureNet), "image" (ImageNet: the image branch alone, the fusion
+    table's VIBE-like row) or "frappe"; ``size``: the name of the ``SIZES`` row.
   - ``encoder_width`` (ResNet-18 stage-1 channels), ``feature_dim`` (D), ``gru_hidden`` (per
     direction; D / 2 so LSAM's residual adds; any width with ``temporal="release"``, whose
     linear layer maps back to D: the release's is D), ``num_heads``, ``regressor_hidden``,
@@ -220,13 +222,13 @@ def _check(config) -> None:
 
 
 def build_model(config) -> nn.Module:
-  """``PressureNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config`` config.
+  """``PressureNet``, ``ImageNet`` or ``FRAPPE`` (by ``config.kind``) from a ``model_config``.
 
   Every module attribute is the config field of the same name; ``init_pose6d`` / ``init_transl``
   left None take ``fallback_init()``, ``init_betas`` zeros.
   """
   _check(config)
-  cls = FRAPPE if config.kind == "frappe" else PressureNet
+  cls = {"pressure": PressureNet, "image": ImageNet, "frappe": FRAPPE}[config.kind]
   default_pose, default_transl = fallback_init()
   betas = config.init_betas
   values = {
@@ -242,6 +244,31 @@ def build_model(config) -> nn.Module:
 def _outputs(pose6d, transl, betas):
   out = {"pose6d": pose6d, "rotmat": body.rot6d_to_matrix(pose6d), "transl": transl}
   return out if betas is None else {**out, "betas": betas}
+
+
+def _image_branch(module, image_features, frames, mask):
+  """The image branch's per-frame ``(B, T, D)`` features of ``module`` (ImageNet or FRAPPE):
+  precomputed features (``module.image_proj`` to D when of another width) or frames through the
+  frozen encoder."""
+  if (image_features is None) == (frames is None):
+    raise ValueError(
+      f"{type(module).__name__} needs exactly one of image_features (B, T, F) and frames "
+      "(B, T, h, w)"
+    )
+  if frames is not None:
+    if frames.ndim != 4 or frames.shape[:2] != mask.shape:
+      raise ValueError(
+        f"frames must have shape (B, T, h, w) with B, T = {mask.shape}, got {frames.shape}"
+      )
+    params = encoder.encoder_params(module.image_encoder_seed, module.image_encoder_features)
+    image_features = jax.lax.stop_gradient(encoder.encode(params, frames))
+  if image_features.ndim != 3 or image_features.shape[:2] != mask.shape:
+    raise ValueError(
+      f"image_features must have shape (B, T, F) with B, T = {mask.shape}, "
+      f"got {image_features.shape}"
+    )
+  x = image_features.astype(jnp.float32)
+  return module.image_proj(x) if x.shape[-1] != module.feature_dim else x
 
 
 class PressureNet(nn.Module):
@@ -287,7 +314,10 @@ class PressureNet(nn.Module):
         self.pressure_lsam = self._lsam(not own_attention)
       if own_attention:
         self.self_attention = nn.MultiHeadDotProductAttention(num_heads=self.num_heads)
-    self.regressor = Regressor(
+    self.regressor = self._regressor()
+
+  def _regressor(self) -> Regressor:
+    return Regressor(
       self.init_pose6d,
       self.init_transl,
       self.regressor_hidden,
@@ -355,6 +385,53 @@ class PressureNet(nn.Module):
     return self.decode(self.encode(pressure, mask, train=train), mask, train=train)
 
 
+class ImageNet(PressureNet):
+  """The image branch alone (the fusion table's image-only, VIBE-like row): per-frame image
+  features -> LSAM -> regressor, no pressure input and no pressure parameters.
+
+  Image inputs as ``FRAPPE``'s (the same ``image_proj``, ``image_lsam`` and frozen encoder);
+  ``temporal="release"`` gives one ``TE(x) + x`` pass and ``SA(x) + x``, FRAPPE's image stream
+  ("shared" is "separate": there is one stream). It trains with FRAPPE's losses, contact and 2D
+  terms included: both supervise the predicted joints with the dataset's labels and need no
+  pressure input. The pressure encoder's attributes (``encoder_width``, ``pressure_scale``,
+  ``stem_padding``) are carried for a uniform config and unused.
+  """
+
+  image_encoder_seed: int
+  image_encoder_features: int
+
+  def setup(self):
+    self.image_proj = nn.Dense(self.feature_dim)
+    if self.use_lsam:
+      if self.temporal == "release":
+        self.temporal_encoder = TemporalEncoder(self.gru_hidden, RELEASE_GRU_LAYERS)
+        self.self_attention = nn.MultiHeadDotProductAttention(num_heads=self.num_heads)
+      else:
+        self.image_lsam = self._lsam(True)
+    self.regressor = self._regressor()
+
+  def _image_stream(self, x, mask):
+    if not self.use_lsam:
+      return x
+    if self.temporal == "release":
+      return self._stream(x, mask, None, self.self_attention, 1)
+    return self._stream(x, mask, self.image_lsam, None, 1)
+
+  def encode(self, mask, image_features=None, frames=None, *, train: bool = False) -> dict:
+    """The per-frame stage: ``{"image": (B, T, D)}`` (see ``PressureNet.encode``)."""
+    mask = jnp.asarray(mask).astype(bool)
+    return {"image": _image_branch(self, image_features, frames, mask)}
+
+  def decode(self, encoded, mask, *, train: bool = False) -> dict:
+    """The temporal stage and the regressor on ``encode``'s features of a window."""
+    mask = jnp.asarray(mask).astype(bool)
+    return _outputs(*self.regressor(self._image_stream(encoded["image"], mask), train))
+
+  def __call__(self, mask, image_features=None, frames=None, *, train: bool = False):
+    """Per-frame pose and translation from one image input (``FRAPPE``'s, without pressure)."""
+    return self.decode(self.encode(mask, image_features, frames, train=train), mask, train=train)
+
+
 class FRAPPE(PressureNet):
   """Pressure and RGB fused by FCAM (paper §4.2); attributes of ``model_config(kind="frappe")``.
 
@@ -401,24 +478,7 @@ class FRAPPE(PressureNet):
     )
 
   def _image(self, image_features, frames, mask):
-    if (image_features is None) == (frames is None):
-      raise ValueError(
-        "FRAPPE needs exactly one of image_features (B, T, F) and frames (B, T, h, w)"
-      )
-    if frames is not None:
-      if frames.ndim != 4 or frames.shape[:2] != mask.shape:
-        raise ValueError(
-          f"frames must have shape (B, T, h, w) with B, T = {mask.shape}, got {frames.shape}"
-        )
-      params = encoder.encoder_params(self.image_encoder_seed, self.image_encoder_features)
-      image_features = jax.lax.stop_gradient(encoder.encode(params, frames))
-    if image_features.ndim != 3 or image_features.shape[:2] != mask.shape:
-      raise ValueError(
-        f"image_features must have shape (B, T, F) with B, T = {mask.shape}, "
-        f"got {image_features.shape}"
-      )
-    x = image_features.astype(jnp.float32)
-    return self.image_proj(x) if x.shape[-1] != self.feature_dim else x
+    return _image_branch(self, image_features, frames, mask)
 
   def _image_stream(self, x, mask):
     if not self.use_lsam:
@@ -472,13 +532,16 @@ class FRAPPE(PressureNet):
 def batch_inputs(model: nn.Module, batch) -> dict:
   """The keyword arguments of ``model`` taken from a DESIGN.md §2.3 batch.
 
-  FRAPPE takes ``image_features`` when the batch has them, else ``frames``.
+  FRAPPE and ImageNet take ``image_features`` when the batch has them, else ``frames``; ImageNet
+  takes no ``pressure``.
   """
-  inputs = {"pressure": batch["pressure"], "mask": batch["mask"]}
-  if isinstance(model, FRAPPE):
+  inputs = {"mask": batch["mask"]}
+  if not isinstance(model, ImageNet):
+    inputs["pressure"] = batch["pressure"]
+  if isinstance(model, (FRAPPE, ImageNet)):
     key = "image_features" if "image_features" in batch else "frames"
     if key not in batch:
-      raise ValueError("a FRAPPE batch needs 'image_features' or 'frames'")
+      raise ValueError(f"a {type(model).__name__} batch needs 'image_features' or 'frames'")
     inputs[key] = batch[key]
   return inputs
 
@@ -500,16 +563,16 @@ def param_counts(params, depth: int = 1) -> dict:
 def abstract_variables(config, frame_shape=(160, 120), feature_dim=2048, window=(1, 2)):
   """Shapes of the model's variables (``jax.eval_shape``: nothing is materialised or compiled).
 
-  Counts do not depend on ``frame_shape`` (the encoder pools) nor on ``window``; FRAPPE's depend on
-  the image feature width ``feature_dim`` (a projection exists only when it differs from D).
+  Counts do not depend on ``frame_shape`` (the encoder pools) nor on ``window``; FRAPPE's and
+  ImageNet's depend on the image feature width ``feature_dim`` (a projection exists only when it
+  differs from D).
   """
   model = build_model(config)
   b, t = window
-  inputs = {
-    "pressure": jax.ShapeDtypeStruct((b, t) + tuple(frame_shape), jnp.uint8),
-    "mask": jax.ShapeDtypeStruct((b, t), jnp.bool_),
-  }
-  if config.kind == "frappe":
+  inputs = {"mask": jax.ShapeDtypeStruct((b, t), jnp.bool_)}
+  if config.kind != "image":
+    inputs["pressure"] = jax.ShapeDtypeStruct((b, t) + tuple(frame_shape), jnp.uint8)
+  if config.kind != "pressure":
     inputs["image_features"] = jax.ShapeDtypeStruct((b, t, feature_dim), jnp.float32)
   return jax.eval_shape(lambda k, x: model.init(k, **x), jax.random.key(0), inputs)
 
@@ -525,6 +588,8 @@ def param_table(config, frame_shape=(160, 120), feature_dim=2048, depth: int = 2
     + (
       f", image features F={feature_dim}, fusion {config.fusion}, temporal {config.temporal}"
       if config.kind == "frappe"
+      else f", image features F={feature_dim}"
+      if config.kind == "image"
       else ""
     )
   ]

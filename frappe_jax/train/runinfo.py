@@ -26,7 +26,7 @@ IMAGE_INPUTS = ("image_features", "frames")
 def run_info(config, dataset, body_model) -> dict:
   """The ``run.json`` record of a run built from ``config`` on ``dataset`` with ``body_model``."""
   image = None
-  if config.model.kind == "frappe":
+  if config.model.kind != "pressure":
     if dataset.feature_dim is not None:
       image = {"input": "image_features", "feature_dim": dataset.feature_dim}
     else:
