@@ -3,7 +3,11 @@
 from frappe_jax.configs import frappe
 
 
-def get_config():
-  config = frappe.get_config()
+def ablate(config):
+  """``config`` (any FRAPPE setup) with this ablation."""
   config.loss.weights.contact = 0.0
   return config
+
+
+def get_config(size: str = "published"):
+  return ablate(frappe.get_config(size))

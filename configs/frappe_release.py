@@ -39,5 +39,5 @@ def release_protocol(config):
   return config
 
 
-def get_config():
-  return release_protocol(frappe.get_config())
+def get_config(size: str = "published"):
+  return release_protocol(frappe.get_config(size))

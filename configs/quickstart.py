@@ -22,6 +22,20 @@ SUBJECTS = 6  # split 5 train / 1 validation by participant
 GEOMETRY = (40, 30, 0.05)  # rows, cols, cell (m): a coarse 2.0 m x 1.5 m mat
 
 
+def short_run(config):
+  """``config`` trained for hundreds of steps on a CPU: small batches of overlapping windows and
+  the larger, decaying learning rate such a run wants."""
+  config.data.update(window=20, stride=5, batch_size=16, eval_stride=10, eval_batch_size=32)
+  config.optim.update(
+    learning_rate=1e-3,
+    schedule="warmup_cosine",
+    warmup_steps=20,
+    final_lr_factor=0.05,
+    clip_norm=1.0,
+  )
+  return config
+
+
 def get_config(arg: str = "pressure,default"):
   kind, _, size = arg.partition(",")
   size = size or "default"
@@ -33,15 +47,7 @@ def get_config(arg: str = "pressure,default"):
   if size == "smoke":
     config = smoke.get_config(kind)
   else:
-    config = base_config(kind, "small")
-    config.data.update(window=20, stride=5, batch_size=16, eval_stride=10, eval_batch_size=32)
-    config.optim.update(
-      learning_rate=1e-3,
-      schedule="warmup_cosine",
-      warmup_steps=20,
-      final_lr_factor=0.05,
-      clip_norm=1.0,
-    )
+    config = short_run(base_config(kind, "small"))
   steps = SIZES[size]["steps"]
   config.train.update(num_steps=steps, eval_every=max(steps // 2, 1), log_every=max(steps // 40, 1))
   return config

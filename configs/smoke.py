@@ -10,10 +10,15 @@ TINY = dict(
 )
 
 
-def get_config(kind: str = "frappe"):
-  config = base_config(kind or "frappe", "small")
+def tiny(config):
+  """``config`` (a ``small`` one) with tiny models and batches."""
   config.model.update(TINY)
   config.data.update(window=8, stride=8, batch_size=4, eval_stride=4, eval_batch_size=8)
   config.optim.learning_rate = 1e-3
+  return config
+
+
+def get_config(kind: str = "frappe"):
+  config = tiny(base_config(kind or "frappe", "small"))
   config.train.update(num_steps=6, eval_every=3, log_every=1)
   return config

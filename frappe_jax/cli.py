@@ -2,6 +2,8 @@
 
 Subcommands:
   quickstart     the main job: synthetic data -> train pressure-only and FRAPPE -> paper tables
+  reproduce      a paper table (pressure, fusion, ablation, release) with seeds, beside the
+                 published numbers, with a verdict per claim
   train          train a config (``--config NAME_OR_PATH``) in a work directory
   eval           evaluate a trained work directory against the baselines B1-B3
   body           report on a body model: size, volume, masses, centre of mass, speed
@@ -44,7 +46,10 @@ import numpy as np  # noqa: E402
 from frappe_jax import _files, body, data, mat, models, train, vision  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
 from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
+from frappe_jax.apps.reproduce import TABLES as REPRODUCE_TABLES  # noqa: E402
+from frappe_jax.apps.reproduce import reproduce  # noqa: E402
 from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
+from frappe_jax.configs import reproduce as reproduce_experiment  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
 from frappe_jax.train.logs import Progress  # noqa: E402
 from frappe_jax.train.loop import workdir_lock  # noqa: E402
@@ -52,6 +57,18 @@ from frappe_jax.train.loop import workdir_lock  # noqa: E402
 
 def cmd_quickstart(args):
   quickstart(size=args.size, workdir=args.workdir)
+
+
+def cmd_reproduce(args):
+  reproduce(
+    args.table,
+    args.data,
+    args.workdir,
+    size=args.size,
+    steps=args.steps,
+    seeds=args.seeds,
+    jobs=args.jobs,
+  )
 
 
 def _prepared(path, workdir, config) -> str:
@@ -406,6 +423,41 @@ def build_parser() -> argparse.ArgumentParser:
     help="where data, runs and reports go (default: a new temporary directory)",
   )
   p.set_defaults(fn=cmd_quickstart)
+  p = sub.add_parser(
+    "reproduce", help="a paper table with seeds beside the published numbers, claim by claim"
+  )
+  p.add_argument(
+    "table",
+    metavar="TABLE",
+    help=f"which table: {', '.join(REPRODUCE_TABLES)}",
+  )
+  p.add_argument("--data", required=True, help="a prepared dataset or a raw MotionPRO-layout root")
+  p.add_argument(
+    "--workdir",
+    required=True,
+    help="runs (runs/<row>-s<seed>), the prepared data and <TABLE>.md / .json go here; "
+    "finished runs in it are reused, interrupted ones resumed",
+  )
+  p.add_argument(
+    "--size",
+    choices=list(reproduce_experiment.SIZES),
+    default="small",
+    help="'smoke' tiny models (a check), 'small' the quickstart's models and short-run "
+    "training, 'published' the published setup",
+  )
+  p.add_argument(
+    "--steps",
+    type=int,
+    default=None,
+    help="training steps per run (default: the size's: "
+    + ", ".join(f"{k} {v or 'the config'}" for k, v in reproduce_experiment.SIZES.items())
+    + ")",
+  )
+  p.add_argument("--seeds", type=int, default=3, help="seeds per row (0 .. SEEDS-1)")
+  p.add_argument(
+    "--jobs", type=int, default=2, help="runs trained at once, one process each (1 on a GPU)"
+  )
+  p.set_defaults(fn=cmd_reproduce)
   p = sub.add_parser("train", help="train a config in a work directory")
   p.add_argument(
     "--config",

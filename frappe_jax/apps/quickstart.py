@@ -86,7 +86,7 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
       f"(lr {config.optim.learning_rate:g}, {config.optim.schedule})"
     )
   with _phase(phases, "train and evaluate both models", out):
-    results = _in_processes(
+    results = in_processes(
       {name: (kind, size, os.path.join(workdir, name), prepared) for name, kind in MODELS.items()}
     )
   reports = {}
@@ -173,9 +173,9 @@ def _train_and_evaluate(kind, size, workdir, data):
   return summary, reports
 
 
-def _child(name, args, results):
+def _child(name, fn, args, results):
   try:
-    results.put((name, "ok", _train_and_evaluate(*args)))
+    results.put((name, "ok", fn(*args)))
   except BaseException as e:  # reported to the parent, which raises it
     try:
       pickle.dumps(e)
@@ -184,29 +184,30 @@ def _child(name, args, results):
     results.put((name, "error", e))
 
 
-def _in_processes(jobs: dict) -> dict:
-  """``{name: _train_and_evaluate(*args)}`` for ``{name: args}``, each in its own process.
+def in_processes(jobs: dict, fn=_train_and_evaluate, parallel: int | None = None) -> dict:
+  """``{name: fn(*args)}`` for ``{name: args}``, each in its own process, at most ``parallel``
+  at once (None: all); ``fn`` a module-level function.
 
   Separate processes keep the runs' JAX and orbax state apart. The first failure is raised at
   once (the other runs are stopped), also when a process dies without a word.
   """
   ctx = multiprocessing.get_context("spawn")
   results = ctx.Queue()
-  procs = {
-    name: ctx.Process(target=_child, args=(name, args, results)) for name, args in jobs.items()
-  }
-  for p in procs.values():
-    p.start()
-  done = {}
+  waiting = list(jobs)
+  procs, done = {}, {}
   try:
-    while len(done) < len(procs):
+    while len(done) < len(jobs):
+      while waiting and len(procs) - len(done) < (parallel or len(jobs)):
+        name = waiting.pop(0)
+        procs[name] = ctx.Process(target=_child, args=(name, fn, jobs[name], results))
+        procs[name].start()
       try:
         name, status, value = results.get(timeout=1.0)
       except queue_lib.Empty:
         dead = [n for n, p in procs.items() if n not in done and p.exitcode not in (None, 0)]
         if dead:
           raise RuntimeError(
-            f"training {dead[0]} stopped with exit code {procs[dead[0]].exitcode}"
+            f"run {dead[0]} stopped with exit code {procs[dead[0]].exitcode}"
           ) from None
         continue
       if status == "error":
@@ -214,7 +215,7 @@ def _in_processes(jobs: dict) -> dict:
       done[name] = value
   finally:
     for p in procs.values():
-      if p.is_alive() and len(done) < len(procs):
+      if p.is_alive() and len(done) < len(jobs):
         p.terminate()
       p.join()
   return done

@@ -122,7 +122,7 @@ def loss_fn(
   """The training objective of one batch.
 
   Args:
-    model: ``PressureNet`` or ``FRAPPE``.
+    model: ``PressureNet``, ``ImageNet`` or ``FRAPPE``.
     params, batch_stats: the model's variables.
     batch: a DESIGN.md §2.3 batch (pressure stays uint8: the model scales it).
     rng: the dropout key (unused when ``train`` is False).
@@ -201,7 +201,7 @@ def shard_global_batch(batch: Mapping, mesh, keys=None) -> dict:
 
 def step_keys(model) -> tuple[str, ...]:
   """The batch fields ``train_step`` reads for ``model`` (the rest stay on the host)."""
-  image = ("image_features", "frames") if type(model).__name__ == "FRAPPE" else ()
+  image = ("image_features", "frames") if type(model).__name__ in ("FRAPPE", "ImageNet") else ()
   return ("pressure",) + image + LOSS_FIELDS
 
 
