@@ -53,6 +53,9 @@ def test_reproduce_resumes_an_interrupted_run_and_reuses_finished_ones(tiny_data
   markdown = (workdir / "pressure.md").read_text()
   assert markdown == result["markdown"] and json.loads((workdir / "pressure.json").read_text())
   assert "SYNTHETIC" in markdown and "published (MotionPRO)" in markdown
+  assert result["curves"] == str(workdir / "pressure_curves.png") and os.path.isfile(
+    result["curves"]
+  )
   for label in rows:
     assert f"| {label} |" in markdown
   for claim in result["claims"]:

@@ -8,7 +8,7 @@ on the validation participants) is written, atomically, at its end: finished run
 an interrupted one resumes from its latest checkpoint (``train(resume=True)``). A raw data root
 is prepared once into ``<workdir>/prepared`` and shared by every row.
 
-The table (``<workdir>/<table>.md`` / ``.json``) gives each metric as mean ± standard deviation
+The table (``<workdir>/<table>.md`` / ``.json``, its learning curves ``<table>_curves.png``) gives each metric as mean ± standard deviation
 over the seeds, the published row beside it (on MotionPRO; ours on the data given, SYNTHETIC
 when it is), B1 (and for ``pressure`` B2, B3) for reference, and one line per claim of the
 paper, decided by ``RULE``.
@@ -223,6 +223,9 @@ def reproduce(
   results = {name: _load(os.path.join(workdir, "runs", name, RESULT)) for name in configs}
   result = _table(table, spec, results, fixed, dataset.synthetic, seeds, request)
   result.update(data=os.path.abspath(data), prepared=prepared, workdir=workdir)
+  result["curves"] = learning_curves(
+    result, fixed[B1].as_dict(), os.path.join(workdir, f"{table}_curves.png")
+  )
   markdown = _markdown(result, spec)
   _files.atomic_write_bytes(
     os.path.join(workdir, f"{table}.json"), json.dumps(result, indent=2).encode()
@@ -395,4 +398,46 @@ def _markdown(result, spec: Table) -> str:
       else ""
     )
     lines.append(f"- {c['claim']}: **{c['verdict']}**{detail}")
+  lines += ["", f"Learning curves: {os.path.basename(result['curves'])}"]
   return "\n".join(lines) + "\n"
+
+
+CURVES = _cols("pressure_only", "MPJPE", "PMPJPE", "LPMPJPE", "GTraj")
+
+
+def learning_curves(result: dict, b1: dict, path) -> str:
+  """``path`` (a PNG): validation MPJPE, PMPJPE, LPMPJPE and GTraj against the step for every
+  row of a ``reproduce`` result (mean over its seeds, the band from the lowest to the highest
+  seed), from the runs' ``log.jsonl``; B1 (its report, ``EvalReport.as_dict``) dashed."""
+  from matplotlib.figure import Figure
+
+  from frappe_jax import viz
+
+  fig = Figure(figsize=(13, 3.4), dpi=72, layout="constrained")
+  axes = fig.subplots(1, len(CURVES))
+  for row in (r["row"] for r in result["rows"].values() if r["row"] is not None):
+    curves = {}
+    for seed in range(result["seeds"]):
+      log = os.path.join(result["workdir"], "runs", run_name(row, seed), "log.jsonl")
+      for rec in viz.read_log(log):
+        if rec["kind"] == "eval":
+          curves.setdefault(rec["step"], []).append(rec)
+    steps = sorted(curves)
+    for ax, (table, column) in zip(axes, CURVES):
+      key = "val/" + _key(table, column)
+      v = np.array([[np.nan if r.get(key) is None else r[key] for r in curves[s]] for s in steps])
+      (line,) = ax.plot(steps, np.nanmean(v, axis=1), label=LABELS[row])
+      ax.fill_between(
+        steps, np.nanmin(v, axis=1), np.nanmax(v, axis=1), alpha=0.2, lw=0, color=line.get_color()
+      )
+  for ax, (table, column) in zip(axes, CURVES):
+    ax.axhline(_value(b1, table, column), color="k", ls="--", lw=1, label=B1)
+    ax.set(title=f"val {column}", xlabel="step", ylabel=metrics.UNITS[_key(table, column)])
+  axes[-1].legend(loc="upper right", fontsize=8)
+  data = "SYNTHETIC" if result["synthetic"] else "ours"
+  fig.suptitle(
+    f"{result['title']}: learning curves ({data}, size {result['size']}, "
+    f"{result['seeds']} seeds: mean, band min-max)",
+    fontsize=10,
+  )
+  return viz.save_png(fig, path)
