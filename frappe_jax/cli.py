@@ -450,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     type=int,
     default=None,
     help="training steps per run (default: the size's: "
-    + ", ".join(f"{k} {v or 'the config'}" for k, v in reproduce_experiment.SIZES.items())
+    + ", ".join(f"{k} {v or 'as its config'}" for k, v in reproduce_experiment.SIZES.items())
     + ")",
   )
   p.add_argument("--seeds", type=int, default=3, help="seeds per row (0 .. SEEDS-1)")
