@@ -431,7 +431,10 @@ def learning_curves(result: dict, b1: dict, path) -> str:
         steps, np.nanmin(v, axis=1), np.nanmax(v, axis=1), alpha=0.2, lw=0, color=line.get_color()
       )
   for ax, (table, column) in zip(axes, CURVES):
-    ax.axhline(_value(b1, table, column), color="k", ls="--", lw=1, label=B1)
+    level = _value(b1, table, column)
+    ax.axhline(level, color="k", ls="--", lw=1, label=B1)
+    lo, hi = ax.get_ylim()  # axhline leaves the limits alone: B1 may lie outside the curves'
+    ax.set_ylim(min(lo, 0.95 * level), max(hi, 1.05 * level))
     ax.set(title=f"val {column}", xlabel="step", ylabel=metrics.UNITS[_key(table, column)])
   axes[-1].legend(loc="upper right", fontsize=8)
   data = "SYNTHETIC" if result["synthetic"] else "ours"
