@@ -96,7 +96,7 @@ def _restore(trained: Trained, checkpoint) -> tuple[dict, int]:
   config, model = trained.config, trained.model
   inputs = trained.example_inputs()
   keys = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
-  shapes = jax.eval_shape(lambda: model.init(keys, **inputs))
+  shapes = jax.eval_shape(lambda: model.init(keys, **batch_inputs(model, inputs)))
   variables = {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}
   optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
   state = jax.eval_shape(lambda v: train.create_state(v, optimizer), variables)
