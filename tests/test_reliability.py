@@ -11,6 +11,7 @@ import dataclasses
 import errno
 import json
 import os
+import pickle
 import shutil
 import signal
 import subprocess
@@ -26,7 +27,7 @@ import pytest
 from frappe_jax import _files, cli, train
 from frappe_jax._log import read_log
 from frappe_jax.train import checkpoints as ckpt
-from frappe_jax.train.loop import _Health
+from frappe_jax.train.loop import TrainingInterrupted, _Health
 from frappe_jax.train.step import tree_finite
 
 
@@ -526,3 +527,10 @@ def test_a_signal_saves_the_current_step_and_resume_equals_the_uninterrupted_run
 def _latest_state(run, workdir):
   with ckpt.Checkpoints(workdir, run.config.train.best_metric) as c:
     return jax.device_get(c.restore(c.latest_step(), ckpt.abstract_state(run))[0])
+
+
+def test_training_interrupted_survives_pickling():
+  # reproduce and the quickstart train in child processes: the error must reach the parent whole.
+  e = pickle.loads(pickle.dumps(TrainingInterrupted(signal.SIGTERM, 42, "/runs/p")))
+  assert (e.signum, e.step, e.workdir) == (signal.SIGTERM, 42, "/runs/p")
+  assert str(e).startswith("SIGTERM: stopped at step 42") and "--workdir /runs/p --resume" in str(e)

@@ -61,6 +61,9 @@ class TrainingInterrupted(Exception):
     )
     self.signum, self.step, self.workdir = signum, step, workdir
 
+  def __reduce__(self):  # rebuilt from its fields when it crosses a process boundary
+    return type(self), (self.signum, self.step, self.workdir)
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainResult:
