@@ -248,19 +248,30 @@ def test_seeded_order_and_epoch_coverage(prepared):
   assert len(full) == 13
 
 
-def test_shards_partition_the_windows(prepared):
+def test_shards_take_their_rows_of_the_same_global_batches(prepared):
   root, _ = prepared
-  kw = dict(batch_size=2, stride=1, num_epochs=1, drop_remainder=False, seed=1)
+  kw = dict(batch_size=4, stride=1, num_epochs=1, drop_remainder=True, seed=1)
+  whole = list(pipeline.make_train_iterator(root, shard_index=0, shard_count=1, **kw))
+  s0 = list(pipeline.make_train_iterator(root, shard_index=0, shard_count=2, **kw))
+  s1 = list(pipeline.make_train_iterator(root, shard_index=1, shard_count=2, **kw))
+  assert len(whole) == len(s0) == len(s1) == 6  # 27 windows: 6 global batches of 4
+  for b, x, y in zip(whole, s0, s1):
+    assert x["seq_id"].shape == (2,)
+    assert_trees_equal({k: np.concatenate([x[k], y[k]]) for k in b}, b)
   every = sorted(map(tuple, pipeline.WindowSource(root, stride=1).windows.tolist()))
-  s0 = pairs(pipeline.make_train_iterator(root, shard_index=0, shard_count=2, **kw))
-  s1 = pairs(pipeline.make_train_iterator(root, shard_index=1, shard_count=2, **kw))
-  assert len(s0) == 14 and len(s1) == 13 and not set(s0) & set(s1)
-  assert sorted(s0 + s1) == every
-  assert sorted(pairs(pipeline.make_train_iterator(root, **kw))) == every  # one JAX process
+  assert len(set(pairs(s0 + s1))) == 24 and set(pairs(s0 + s1)) <= set(every)
+  one = dict(kw, num_epochs=None)
+  assert pairs(take(pipeline.make_train_iterator(root, **one), 6)) == pairs(whole)  # one process
   with pytest.raises(ValueError, match="shard_index"):
     pipeline.make_train_iterator(root, shard_index=2, shard_count=2)
   with pytest.raises(ValueError, match="both"):
     pipeline.make_train_iterator(root, shard_index=0)
+  with pytest.raises(ValueError, match="batch_size .3, the global batch. must divide by shard"):
+    pipeline.make_train_iterator(root, batch_size=3, shard_index=0, shard_count=2)
+  with pytest.raises(ValueError, match="drop_remainder=True"):
+    pipeline.make_train_iterator(
+      root, **dict(kw, drop_remainder=False), shard_index=0, shard_count=2
+    )
 
 
 def test_exact_resume_from_state(prepared):

@@ -25,6 +25,7 @@ sequence). A batch (``WindowSource.read``, the pipelines) stacks windows along a
 
 import copy
 import dataclasses
+import functools
 import json
 import os
 
@@ -486,6 +487,11 @@ def _shard(shard_index, shard_count) -> tuple[int, int]:
   return index, count
 
 
+def _read_rows(source, rows, indices) -> dict:
+  # A module-level function, not a lambda: Grain's worker processes pickle the pipeline.
+  return source.read(indices[rows])
+
+
 def make_train_dataset(
   dataset,
   *,
@@ -506,15 +512,17 @@ def make_train_dataset(
 ) -> grain.IterDataset:
   """The training windows as a Grain ``IterDataset`` of batches (DESIGN.md §2.3).
 
-  This process reads the windows ``shard_index, shard_index + shard_count, ...`` of the split's
-  window list (so the shards of a multi-host run partition the windows; their sizes differ by at
-  most one window), shuffles them with ``seed`` (a new permutation each epoch, the same on every
-  run) and batches ``batch_size`` consecutive windows of that stream, across epoch boundaries.
-  The shuffle and the batching act on window indices; each batch is then read in one gather.
+  Every process shuffles the split's whole window list with ``seed`` (a new permutation each
+  epoch, the same on every run and every process) and batches ``batch_size`` consecutive windows
+  of that stream, across epoch boundaries: the global batches. This process then reads its rows
+  of each, ``shard_index * b`` to ``(shard_index + 1) * b`` with ``b = batch_size / shard_count``,
+  so the sequence of global batches, and the training run, do not depend on the process count.
+  The shuffle and the batching act on window indices; each process's rows are read in one gather.
 
   Args:
     dataset: a ``PreparedDataset`` or its path.
-    batch_size: windows per batch, ``B``.
+    batch_size: windows per global batch, ``B`` (a multiple of ``shard_count``); this process
+      yields ``B / shard_count`` of them.
     window, stride: as in ``WindowSource``.
     seed: the shuffle seed, ``0 <= seed < 2**32``. Grain seeds epoch ``e`` with ``base + e``, so
       ``base`` is a hash of ``seed``: runs with seeds 0 and 1 do not share shifted epoch orders.
@@ -522,9 +530,11 @@ def make_train_dataset(
     num_epochs: passes over the windows, or None for an endless stream.
     worker_count: Grain worker processes (``mp_prefetch``); 0 reads in this process, which on a
       2-core machine is the fastest (STACK.md §4).
-    shard_index, shard_count: this process's shard; both None means ``jax.process_index()`` of
-      ``jax.process_count()``.
-    drop_remainder: drop a last, incomplete batch (only reached with ``num_epochs``).
+    shard_index, shard_count: this process's rows of each global batch; both None means
+      ``jax.process_index()`` of ``jax.process_count()``. The global batch's rows lie on the
+      devices in process order (``shard_batch``), as on JAX's default mesh.
+    drop_remainder: drop a last, incomplete batch (only reached with ``num_epochs``; with
+      several shards it must be True, as an incomplete global batch has no even split).
     read_threads, read_buffer: threads reading batches in each process and the batches they
       read ahead (``grain.ReadOptions``).
     split: the split to read.
@@ -542,12 +552,22 @@ def make_train_dataset(
   worker_count = _check_int(worker_count, "worker_count", 0, "make_train_dataset")
   if num_epochs is not None:
     num_epochs = _check_int(num_epochs, "num_epochs", 1, "make_train_dataset")
-  ds = grain.MapDataset.range(len(source))[index::count]
-  if len(ds) == 0:
-    raise ValueError(f"shard {index} of {count} has no windows ({len(source)} in all)")
+  if batch_size % count:
+    raise ValueError(
+      f"make_train_dataset: batch_size ({batch_size}, the global batch) must divide by "
+      f"shard_count ({count})"
+    )
+  if count > 1 and num_epochs is not None and not drop_remainder:
+    raise ValueError(
+      f"make_train_dataset: drop_remainder=False with shard_count {count}: a last, incomplete "
+      f"global batch cannot be split evenly between the shards; pass drop_remainder=True"
+    )
+  ds = grain.MapDataset.range(len(source))
   if shuffle:
     ds = ds.shuffle(seed=int(np.random.SeedSequence(seed).generate_state(1)[0] >> 1))
-  ds = ds.repeat(num_epochs).batch(batch_size, drop_remainder=drop_remainder).map(source.read)
+  rows = slice(index * (batch_size // count), (index + 1) * (batch_size // count))
+  ds = ds.repeat(num_epochs).batch(batch_size, drop_remainder=drop_remainder)
+  ds = ds.map(functools.partial(_read_rows, source, rows))
   it_ds = ds.to_iter_dataset(
     grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=read_buffer)
   )

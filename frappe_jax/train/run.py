@@ -174,11 +174,12 @@ class Run:
     return step_keys(self.model)
 
   def iterator(self):
-    """The training batches of this process (a Grain iterator, checkpointable)."""
+    """This process's rows of the global training batches (a Grain iterator, checkpointable):
+    the same global batches whatever the process count."""
     data = self.config.data
     return pipeline.make_train_iterator(
       self.dataset,
-      batch_size=data.batch_size // jax.process_count(),
+      batch_size=data.batch_size,
       window=data.window,
       stride=data.stride,
       seed=data.seed,
