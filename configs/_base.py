@@ -28,7 +28,9 @@ Fields (a ``ml_collections.ConfigDict``):
     non-finite loss, gradient or update exceed this fraction of ``num_steps`` fails),
     ``best_metric`` (an eval-log key, e.g. ``"val/loss"`` or ``"val/mpjpe"``, lower is better),
     ``keep_best`` (best checkpoints kept besides the latest), ``eval_tables`` (tables computed at
-    each evaluation during training; the final evaluation computes every table).
+    each evaluation during training; the final evaluation computes every table), ``precision``
+    (``"float32"`` | ``"bfloat16"``: the compute dtype of the models' layers in the train
+    step; parameters, optimizer state, the body model, the losses and evaluation stay float32).
   distributed: ``coordinator_address`` / ``num_processes`` / ``process_id`` for
     ``jax.distributed.initialize`` (None: a single-host run).
 """
@@ -96,6 +98,7 @@ def base_config(kind: str = "frappe", size: str = "published") -> ml_collections
       best_metric="val/loss",
       keep_best=1,
       eval_tables=("pressure_only",),
+      precision="float32",
     )
   )
   config.distributed = ml_collections.ConfigDict(

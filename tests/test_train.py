@@ -451,3 +451,31 @@ def test_config_files_and_overrides(tmp_path):
     train.apply_overrides(config, ["train.num_steps"])
   with pytest.raises(FileNotFoundError, match="missing.py"):
     train.load_config(str(tmp_path / "missing.py"))
+
+
+def test_bfloat16_compute_tracks_float32(run):
+  """``train.precision="bfloat16"``: the layers compute in bfloat16, parameters, optimizer state
+  and loss stay float32. On the same batches the first loss (the same parameters) is within 1 %
+  of float32's, the next three within 10 % (Adam divides each coordinate by its own gradient
+  scale, so bfloat16's rounding of a small gradient can move a parameter by the learning rate)."""
+  loss_config = run.config.loss.to_dict()
+  low = train.make_train_step(run.model, run.optimizer, loss_config, run.mesh, "bfloat16")
+  out = {}
+  for name, step in (("float32", run.train_step), ("bfloat16", low)):
+    state, losses = run.fresh_state(), []
+    for i in range(4):
+      state, m = step(state, _batch(run, i), jax.random.key(0), run.body_model)
+      losses.append(float(m["loss"]))
+    out[name] = losses, state
+  (f32, _), (bf16, state) = out["float32"], out["bfloat16"]
+  assert np.all(np.isfinite(bf16)) and int(state.nonfinite) == 0
+  np.testing.assert_allclose(bf16[0], f32[0], rtol=0.01)
+  np.testing.assert_allclose(bf16[1:], f32[1:], rtol=0.1)
+  assert bf16 != f32  # the bfloat16 path really computes differently
+  floats = jax.tree.leaves((state.params, state.opt_state, state.batch_stats))
+  assert {x.dtype for x in floats if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.float32}
+  with pytest.raises(ValueError, match="train.precision must be one of .*'float16'"):
+    train.make_train_step(run.model, run.optimizer, loss_config, run.mesh, "float16")
+  config = _config(precision="half")
+  with pytest.raises(ValueError, match="train.precision"):
+    train.validate_config(config)

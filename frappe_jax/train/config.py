@@ -16,6 +16,8 @@ import ml_collections
 
 from frappe_jax import _checks, _files
 
+from .step import compute_dtype
+
 
 def load_config(name_or_path: str) -> ml_collections.ConfigDict:
   """A config from ``frappe_jax.configs`` by name, or from a ``.py`` file with ``get_config()``.
@@ -167,12 +169,13 @@ def validate_config(config: ml_collections.ConfigDict) -> None:
   means none: ``worker_count``, ``warmup_steps``, ``plateau_patience``); the learning rate a
   finite float > 0; weight decay, ``final_lr_factor``, ``plateau_rtol`` and every loss weight
   finite and >= 0; ``clip_norm`` None or finite > 0; ``plateau_factor`` in (0, 1];
-  ``max_skipped_fraction`` in [0, 1]. (Names and types are ``set_field``'s job; which strings a
+  ``max_skipped_fraction`` in [0, 1]; ``train.precision`` one of ``step.PRECISIONS``. (Names and types are ``set_field``'s job; which strings a
   field takes, the code that reads it.)
 
   Raises:
     ValueError: naming the first bad field, what it must be and what it holds.
   """
+  compute_dtype(_get(config, "train.precision"))
   for key, low in _COUNTS:
     _checks.integer(_get(config, key), f"config: {key}", minimum=low)
   reals = [

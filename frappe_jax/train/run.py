@@ -265,7 +265,7 @@ def build_run(config, workdir, *, data=None, out=print) -> Run:
     model=model,
     mesh=mesh,
     optimizer=optimizer,
-    train_step=make_train_step(model, optimizer, loss_config, mesh),
+    train_step=make_train_step(model, optimizer, loss_config, mesh, config.train.precision),
     eval_step=make_eval_step(model, loss_config, mesh),
     untrained=untrained,
   )

@@ -19,6 +19,10 @@ LOSS_FIELDS = ("theta", "transl", "contact", "betas", "cam_R", "mask")
 LOSS_OPTIONS = ("rho", "pose_representation", "betas")  # config.loss fields total_loss takes
 DATA_AXIS = "data"
 PLATEAU_EVERY = ("eval", "epoch")
+# train.precision -> the compute dtype of the models' layers (parameters stay float32).
+PRECISIONS = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+# The layers whose inputs a reduced precision casts: the matrix products and convolutions.
+_CAST_LAYERS = (nn.Dense, nn.DenseGeneral, nn.Conv, nn.Einsum)
 
 
 @struct.dataclass
@@ -116,8 +120,50 @@ def loss_config_of(loss) -> dict:
   return out
 
 
+def compute_dtype(precision):
+  """The compute dtype of ``train.precision`` (``"float32"`` or ``"bfloat16"``)."""
+  if precision not in PRECISIONS:
+    raise ValueError(f"train.precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
+  return PRECISIONS[precision]
+
+
+def _cast_floats(tree, dtype):
+  return jax.tree.map(
+    lambda x: x.astype(dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree
+  )
+
+
+def _apply(model, variables, dtype, *args, **kwargs):
+  """``model.apply`` with the layers computing in ``dtype`` (the flax ``dtype`` / ``param_dtype``
+  convention, without a dtype attribute on every module): float32 parameters are cast to
+  ``dtype`` on the way in (their gradient comes back float32), the inputs of every matrix
+  product and convolution too; norms reduce in float32 (flax's own rule), the running
+  statistics and the outputs come back float32, so the body model and the losses are float32."""
+  if dtype == jnp.float32:
+    return model.apply(variables, *args, **kwargs)
+
+  def cast_inputs(next_fun, args, kwargs, context):
+    if isinstance(context.module, _CAST_LAYERS) and context.method_name == "__call__":
+      args, kwargs = _cast_floats((args, kwargs), dtype)
+    return next_fun(*args, **kwargs)
+
+  low = {**variables, "params": _cast_floats(variables["params"], dtype)}
+  with nn.intercept_methods(cast_inputs):
+    out = model.apply(low, *args, **kwargs)
+  return _cast_floats(out, jnp.float32)
+
+
 def loss_fn(
-  model: nn.Module, params, batch_stats, batch, rng, body_model, *, loss_config, train: bool = True
+  model: nn.Module,
+  params,
+  batch_stats,
+  batch,
+  rng,
+  body_model,
+  *,
+  loss_config,
+  train: bool = True,
+  precision: str = "float32",
 ):
   """The training objective of one batch.
 
@@ -129,19 +175,21 @@ def loss_fn(
     body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
     loss_config: ``weights`` and the options ``LOSS_OPTIONS`` (``loss_config_of(config.loss)``).
     train: train mode (dropout, BatchNorm batch statistics over the valid frames).
+    precision: the layers' compute dtype, ``PRECISIONS`` (``_apply``).
 
   Returns:
     ``(total, (terms, new_batch_stats, pred))``.
   """
   variables = {"params": params, "batch_stats": batch_stats}
   inputs = batch_inputs(model, batch)
+  dtype = compute_dtype(precision)
   if train:
-    pred, updates = model.apply(
-      variables, **inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"]
+    pred, updates = _apply(
+      model, variables, dtype, **inputs, train=True, rngs={"dropout": rng}, mutable=["batch_stats"]
     )
     batch_stats = updates["batch_stats"]
   else:
-    pred = model.apply(variables, **inputs)
+    pred = _apply(model, variables, dtype, **inputs)
   options = loss_config_of(loss_config)
   weights = options.pop("weights")
   total, terms = losses.total_loss(pred, batch, weights, body_model, **options)
@@ -205,7 +253,7 @@ def step_keys(model) -> tuple[str, ...]:
   return ("pressure",) + image + LOSS_FIELDS
 
 
-def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
+def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precision="float32"):
   """``train_step(state, batch, rng, body_model) -> (state, metrics)``, jitted, state donated.
 
   ``rng`` is the run's dropout key: each step folds in ``state.step``, so a resumed run draws
@@ -219,14 +267,24 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None):
   and ``finite``.
 
   With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
+  ``precision`` (``train.precision``): the layers' compute dtype (``loss_fn``); parameters,
+  gradients, optimizer state and the loss stay float32.
   """
   loss_config = loss_config_of(loss_config)
+  compute_dtype(precision)
 
   def train_step(state, batch, rng, body_model):
     key = jax.random.fold_in(rng, state.step)
     grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
     (total, (terms, batch_stats, _)), grads = grad_fn(
-      model, state.params, state.batch_stats, batch, key, body_model, loss_config=loss_config
+      model,
+      state.params,
+      state.batch_stats,
+      batch,
+      key,
+      body_model,
+      loss_config=loss_config,
+      precision=precision,
     )
     # Frozen blocks: a zero gradient (so XLA prunes their backward pass and a NaN there cannot
     # veto the update), and their running statistics stay as they are.
