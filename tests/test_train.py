@@ -473,7 +473,7 @@ def test_bfloat16_compute_tracks_float32(run):
   np.testing.assert_allclose(bf16[1:], f32[1:], rtol=0.1)
   assert bf16 != f32  # the bfloat16 path really computes differently
   floats = jax.tree.leaves((state.params, state.opt_state, state.batch_stats))
-  assert {x.dtype for x in floats if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.float32}
+  assert {str(x.dtype) for x in floats if jnp.issubdtype(x.dtype, jnp.floating)} == {"float32"}
   with pytest.raises(ValueError, match="train.precision must be one of .*'float16'"):
     train.make_train_step(run.model, run.optimizer, loss_config, run.mesh, "float16")
   config = _config(precision="half")
