@@ -104,8 +104,13 @@ def step_memory_gb(compiled) -> float:
   return held / 1e9
 
 
-def bench(name, config, b, t, frame_shape, body_model, runs, precision="float32"):
-  """One row; ``runs=0`` compiles only (memory, no timed step)."""
+def compiled_step(config, b, t, frame_shape, body_model, precision="float32"):
+  """The compiled train step of ``config`` on a random batch, with its arguments.
+
+  Returns:
+    ``(compiled, state, batch, key, info)``; ``info`` has ``init_s``, ``compile_s``,
+    ``memory_gb`` and ``flops``.
+  """
   model = build_model(config.model)
   batch = pipeline.random_batch(b, t, frame_shape, feature_dim=FEATURES)
   mesh = train.data_mesh()
@@ -120,9 +125,23 @@ def bench(name, config, b, t, frame_shape, body_model, runs, precision="float32"
   key = jax.random.key(0)
   start = time.perf_counter()
   compiled = step.lower(state, sharded, key, body_model).compile()
-  compile_s = time.perf_counter() - start
-  memory_gb = step_memory_gb(compiled)
-  flops = flops_of(compiled)
+  info = {
+    "init_s": init_s,
+    "compile_s": time.perf_counter() - start,
+    "memory_gb": step_memory_gb(compiled),
+    "flops": flops_of(compiled),
+  }
+  return compiled, state, sharded, key, info
+
+
+def bench(name, config, b, t, frame_shape, body_model, runs, precision="float32"):
+  """One row; ``runs=0`` compiles only (memory, no timed step)."""
+  compiled, state, sharded, key, info = compiled_step(
+    config, b, t, frame_shape, body_model, precision
+  )
+  init_s, compile_s, memory_gb, flops = (
+    info[k] for k in ("init_s", "compile_s", "memory_gb", "flops")
+  )
   times, finite = [], None
   if runs:
     state, m = compiled(state, sharded, key, body_model)  # warm-up
