@@ -2,7 +2,8 @@
 stored initial pose, geometry and image input, live streaming, animations, bad input.
 
 One tiny FRAPPE (the ``smoke`` config, 2 steps) is trained once on a SYNTHETIC dataset of 6
-subjects on a 16 x 12 mat and shared by every test (module fixture).
+subjects on a 16 x 12 mat and shared by every test (module fixture); one test trains a tiny
+image-only run on the same data.
 """
 
 import dataclasses
@@ -335,3 +336,28 @@ def test_another_body_model_is_refused_naming_both(run, builtin_model):
   ):
     runinfo.check_body_model(info, moved, workdir=work)
   runinfo.check_body_model(info, builtin_model.replace(name="renamed"), workdir=work)
+
+
+def test_an_image_only_run_predicts_offline_and_live_without_using_pressure(
+  run, tmp_path, builtin_model
+):
+  root, _ = run
+  work = tmp_path / "image"
+  data = train.prepare_if_raw(str(root / "raw"), work, body_model=builtin_model, out=lambda _: 0)
+  config = train.load_config("smoke:image")
+  config.train.update(num_steps=2, eval_every=2)
+  train.train(config, work, data=data, progress=False, out=lambda _: None)
+  pressure = np.load(root / "raw" / VAL / "pressure.npz")["pressure"]
+  features = np.load(root / "raw" / VAL / "feature_hrnet.npy")
+  betas = np.zeros(10)
+  trained = predict.load_trained(work)
+  offline = predict.predict_arrays(trained, pressure, betas=betas, image_features=features)
+  other = predict.predict_arrays(trained, 255 - pressure, betas=betas, image_features=features)
+  for key in ("global_orient", "body_pose", "transl", "joints"):  # the pose ignores the mat
+    np.testing.assert_array_equal(offline[key], other[key], err_msg=key)
+  stream = predict.Streaming(work, betas=betas)
+  for f in range(stream.window):
+    live = stream.push(pressure[f], features[f])
+  window = predict.predict_arrays(trained, pressure[:8], betas=betas, image_features=features[:8])
+  for key in ("global_orient", "body_pose", "transl", "joints"):
+    np.testing.assert_allclose(live[key], window[key][-1], atol=2e-5, err_msg=key)
