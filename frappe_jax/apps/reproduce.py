@@ -361,6 +361,8 @@ def _claim(spec: Table, rows, a, b, column, kind="less") -> dict:
 def _fmt(stats) -> str:
   if stats["mean"] is None:
     return "n/a"
+  if sum(v is not None for v in stats["values"]) < 2:  # one seed, or a baseline: no spread
+    return f"{stats['mean']:.1f}"
   return f"{stats['mean']:.1f} ± {stats['std']:.1f}"
 
 
@@ -371,7 +373,10 @@ def _markdown(result, spec: Table) -> str:
     f"## {result['title']}",
     "",
     f"Ours: {data} ({result['data']}), size {result['size']}, {result['steps']} steps, "
-    f"mean ± std over {result['seeds']} seed(s) (B1, B3: no seed). Published: on MotionPRO "
+    + (
+      f"mean ± std over {result['seeds']} seeds" if result["seeds"] > 1 else "one seed (no spread)"
+    )
+    + " (B1, B3: no seed). Published: on MotionPRO "
     f"(paper), for orientation only{' -- not comparable to SYNTHETIC numbers' if result['synthetic'] else ''}.",
     "",
     "| row | numbers | " + " | ".join(f"{c} ({result['units'][c]})" for c in cols) + " |",
