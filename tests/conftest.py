@@ -44,3 +44,19 @@ def tiny_dataset(tmp_path_factory, builtin_model):
   )
   prepare(root / "raw", root / "prepared", body_model=builtin_model)
   return pipeline.PreparedDataset(root / "prepared")
+
+
+@pytest.fixture(scope="session")
+def config_diff():
+  """``diff(a, b)``: the dotted keys of config dict ``a`` whose values differ in ``b``."""
+
+  def diff(a, b, prefix=""):
+    out = []
+    for k in a:
+      if isinstance(a[k], dict):
+        out += diff(a[k], b[k], prefix + k + ".")
+      elif a[k] != b[k]:
+        out.append(prefix + k)
+    return out
+
+  return diff

@@ -47,16 +47,6 @@ def _release(kind="frappe", size="small", **overrides):
   return config
 
 
-def _diff(a, b, prefix=""):
-  out = []
-  for k in a:
-    if isinstance(a[k], dict):
-      out += _diff(a[k], b[k], prefix + k + ".")
-    elif a[k] != b[k]:
-      out.append(prefix + k)
-  return out
-
-
 # --------------------------------------------------------------------------- configs and counts
 
 
@@ -105,10 +95,10 @@ RELEASE_FIELDS = [
 ]
 
 
-def test_release_configs_differ_from_the_paper_text_ones_only_in_the_release_fields():
+def test_release_configs_differ_from_the_paper_text_ones_only_in_the_release_fields(config_diff):
   for paper, release in (("frappe", "frappe_release"), ("pressure_only", "pressure_release")):
     a, b = train.load_config(paper).to_dict(), train.load_config(release).to_dict()
-    assert sorted(_diff(a, b)) == RELEASE_FIELDS, release
+    assert sorted(config_diff(a, b)) == RELEASE_FIELDS, release
   c = train.load_config("frappe_release")
   assert c.model.regressor_activation is None and c.model.gru_hidden == 2048
   assert dict(c.loss.rho) == {

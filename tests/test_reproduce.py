@@ -115,17 +115,7 @@ def test_bad_table_seeds_and_size_are_refused(tmp_path, capsys):
   assert "TABLE must be one of" in capsys.readouterr().err
 
 
-def _diff(a, b, prefix=""):
-  out = []
-  for k in a:
-    if isinstance(a[k], dict):
-      out += _diff(a[k], b[k], prefix + k + ".")
-    elif a[k] != b[k]:
-      out.append(prefix + k)
-  return out
-
-
-def test_rows_share_data_budget_and_seed_and_differ_by_their_change_only():
+def test_rows_share_data_budget_and_seed_and_differ_by_their_change_only(config_diff):
   full = experiment.row_config("frappe", "small", 1).to_dict()
   assert full["train"]["num_steps"] == 400 and full["train"]["eval_every"] == 50
   assert full["train"]["seed"] == full["data"]["seed"] == 1
@@ -137,13 +127,13 @@ def test_rows_share_data_budget_and_seed_and_differ_by_their_change_only():
     "frappe_no_2d": ["loss.weights.proj2d"],
   }
   for row, fields in expected.items():
-    assert _diff(experiment.row_config(row, "small", 1).to_dict(), full) == fields, row
+    assert config_diff(experiment.row_config(row, "small", 1).to_dict(), full) == fields, row
   image = experiment.row_config("image_only", "small", 1).to_dict()
-  assert _diff(image, full) == ["model.kind"]  # FRAPPE's losses, 2D and contact included
+  assert config_diff(image, full) == ["model.kind"]  # FRAPPE's losses, 2D and contact included
   pressure = experiment.row_config("pressure_only", "small", 1).to_dict()
-  assert sorted(_diff(pressure, full)) == ["loss.weights.proj2d", "model.kind"]
+  assert sorted(config_diff(pressure, full)) == ["loss.weights.proj2d", "model.kind"]
   other_seed = experiment.row_config("frappe", "small", 2).to_dict()
-  assert sorted(_diff(other_seed, full)) == ["data.seed", "train.seed"]
+  assert sorted(config_diff(other_seed, full)) == ["data.seed", "train.seed"]
   assert (
     train.load_config("reproduce:frappe_no_2d,small,1").to_dict()
     == experiment.row_config("frappe_no_2d", "small", 1).to_dict()
