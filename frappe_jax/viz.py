@@ -27,7 +27,7 @@ from matplotlib.patches import Rectangle
 from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from frappe_jax import body, mat
+from frappe_jax import _checks, body, mat
 from frappe_jax._files import atomic_write_bytes
 from frappe_jax._log import read_log
 
@@ -826,8 +826,7 @@ def animate_prediction(
     raise ValueError(
       f"parents must hold {pts.shape[1]} indices in [-1, {pts.shape[1]}), got {parents}"
     )
-  if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-    raise ValueError(f"stride must be a positive int, got {stride!r}")
+  stride = _checks.integer(stride, "stride")
   if isinstance(fps, bool) or not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
     raise ValueError(f"fps must be a positive number, got {fps!r}")
   if t == 0 or not np.all(np.isfinite(pts)):

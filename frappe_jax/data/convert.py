@@ -40,7 +40,7 @@ import time
 import jax
 import numpy as np
 
-from .. import mat
+from .. import _checks, mat
 from .._files import fsync_dir
 from ..body import (
   BODY_DENSITY,
@@ -282,8 +282,7 @@ def prepare(
     raise TypeError(f"body_model must be a BodyModel, got {type(body_model).__name__}")
   if body_model.num_betas != NUM_BETAS:
     raise ValueError(f"body_model has {body_model.num_betas} betas; the data carry {NUM_BETAS}")
-  if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, int) or chunk_frames < 1:
-    raise ValueError(f"chunk_frames must be a positive int, got {chunk_frames!r}")
+  chunk_frames = _checks.integer(chunk_frames, "chunk_frames")
   root, out_path = pathlib.Path(root), pathlib.Path(out_dir)
   reason = incomplete_reason(root)
   if reason:

@@ -39,7 +39,7 @@ import warnings
 
 import numpy as np
 
-from .. import body, mat
+from .. import _checks, body, mat
 from .._pickle import NpzArchive, load_pickled_npy, load_pth, open_regular
 from ..render.camera import Camera, camera_from_json, default_camera
 
@@ -275,8 +275,7 @@ def split_subjects(subjects, val_every: int = 6) -> dict[str, str]:
   sets are non-empty; a single subject is all training. Sequences inherit their subject's split,
   so no (participant, motion) pair can be in both sets.
   """
-  if isinstance(val_every, bool) or not isinstance(val_every, int) or val_every < 2:
-    raise ValueError(f"val_every must be an int >= 2, got {val_every!r}")
+  val_every = _checks.integer(val_every, "val_every", minimum=2)
   names = sorted(set(subjects))
   val = {s for i, s in enumerate(names) if i % val_every == val_every - 1}
   if not val and len(names) >= 2:

@@ -15,7 +15,7 @@ import pathlib
 import jax
 import numpy as np
 
-from frappe_jax import _files, body, viz
+from frappe_jax import _checks, _files, body, viz
 from frappe_jax.data import find_sequences, read_recording
 from frappe_jax.data.motionpro import read_json_object
 from frappe_jax.data.pipeline import InMemoryDataset
@@ -70,8 +70,7 @@ def predict(
   """
   if render not in (None, *RENDER_FORMATS):
     raise ValueError(f"render must be None or one of {RENDER_FORMATS}, got {render!r}")
-  if isinstance(render_stride, bool) or not isinstance(render_stride, int) or render_stride < 1:
-    raise ValueError(f"render_stride must be a positive int, got {render_stride!r}")
+  render_stride = _checks.integer(render_stride, "render_stride")
   fallback = None if betas is None else as_betas(betas)
   trained = load_trained(workdir, checkpoint)
   root, out = pathlib.Path(data), pathlib.Path(out)

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from frappe_jax import body, mat
+from frappe_jax import _checks, body, mat
 from frappe_jax._files import atomic_write_bytes, fsync_dir
 from frappe_jax.data.motionpro import CONTACT_JOINTS, SYNTHETIC_INCOMPLETE
 from frappe_jax.render import camera as camera_lib
@@ -417,8 +417,7 @@ def generate_dataset(
   unknown = [m for m in names if m not in MOTIONS]
   if unknown:
     raise ValueError(f"motions {unknown} are unknown; known: {sorted(MOTIONS)}")
-  if isinstance(num_subjects, bool) or not isinstance(num_subjects, int) or num_subjects < 1:
-    raise ValueError(f"num_subjects must be a positive int, got {num_subjects!r}")
+  num_subjects = _checks.integer(num_subjects, "num_subjects")
   if not 0.0 <= dead_cell_fraction < 1.0:
     raise ValueError(f"dead_cell_fraction must be in [0, 1), got {dead_cell_fraction!r}")
   target = pathlib.Path(os.path.abspath(out_dir))
