@@ -376,7 +376,7 @@ def test_evaluation_settings_are_checked_before_training(dataset, tmp_path):
     train.build_run(_config(eval_tables=("humanoid",)), tmp_path, data=dataset.path)
 
 
-def test_configs_load_and_ablations_change_one_thing():
+def test_configs_load_and_ablations_change_one_thing(config_diff):
   names = train.config_names()
   assert {
     "frappe",
@@ -402,15 +402,6 @@ def test_configs_load_and_ablations_change_one_thing():
   pressure = train.load_config("pressure_only").to_dict()
   assert pressure["loss"]["weights"]["proj2d"] == 0.0 and pressure["model"]["kind"] == "pressure"
 
-  def diff(a, b, prefix=""):
-    out = []
-    for k in a:
-      if isinstance(a[k], dict):
-        out += diff(a[k], b[k], prefix + k + ".")
-      elif a[k] != b[k]:
-        out.append(prefix + k)
-    return out
-
   expected = {
     "frappe_no_lsam": ["model.use_lsam"],
     "frappe_no_fcam": ["model.fusion"],
@@ -418,7 +409,7 @@ def test_configs_load_and_ablations_change_one_thing():
     "frappe_no_2d": ["loss.weights.proj2d"],
   }
   for name, fields in expected.items():
-    assert diff(full, train.load_config(name).to_dict()) == fields, name
+    assert config_diff(full, train.load_config(name).to_dict()) == fields, name
   assert train.load_config("quickstart:frappe,notebook").model.kind == "frappe"
   with pytest.raises(ValueError, match="unknown config"):
     train.load_config("nope")
