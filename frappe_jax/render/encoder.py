@@ -117,13 +117,21 @@ def encode(params: dict, frames, *, chunk: int = 32):
       f"grid after {stride}x downsampling: use multiples of {stride * grid}"
     )
   lead = frames.shape[:-2]
-  flat = frames.reshape(-1, h, w)
+  return _encode_flat(params, frames.reshape(-1, h, w), grid, chunk).reshape(*lead, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "chunk"))
+def _encode_flat(params, flat, grid, chunk):
+  # Jitted with the weights as an argument, so that eager callers (the synthetic generator, a
+  # chunk of frames at a time) compile once per frame count instead of once per call.
   n = flat.shape[0]
   if n <= chunk:
-    return _features(params, flat, grid).reshape(*lead, -1)
+    return _features(params, flat, grid)
   # Whole chunks through one batched network (padding the last), rather than lax.map's per-frame
   # vmap, which lowers to slower convolutions on CPU.
   steps = -(-n // chunk)
-  padded = jnp.pad(flat, ((0, steps * chunk - n), (0, 0), (0, 0))).reshape(steps, chunk, h, w)
+  padded = jnp.pad(flat, ((0, steps * chunk - n), (0, 0), (0, 0))).reshape(
+    steps, chunk, *flat.shape[1:]
+  )
   out = jax.lax.map(lambda x: _features(params, x, grid), padded)
-  return out.reshape(steps * chunk, -1)[:n].reshape(*lead, -1)
+  return out.reshape(steps * chunk, -1)[:n]
