@@ -6,7 +6,9 @@ backward (the gradient with respect to the input and to the kernel, for a fixed 
 cotangent) of single convolutions of that encoder at the step's shapes, and of the whole encoder
 (train mode, gradient of the sum of its features with respect to its parameters):
 
-- ``jax NHWC``: ``lax.conv_general_dilated`` with flax's ``NHWC`` / ``HWIO`` layout (the model's);
+- ``jax NHWC``: ``lax.conv_general_dilated`` with flax's ``NHWC`` / ``HWIO`` layout (XLA's kernel);
+- ``jax model``: the model's own ``frappe_jax.models.conv.conv_general_dilated`` (on CPU: shifted
+  slices + matmul, except stride-1 convolutions on under 32 channels, which stay with XLA's kernel);
 - ``jax NCHW``: the same convolution with ``NCHW`` / ``OIHW`` dimension numbers;
 - ``jax bf16``: the ``NHWC`` convolution on bfloat16 input, kernel and cotangent;
 - ``torch NCHW`` and ``torch CL`` (``channels_last``): ``torch.nn.functional.conv2d`` and
@@ -19,7 +21,7 @@ stage-1 3 x 3 convolution, the stage-2 stride-2 convolution and a stage-4 convol
 implementation runs in alternation (``time_round_robin``), so a change in the machine's load
 hits all alike; GFLOP is XLA's count for the ``jax NHWC`` program (``compiled.cost_analysis()``)
 and GFLOP/s divides it by each implementation's median. ``speed`` is torch NCHW's median over
-JAX NHWC's (> 1: JAX is faster). Without torch the torch columns are skipped (a line says so).
+the model's (``jax model``; > 1: JAX is faster). Without torch the torch columns are skipped (a line says so).
 
 ``--parts`` adds the forward, the input gradient and the kernel gradient of each convolution
 timed alone (JAX NHWC and torch NCHW), to see which of the three XLA is slow at.
@@ -48,7 +50,8 @@ from _common import (  # noqa: E402
 )
 from bench_train import breakdown_config, flops_of  # noqa: E402
 
-from frappe_jax.models import PressureEncoder  # noqa: E402
+from frappe_jax.models import PressureEncoder, encoders  # noqa: E402
+from frappe_jax.models import conv as model_conv  # noqa: E402
 
 # name -> the flax path of the convolution in PressureEncoder.
 LAYERS = {
@@ -57,7 +60,7 @@ LAYERS = {
   "stage-2 3x3/2 64->128": ("stage2_block1", "Conv_0"),
   "stage-4 3x3 512->512": ("stage4_block2", "Conv_0"),
 }
-IMPLS = ("jax NHWC", "jax NCHW", "jax bf16", "torch NCHW", "torch CL")
+IMPLS = ("jax NHWC", "jax model", "jax NCHW", "jax bf16", "torch NCHW", "torch CL")
 
 
 def import_torch():
@@ -117,13 +120,13 @@ def conv_spec(shape, conv):
 
 
 def jax_conv_vjp(spec, layout):
-  """``fn(x, kernel, cotangent) -> (y, dx, dkernel)`` in ``layout`` ("NHWC" or "NCHW")."""
-  numbers = ("NHWC", "HWIO", "NHWC") if layout == "NHWC" else ("NCHW", "OIHW", "NCHW")
+  """``fn(x, kernel, cotangent) -> (y, dx, dkernel)`` in ``layout`` ("NHWC", "NCHW", or "model":
+  NHWC through the model's own convolution)."""
+  numbers = ("NCHW", "OIHW", "NCHW") if layout == "NCHW" else ("NHWC", "HWIO", "NHWC")
+  impl = model_conv.conv_general_dilated if layout == "model" else jax.lax.conv_general_dilated
 
   def conv(x, kernel):
-    return jax.lax.conv_general_dilated(
-      x, kernel, spec["strides"], spec["padding"], dimension_numbers=numbers
-    )
+    return impl(x, kernel, spec["strides"], spec["padding"], dimension_numbers=numbers)
 
   def fn(x, kernel, cotangent):
     y, vjp = jax.vjp(conv, x, kernel)
@@ -172,6 +175,7 @@ def conv_fns(spec, torch, rng):
   to_nchw = (lambda a: a.transpose(0, 3, 1, 2), lambda k: k.transpose(3, 2, 0, 1))
   variants = {
     "jax NHWC": (jax_conv_vjp(spec, "NHWC"), (x, kernel, g)),
+    "jax model": (jax_conv_vjp(spec, "model"), (x, kernel, g)),
     "jax NCHW": (jax_conv_vjp(spec, "NCHW"), (to_nchw[0](x), to_nchw[1](kernel), to_nchw[0](g))),
     "jax bf16": (
       jax_conv_vjp(spec, "NHWC"),
@@ -249,11 +253,15 @@ def encoder_fns(config, b, t, frame_shape, torch):
     )
     return out.sum()
 
-  fn = jax.grad(loss)
-  compiled, _ = compile_jitted(fn, variables["params"], variables["batch_stats"])
-  fns = {
-    "jax NHWC": (jitted_call(compiled, variables["params"], variables["batch_stats"]), compiled)
-  }
+  fns = {}
+  for name, conv in (("jax NHWC", jax.lax.conv_general_dilated), ("jax model", None)):
+    original = encoders.conv_general_dilated
+    encoders.conv_general_dilated = conv or original  # traced now, so restored right after
+    try:
+      compiled, _ = compile_jitted(jax.grad(loss), variables["params"], variables["batch_stats"])
+    finally:
+      encoders.conv_general_dilated = original
+    fns[name] = (jitted_call(compiled, variables["params"], variables["batch_stats"]), compiled)
   if torch is not None:
     from bench_train_torch import torch_model
 
@@ -312,22 +320,22 @@ def main(argv=None):
     flops = flops_of(fns["jax NHWC"][1])
     ms = {impl: 1e3 * timed[f"{op} | {impl}"]["median_s"] for impl in fns}
     rate = {impl: None if flops is None else flops / ms[impl] / 1e6 for impl in fns}
-    speed = ms["torch NCHW"] / ms["jax NHWC"] if "torch NCHW" in ms else None
+    speed = ms["torch NCHW"] / ms["jax model"] if "torch NCHW" in ms else None
     rows.append(
       [op, None if flops is None else flops / 1e9]
       + [ms.get(impl) for impl in IMPLS]
-      + [rate["jax NHWC"], rate.get("torch NCHW"), speed]
+      + [rate["jax model"], rate.get("torch NCHW"), speed]
     )
     figures[op.strip()] = {
       "gflop": None if flops is None else flops / 1e9,
       "ms": ms,
       "gflop_per_s": rate,
-      "speed_torch_over_jax": speed,
+      "speed_torch_over_model": speed,
       "nchw_max_rel_diff": diffs.get(op),
       **({"shape": specs[op]} if op in specs else {}),
     }
   print_table(
-    ["op", "GFLOP", *IMPLS, "jax GFLOP/s", "torch GFLOP/s", "speed vs torch"],
+    ["op", "GFLOP", *IMPLS, "model GFLOP/s", "torch GFLOP/s", "speed vs torch"],
     rows,
   )
   for op, diff in diffs.items():

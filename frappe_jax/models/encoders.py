@@ -11,6 +11,8 @@ from functools import partial
 import flax.linen as nn
 import jax.numpy as jnp
 
+from .conv import conv_general_dilated
+
 STAGE_BLOCKS = (2, 2, 2, 2)  # ResNet-18
 
 
@@ -37,7 +39,7 @@ class BasicBlock(nn.Module):
     ``mask`` ``(N, 1, 1, 1)`` bool selects the frames that enter the BatchNorm statistics.
     """
     norm = _norm(train)
-    conv = partial(nn.Conv, use_bias=False)
+    conv = partial(nn.Conv, use_bias=False, conv_general_dilated=conv_general_dilated)
     y = conv(self.features, (3, 3), self.strides, padding=1)(x)
     y = nn.relu(norm()(y, mask=mask))
     y = conv(self.features, (3, 3), padding=1)(y)
@@ -89,9 +91,15 @@ class PressureEncoder(nn.Module):
     # A batch without a valid frame would give 0/0 statistics, NaN outputs and NaN gradients (and
     # poison the running averages); it normalises over all its frames instead (its loss is 0).
     m = m | ~jnp.any(m)
-    x = nn.Conv(self.width, (3, 3), 2, padding=self.stem_padding, use_bias=False, name="stem_conv")(
-      x
-    )
+    x = nn.Conv(
+      self.width,
+      (3, 3),
+      2,
+      padding=self.stem_padding,
+      use_bias=False,
+      conv_general_dilated=conv_general_dilated,
+      name="stem_conv",
+    )(x)
     x = nn.relu(_norm(train)(name="stem_norm")(x, mask=m))
     x = nn.max_pool(x, (2, 2), strides=(1, 1))
     for stage, blocks in enumerate(STAGE_BLOCKS):
