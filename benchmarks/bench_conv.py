@@ -24,7 +24,7 @@ and GFLOP/s divides it by each implementation's median. ``speed`` is torch NCHW'
 the model's (``jax model``; > 1: JAX is faster). Without torch the torch columns are skipped (a line says so).
 
 ``--parts`` adds the forward, the input gradient and the kernel gradient of each convolution
-timed alone (JAX NHWC and torch NCHW), to see which of the three XLA is slow at.
+timed alone (JAX NHWC, the model's and torch NCHW), to see which of the three XLA is slow at.
 
 Run: ``python benchmarks/bench_conv.py [--runs 5] [--no-encoder] [--parts]``.
 """
@@ -135,12 +135,12 @@ def jax_conv_vjp(spec, layout):
   return fn
 
 
-def jax_conv_parts(spec):
+def jax_conv_parts(spec, impl=jax.lax.conv_general_dilated):
   """``{"forward", "input grad", "kernel grad"}`` -> ``fn(x, kernel, cotangent)`` (NHWC), each
   computing only its own part (XLA drops the unused forward of a gradient)."""
 
   def conv(x, kernel):
-    return jax.lax.conv_general_dilated(
+    return impl(
       x, kernel, spec["strides"], spec["padding"], dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
 
@@ -169,7 +169,8 @@ def conv_arrays(spec, rng):
 
 def conv_fns(spec, torch, rng):
   """Implementation -> ``(no-argument callable, compiled or None)`` of one convolution's forward +
-  backward; part (forward, input grad, kernel grad) -> the same of JAX NHWC and torch NCHW alone;
+  backward; part (forward, input grad, kernel grad) -> the same of JAX NHWC, the model's and torch
+  NCHW alone;
   and the largest difference of the NCHW variant's outputs from NHWC's."""
   x, kernel, g = conv_arrays(spec, rng)
   to_nchw = (lambda a: a.transpose(0, 3, 1, 2), lambda k: k.transpose(3, 2, 0, 1))
@@ -198,9 +199,13 @@ def conv_fns(spec, torch, rng):
   )
   parts = {}
   args = tuple(jnp.asarray(a) for a in (x, kernel, g))
-  for part, fn in jax_conv_parts(spec).items():
-    compiled, _ = compile_jitted(fn, *args)
-    parts[part] = {"jax NHWC": (jitted_call(compiled, *args), compiled)}
+  for name, impl in (
+    ("jax NHWC", jax.lax.conv_general_dilated),
+    ("jax model", model_conv.conv_general_dilated),
+  ):
+    for part, fn in jax_conv_parts(spec, impl).items():
+      compiled, _ = compile_jitted(fn, *args)
+      parts.setdefault(part, {})[name] = (jitted_call(compiled, *args), compiled)
   if torch is not None:
     tx, tk, tg = (
       torch.from_numpy(np.ascontiguousarray(f(a))) for f, a in zip(to_nchw * 2, (x, kernel, g))
