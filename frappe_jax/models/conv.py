@@ -8,11 +8,11 @@ stage; a 1 x 1 stride-2 projection is 4x slower. The one case XLA's kernel wins 
 convolution with few input channels (under 32, e.g. the quickstart's first stages), where the
 slices' matmul is too thin. ``conv_general_dilated`` takes that choice per convolution (static
 shapes) and only when the default backend is the CPU, at trace time (``lax.platform_dependent``
-would defer it to lowering, but its conditional costs a fifth of the encoder's speed on CPU). The slices are rematerialised in the backward pass (``jax.checkpoint``), so memory stays
-that of the plain convolution; the results agree with it to float32 rounding (tests/test_conv.py).
+would defer it to lowering, but its conditional costs a fifth of the encoder's speed on CPU). The
+price is memory: XLA keeps the slices of the large early maps for the backward pass (about 3x
+the encoder's memory at the published widths; ``jax.checkpoint`` does not change that). The
+results agree with XLA's convolution to float32 rounding (tests/test_conv.py).
 """
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +28,6 @@ def _lax_conv(x, kernel, strides, padding, precision):
   )
 
 
-@functools.partial(jax.checkpoint, static_argnums=(2, 3, 4))
 def _slice_conv(x, kernel, strides, padding, precision):
   kh, kw, cin, cout = kernel.shape
   sh, sw = strides
