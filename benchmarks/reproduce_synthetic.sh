@@ -4,7 +4,8 @@
 # cells), size small.
 # Usage: benchmarks/reproduce_synthetic.sh WORKDIR [STEPS] [FUSION_SEEDS] [ABLATION_SEEDS]
 # Prints the wall time of each phase and a final JSON line; the tables land in
-# WORKDIR/{fusion,ablation}.md / .json / _curves.png. The ablation reuses the fusion's FRAPPE runs.
+# WORKDIR/{fusion,ablation}.md / .json / _curves.png. The ablation reuses the fusion's FRAPPE runs;
+# 0 seeds skips a table (the README's pose-budget run: `reproduce_synthetic.sh W 1600 1 0`).
 set -euo pipefail
 W=${1:?usage: $0 WORKDIR [STEPS] [FUSION_SEEDS] [ABLATION_SEEDS]}
 STEPS=${2:-150}
@@ -17,6 +18,7 @@ fi
 echo "phase synth: $(($(date +%s) - t0)) s"
 for spec in "fusion $FUSION_SEEDS" "ablation $ABLATION_SEEDS"; do
   set -- $spec
+  [ "$2" -gt 0 ] || continue
   ts=$(date +%s)
   frappe-jax reproduce "$1" --data "$W/data" --workdir "$W" --size small --steps "$STEPS" \
     --seeds "$2"

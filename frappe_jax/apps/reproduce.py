@@ -445,7 +445,7 @@ def learning_curves(result: dict, b1: dict, path) -> str:
   data = "SYNTHETIC" if result["synthetic"] else "ours"
   fig.suptitle(
     f"{result['title']}: learning curves ({data}, size {result['size']}, "
-    f"{result['seeds']} seeds: mean, band min-max)",
+    + ("1 seed)" if result["seeds"] == 1 else f"{result['seeds']} seeds: mean, band min-max)"),
     fontsize=10,
   )
   return viz.save_png(fig, path)
