@@ -115,6 +115,24 @@ def print_table(headers, rows) -> None:
       print("  ".join("-" * w for w in widths))
 
 
+def print_records(records) -> None:
+  """``print_table`` of dicts sharing their keys: the keys of the first are the headers."""
+  keys = list(records[0])
+  print_table(keys, [[r[k] for k in keys] for r in records])
+
+
+def import_torch():
+  """torch with one intra-op thread per core (raises ``ImportError`` when it is not installed)."""
+  # Passive waiting: torch's OpenMP workers otherwise spin between parallel regions, which on a
+  # machine whose cores other processes share slowed smplx up to 5x here; at these sizes passive
+  # waiting costs nothing on an idle machine. libgomp reads this when torch loads it.
+  os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+  import torch
+
+  torch.set_num_threads(os.cpu_count())
+  return torch
+
+
 def emit_json(benchmark: str, figures: dict) -> None:
   """Print the benchmark's one final JSON line: ``{"benchmark": ..., "machine": ..., **figures}``."""
   # NumPy scalars and arrays (``.tolist()`` gives Python numbers) are accepted as figures.

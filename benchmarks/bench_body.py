@@ -27,7 +27,14 @@ _env.apply_speed_settings()  # before JAX is imported (docs/design.md#speed-sett
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import compile_jitted, emit_json, jitted_call, print_table, time_round_robin
+from _common import (
+  compile_jitted,
+  emit_json,
+  import_torch,
+  jitted_call,
+  print_table,
+  time_round_robin,
+)
 
 from frappe_jax.body import (
   SMPL_PARENTS,
@@ -107,17 +114,12 @@ def write_smpl_pkl(arrays: dict, directory: str) -> str:
 
 def import_smplx():
   """``(torch, smplx)``, or None (with the install hint printed) when either is missing."""
-  # Passive waiting: torch's OpenMP workers otherwise spin between parallel regions, which on a
-  # machine whose cores other processes share slowed smplx up to 5x here; at these sizes passive
-  # waiting costs nothing on an idle machine. libgomp reads this when torch loads it.
-  os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
   try:
+    torch = import_torch()  # first: it sets how torch's threads wait before smplx loads torch
     import smplx
-    import torch
   except ImportError as e:
     print(f"torch/smplx not importable ({e}); skipping the smplx rows. Install: {INSTALL_HINT}")
     return None
-  torch.set_num_threads(os.cpu_count())
   return torch, smplx
 
 

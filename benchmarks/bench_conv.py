@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 from _common import (  # noqa: E402
   compile_jitted,
   emit_json,
+  import_torch,
   jitted_call,
   machine,
   print_table,
@@ -63,17 +64,13 @@ LAYERS = {
 IMPLS = ("jax NHWC", "jax model", "jax NCHW", "jax bf16", "torch NCHW", "torch CL")
 
 
-def import_torch():
-  """torch with one thread per core (None, with a line saying so, when it is not installed)."""
-  # Passive waiting, as bench_body.import_smplx: spinning OpenMP workers slow torch on shared cores.
-  os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+def optional_torch():
+  """``_common.import_torch()``, or None with a line saying so when torch is not installed."""
   try:
-    import torch
+    return import_torch()
   except ImportError as e:
     print(f"SKIP torch columns: torch is not importable ({e}; optional, never a dependency)")
     return None
-  torch.set_num_threads(os.cpu_count())
-  return torch
 
 
 def encoder_setup(config, b, t, frame_shape):
@@ -294,7 +291,7 @@ def main(argv=None):
     "--parts", action="store_true", help="also forward, input grad, kernel grad of each alone"
   )
   args = parser.parse_args(argv)
-  torch = import_torch()
+  torch = optional_torch()
   config, b, t, frame_shape = breakdown_config(quick=False)
   calls = conv_calls(*encoder_setup(config, b, t, frame_shape))
   rng = np.random.default_rng(0)

@@ -21,7 +21,7 @@ _env.apply_speed_settings()
 import jax  # noqa: E402  (after the speed settings, on purpose)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import emit_json, print_table, time_jitted  # noqa: E402
+from _common import emit_json, print_records, time_jitted  # noqa: E402
 
 from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
@@ -107,8 +107,7 @@ def main(argv=None):
     f"batch {b} x {args.window} frames of {FRAME_SHAPE}, features {FEATURE_DIM}, "
     f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})"
   )
-  keys = list(rows[0])
-  print_table(keys, [[r[k] for k in keys] for r in rows])
+  print_records(rows)
   emit_json(
     "bench_model",
     {

@@ -49,7 +49,7 @@ from _common import (  # noqa: E402
   emit_json,
   jitted_call,
   machine,
-  print_table,
+  print_records,
   time_round_robin,  # noqa: E402
 )
 from frappe_jax.configs import quickstart, smoke  # noqa: E402
@@ -375,8 +375,7 @@ def main(argv=None):
       f"{whole['params']:,} parameters, batch {b}x{t} on {shape[0]}x{shape[1]}, "
       f"{args.precision}, median of {args.runs}, load {machine()['load_avg_1min']:.1f}"
     )
-    keys = list(rows[0])
-    print_table(keys, [[r[k] for k in keys] for r in rows])
+    print_records(rows)
     emit_json(
       "bench_train_breakdown",
       {
@@ -418,8 +417,7 @@ def main(argv=None):
     f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
     f"{len(jax.devices())} device(s), median of {args.runs} steps"
   )
-  keys = list(results[0])
-  print_table(keys, [[r[k] for k in keys] for r in results])
+  print_records(results)
   emit_json(
     "bench_train",
     {
