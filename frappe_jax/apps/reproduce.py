@@ -73,6 +73,9 @@ PUBLISHED_FRAPPE = {
   "GTraj": 62.2,  # Table 5's full model
 }
 
+# Table 2's pressure-only row (the fusion table quotes three of its columns).
+PUBLISHED_PRESSURE = dict(zip((*POSE, "GTraj", "GMPJPE"), (90.6, 58.5, 70.2, 32.4, 85.9, 127.6)))
+
 
 @dataclasses.dataclass(frozen=True)
 class Table:
@@ -94,10 +97,7 @@ TABLES = {
     ("pressure_only",),
     _cols("pressure_only", *POSE, "GTraj", "GMPJPE"),
     {
-      "pressure_only": (
-        "ours (paper)",
-        dict(zip((*POSE, "GTraj", "GMPJPE"), (90.6, 58.5, 70.2, 32.4, 85.9, 127.6))),
-      )
+      "pressure_only": ("ours (paper)", PUBLISHED_PRESSURE),
     },
     tuple(("pressure_only", B1, c) for c in (*POSE, "GTraj", "GMPJPE"))
     + tuple(("pressure_only", b, c) for b in (B2, B3) for c in ("MPJPE", "GTraj")),
@@ -111,7 +111,7 @@ TABLES = {
       "image_only": ("VIBE", {"MPJPE": 59.7, "PMPJPE": 40.9, "PVE": 82.9, "Accel": 19.6}),
       "pressure_only": (
         "pressure-only (Table 2)",
-        {"MPJPE": 90.6, "PMPJPE": 70.2, "GTraj": 85.9},
+        {c: PUBLISHED_PRESSURE[c] for c in ("MPJPE", "PMPJPE", "GTraj")},
       ),
       "frappe": ("FRAPPE", PUBLISHED_FRAPPE),
     },
@@ -209,9 +209,9 @@ def reproduce(
   prepared = train.prepare_if_raw(data, workdir, body_model=body_model, out=out)
   request = {"size": size, "steps": next(iter(configs.values()))[2].train.num_steps}
   todo = {}
-  for name, (row, seed, _) in configs.items():
+  for name, (row, seed, config) in configs.items():
     run_dir = os.path.join(workdir, "runs", name)
-    if _finished(run_dir, {**request, "row": row, "seed": seed}):
+    if _finished(run_dir, _run_request(size, config, row, seed)):
       out(f"{name}: finished earlier, reused")
     else:
       todo[name] = (row, size, seed, steps, run_dir, prepared)
@@ -233,6 +233,11 @@ def reproduce(
   _files.atomic_write_bytes(os.path.join(workdir, f"{table}.md"), markdown.encode())
   out(markdown)
   return {**result, "markdown": markdown, "trained": sorted(todo)}
+
+
+def _run_request(size, config, row, seed) -> dict:
+  """What a run's ``result.json`` says it was trained for; a later call reuses it only if equal."""
+  return {"size": size, "steps": config.train.num_steps, "row": row, "seed": seed}
 
 
 def _finished(run_dir, request) -> bool:
@@ -269,7 +274,7 @@ def _train_row(row, size, seed, steps, run_dir, data):
   variables, _ = train.restore_variables(run, "latest")
   reports, _ = train.compare(run, {LABELS[row]: variables}, baselines=("B2",))
   result = {
-    "request": {"size": size, "steps": config.train.num_steps, "row": row, "seed": seed},
+    "request": _run_request(size, config, row, seed),
     "resumed_from": resumed_from,
     "train": dataclasses.asdict(summary),
     "model": reports[LABELS[row]].as_dict(),
