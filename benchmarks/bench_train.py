@@ -90,7 +90,7 @@ def flops_of(compiled) -> float | None:
   return None if not cost or "flops" not in cost else float(cost["flops"])
 
 
-def step_memory_gb(compiled) -> float:
+def step_memory_gb(compiled) -> float | None:
   """What a compiled step holds at once, GB (None where the backend gives no analysis)."""
   mem = compiled.memory_analysis()
   if mem is None:
@@ -381,7 +381,6 @@ def main(argv=None):
       {
         "backend": jax.default_backend(),
         "device": jax.devices()[0].device_kind,
-        "machine": machine(),
         "precision": args.precision,
         "step": whole,
         "parts": rows,

@@ -37,6 +37,7 @@ from bench_body import import_smplx, random_smpl_arrays, write_smpl_pkl  # noqa:
 from bench_train import FEATURES, breakdown_config, compiled_step  # noqa: E402
 
 from frappe_jax.body import load_body_model  # noqa: E402
+from frappe_jax.models import param_counts  # noqa: E402
 
 
 def torch_model(torch, config, frame_shape):
@@ -203,7 +204,7 @@ def main(argv=None):
 
   timed = time_round_robin({"jax": ours, "torch": theirs}, runs=args.runs)
   ratio = timed["torch"]["median_s"] / timed["jax"]["median_s"]
-  params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(holder["state"].params))
+  params = param_counts(holder["state"].params)["total"]
   load = machine()["load_avg_1min"]
   print(
     f"FRAPPE, batch {b}x{t} on {shape[0]}x{shape[1]}, D {config.model.feature_dim}, "
@@ -219,7 +220,6 @@ def main(argv=None):
   emit_json(
     "bench_train_torch",
     {
-      "machine": machine(),
       "batch": f"{b}x{t}",
       "mat": f"{shape[0]}x{shape[1]}",
       "jax": {"params": params, **timed["jax"], "compile_s": info["compile_s"]},
