@@ -57,21 +57,13 @@ def test_values_and_gradients_match_lax(spec):
     np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-5)
 
 
-def test_choice_rule():
+def test_choice_rule(monkeypatch):
   # On this (CPU) backend: slices except for a stride-1 spatial kernel on few channels.
   calls = []
   original = conv._slice_conv
-
-  def counting(*args):
-    calls.append(args[0].shape)
-    return original(*args)
-
-  conv._slice_conv = counting
-  try:
-    for spec in SPECS:
-      _ours(*_arrays(spec), spec[2], spec[3])
-  finally:
-    conv._slice_conv = original
+  monkeypatch.setattr(conv, "_slice_conv", lambda *a: calls.append(a[0].shape) or original(*a))
+  for spec in SPECS:
+    _ours(*_arrays(spec), spec[2], spec[3])
   assert calls == [s[0] for s in SPECS[:-1]]
 
 
