@@ -477,9 +477,6 @@ class FRAPPE(PressureNet):
       else nn.Dense(self.feature_dim)
     )
 
-  def _image(self, image_features, frames, mask):
-    return _image_branch(self, image_features, frames, mask)
-
   def _image_stream(self, x, mask):
     if not self.use_lsam:
       return x
@@ -498,7 +495,7 @@ class FRAPPE(PressureNet):
     mask = jnp.asarray(mask).astype(bool)
     return {
       "pressure": self.pressure_encoder(pressure, mask, train),
-      "image": self._image(image_features, frames, mask),
+      "image": _image_branch(self, image_features, frames, mask),
     }
 
   def decode(self, encoded, mask, *, train: bool = False) -> dict:
