@@ -4,6 +4,7 @@ They are environment variables rather than ``jax.config`` calls so that subproce
 workers, notebook kernels, test workers) inherit them. This module must not import JAX.
 """
 
+import importlib.metadata
 import os
 import sys
 
@@ -20,6 +21,24 @@ import sys
 #   benchmarks/bench_conv.py), and its matmuls about a quarter slower.
 # Turning every YNNPACK fusion off fixes both.
 XLA_WORKAROUND = "--xla_cpu_experimental_ynn_fusion_type="
+# The jaxlib releases known to have that flag (pyproject.toml pins jax to them): XLA aborts the
+# process on an XLA_FLAGS entry it does not know, so outside them the flag is left out.
+WORKAROUND_JAXLIB = ((0, 10), (0, 11))
+
+
+def _jaxlib_version() -> tuple[int, ...] | None:
+  try:
+    release = importlib.metadata.version("jaxlib").split("+")[0]
+  except importlib.metadata.PackageNotFoundError:
+    return None
+  return tuple(int(p) for p in release.split(".")[:3] if p.isdigit())
+
+
+def workaround_supported() -> bool:
+  """Whether the installed jaxlib knows ``XLA_WORKAROUND``'s flag (``WORKAROUND_JAXLIB``)."""
+  version = _jaxlib_version()
+  low, high = WORKAROUND_JAXLIB
+  return version is not None and low <= version < high
 
 
 def cache_dir() -> str:
@@ -34,14 +53,27 @@ def apply_speed_settings() -> bool:
   ``JAX_THREEFRY_PARTITIONABLE=0`` cuts the compile time of RNG-heavy programs (model ``init``)
   about sixfold on CPU; the persistent cache makes a second run of any entry point compile almost
   nothing. ``XLA_FLAGS`` also gets ``XLA_WORKAROUND`` (a correctness and speed fix, see above)
-  appended to whatever the user set, unless it already chooses YNNPACK's fusions. The variables
+  appended to whatever the user set, unless it already chooses YNNPACK's fusions or the installed
+  jaxlib is outside ``WORKAROUND_JAXLIB`` (then a one-line warning says so). The variables
   always reach subprocesses; the running process is affected only when JAX has not been imported
   yet, which the return value says.
   """
   effective = "jax" not in sys.modules
   flags = os.environ.get("XLA_FLAGS", "")
   if "xla_cpu_experimental_ynn_fusion_type" not in flags:
-    os.environ["XLA_FLAGS"] = f"{flags} {XLA_WORKAROUND}".strip()
+    if workaround_supported():
+      os.environ["XLA_FLAGS"] = f"{flags} {XLA_WORKAROUND}".strip()
+    else:
+      installed, low, high = (
+        ".".join(map(str, v)) for v in (_jaxlib_version() or (), *WORKAROUND_JAXLIB)
+      )
+      print(
+        f"frappe_jax: jaxlib {installed or '(not installed)'} is outside the tested range "
+        f"[{low}, {high}), so XLA_FLAGS does not get {XLA_WORKAROUND} (XLA would abort on an "
+        "unknown flag); CPU training may be slower and the README's figures may differ "
+        "(README: Speed settings)",
+        file=sys.stderr,
+      )
   os.environ.setdefault("JAX_THREEFRY_PARTITIONABLE", "0")
   os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")

@@ -29,3 +29,18 @@ def test_long_sum_of_products_reduction_is_correct():
     r, x, y
   )
   np.testing.assert_allclose(np.asarray(got), np.sum((x - y) ** 2, -1), rtol=1e-5, atol=1e-5)
+
+
+def test_workaround_left_out_for_an_untested_jaxlib(monkeypatch, capsys):
+  # XLA aborts on a flag it does not know, so a jaxlib outside the tested range gets no flag and
+  # a warning instead; the tested range gets it.
+  monkeypatch.delenv("XLA_FLAGS", raising=False)
+  monkeypatch.setattr(_env, "_jaxlib_version", lambda: (0, 11, 0))
+  assert not _env.workaround_supported()
+  _env.apply_speed_settings()
+  assert "XLA_FLAGS" not in os.environ
+  assert "jaxlib 0.11.0 is outside the tested range [0.10, 0.11)" in capsys.readouterr().err
+  monkeypatch.setattr(_env, "_jaxlib_version", lambda: (0, 10, 2))
+  _env.apply_speed_settings()
+  assert os.environ["XLA_FLAGS"] == _env.XLA_WORKAROUND
+  assert capsys.readouterr().err == ""
