@@ -21,9 +21,9 @@ import sys
 #   benchmarks/bench_conv.py), and its matmuls about a quarter slower.
 # Turning every YNNPACK fusion off fixes both.
 XLA_WORKAROUND = "--xla_cpu_experimental_ynn_fusion_type="
-# The jaxlib releases known to have that flag (pyproject.toml pins jax to them): XLA aborts the
-# process on an XLA_FLAGS entry it does not know, so outside them the flag is left out.
-WORKAROUND_JAXLIB = ((0, 10), (0, 11))
+# The jaxlib releases known to have that flag (checked: 0.10.1, 0.10.2): XLA aborts the process on
+# an XLA_FLAGS entry it does not know, so for any other release the flag is left out.
+WORKAROUND_JAXLIB = ((0, 10, 1), (0, 11))
 
 
 def _jaxlib_version() -> tuple[int, ...] | None:

@@ -39,7 +39,10 @@ def test_workaround_left_out_for_an_untested_jaxlib(monkeypatch, capsys):
   assert not _env.workaround_supported()
   _env.apply_speed_settings()
   assert "XLA_FLAGS" not in os.environ
-  assert "jaxlib 0.11.0 is outside the tested range [0.10, 0.11)" in capsys.readouterr().err
+  assert "jaxlib 0.11.0 is outside the tested range [0.10.1, 0.11)" in capsys.readouterr().err
+  for version in [(0, 10, 0), None]:
+    monkeypatch.setattr(_env, "_jaxlib_version", lambda v=version: v)
+    assert not _env.workaround_supported()
   monkeypatch.setattr(_env, "_jaxlib_version", lambda: (0, 10, 2))
   _env.apply_speed_settings()
   assert os.environ["XLA_FLAGS"] == _env.XLA_WORKAROUND
