@@ -14,6 +14,8 @@ def test_settings_reach_this_process_and_subprocesses():
   assert os.environ[
     "JAX_COMPILATION_CACHE_DIR"
   ]  # ours (_env.cache_dir()) unless the user chose one
+  # The test extra holds jax to a release that takes the flag.
+  assert _env.workaround_supported()
   assert _env.XLA_WORKAROUND in os.environ["XLA_FLAGS"].split()
   assert not jax.config.jax_threefry_partitionable
   assert _env.apply_speed_settings() is False  # jax is imported: only subprocesses are affected
