@@ -15,7 +15,6 @@ from typing import Any
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -191,8 +190,8 @@ class Run:
     )
 
   def fresh_state(self) -> TrainState:
-    """A step-0 state from ``untrained`` (copied: the step donates its state)."""
-    return create_state(jax.tree.map(jnp.copy, self.untrained), self.optimizer, self.mesh)
+    """A step-0 state from (copies of) ``untrained``."""
+    return create_state(self.untrained, self.optimizer, self.mesh)
 
   def predict(self, variables, split="val") -> SequencePredictions:
     """Stitched per-frame predictions of ``variables`` on every sequence of ``split``."""

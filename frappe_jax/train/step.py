@@ -340,8 +340,9 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
   )
 
 
+@jax.jit
 def tree_finite(tree) -> jax.Array:
-  """Whether every float leaf of ``tree`` is finite everywhere (a bool scalar; jit-safe)."""
+  """Whether every float leaf of ``tree`` is finite everywhere (a bool scalar)."""
   leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
   return (
     jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(True)
@@ -357,17 +358,25 @@ def init_variables(model, example_batch, seed: int) -> dict:
 
 
 def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
-  """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``)."""
-  params = variables["params"]
-  state = TrainState(
-    step=jnp.zeros((), jnp.int32),
-    params=params,
-    batch_stats=variables["batch_stats"],
-    opt_state=optimizer.tx.init(params),
-    plateau=optimizer.plateau.init(params),
-    nonfinite=jnp.zeros((), jnp.int32),
-  )
-  return state if mesh is None else jax.device_put(state, replicated(mesh))
+  """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``).
+
+  The state holds copies of ``variables``, so a step that donates it leaves them intact. It is
+  built by one jitted program: eagerly, every leaf's zeros and copy was a compile of its own.
+  """
+
+  def build(variables):
+    variables = jax.tree.map(jnp.copy, variables)
+    params = variables["params"]
+    return TrainState(
+      step=jnp.zeros((), jnp.int32),
+      params=params,
+      batch_stats=variables["batch_stats"],
+      opt_state=optimizer.tx.init(params),
+      plateau=optimizer.plateau.init(params),
+      nonfinite=jnp.zeros((), jnp.int32),
+    )
+
+  return jax.jit(build, out_shardings=None if mesh is None else replicated(mesh))(variables)
 
 
 def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:
