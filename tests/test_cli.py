@@ -205,6 +205,7 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   assert r.returncode == 2 and "unknown config" in r.stderr
 
 
+@pytest.mark.xdist_group("quickstart_smoke")  # with notebook 03 (tests/test_notebooks.py)
 def test_quickstart_at_smoke_size(tmp_path):
   work = tmp_path / "qs"
   r = _run("quickstart", "--size", "smoke", "--workdir", str(work), cwd=tmp_path)

@@ -90,7 +90,16 @@ def test_notebooks_are_saved_without_outputs():
     assert 'SMOKE = os.environ.get("FRAPPE_NB_SMOKE") == "1"' in first
 
 
-@pytest.mark.parametrize("name", sorted(CHECKS))
+# Notebook 03 runs the smoke quickstart, the very programs test_cli's quickstart test compiles:
+# on one worker, one after the other, the second finds them in the compilation cache (side by
+# side, both compiled them, a minute and a half each on CI's two cores).
+@pytest.mark.parametrize(
+  "name",
+  [
+    pytest.param(n, marks=pytest.mark.xdist_group("quickstart_smoke")) if n.startswith("03") else n
+    for n in sorted(CHECKS)
+  ],
+)
 def test_notebook_runs(name, tmp_path, monkeypatch):
   monkeypatch.setenv("FRAPPE_NB_SMOKE", "1")
   monkeypatch.setenv("MPLBACKEND", "Agg")
