@@ -376,7 +376,9 @@ def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
       nonfinite=jnp.zeros((), jnp.int32),
     )
 
-  return jax.jit(build, out_shardings=None if mesh is None else replicated(mesh))(variables)
+  if mesh is None:
+    return jax.jit(build)(variables)
+  return jax.jit(build, out_shardings=replicated(mesh))(variables)
 
 
 def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:
