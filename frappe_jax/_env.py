@@ -64,11 +64,11 @@ def apply_speed_settings() -> bool:
     if workaround_supported():
       os.environ["XLA_FLAGS"] = f"{flags} {XLA_WORKAROUND}".strip()
     else:
-      installed, low, high = (
-        ".".join(map(str, v)) for v in (_jaxlib_version() or (), *WORKAROUND_JAXLIB)
-      )
+      version = _jaxlib_version()
+      installed = ".".join(map(str, version)) if version else "(not installed)"
+      low, high = (".".join(map(str, v)) for v in WORKAROUND_JAXLIB)
       print(
-        f"frappe_jax: jaxlib {installed or '(not installed)'} is outside the tested range "
+        f"frappe_jax: jaxlib {installed} is outside the tested range "
         f"[{low}, {high}), so XLA_FLAGS does not get {XLA_WORKAROUND} (XLA would abort on an "
         "unknown flag); CPU training may be slower and the README's figures may differ "
         "(README: Speed settings)",

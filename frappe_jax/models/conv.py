@@ -16,7 +16,8 @@ Elsewhere XLA's kernel is faster (stride-1 3 x 3 convolutions on larger maps: 1.
 about even (strided ones on 128 or more channels). ``conv_general_dilated`` takes that choice per
 convolution (static shapes), and only when the default backend is the CPU, at trace time
 (``lax.platform_dependent`` would defer it to lowering, but its conditional costs a fifth of the
-encoder's speed on CPU). The results agree with XLA's convolution to float32 rounding (tests/test_conv.py).
+encoder's speed on CPU). The results agree with XLA's convolution to float32 rounding
+(tests/test_conv.py).
 """
 
 import jax
