@@ -53,8 +53,16 @@ def bench(size, kind, batch, body_model, runs):
   loss_config = {"weights": weights, "rho": "squared", "pose_representation": "chordal"}
 
   def loss(params, batch_stats, batch, key):
+    constants = variables["constants"]
     return train.loss_fn(
-      model, params, batch_stats, batch, key, body_model, loss_config=loss_config
+      model,
+      params,
+      batch_stats,
+      batch,
+      key,
+      body_model,
+      constants=constants,
+      loss_config=loss_config,
     )
 
   grad = jax.value_and_grad(loss, has_aux=True)

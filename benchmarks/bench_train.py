@@ -58,7 +58,7 @@ from frappe_jax.configs._base import base_config  # noqa: E402
 from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.data import pipeline  # noqa: E402
-from frappe_jax.models import batch_inputs, build_model, param_counts  # noqa: E402
+from frappe_jax.models import CONSTANTS, batch_inputs, build_model, param_counts  # noqa: E402
 from frappe_jax.train.step import compute_dtype, loss_config_of, step_keys  # noqa: E402
 
 FEATURES = 256  # the synthetic features' width (frappe_jax.render.encoder)
@@ -230,9 +230,10 @@ def _subtree(tree, path):
   return tree
 
 
-def _part_fn(module, batch_stats, dtype, args, kwargs):
+def _part_fn(module, collections, dtype, args, kwargs):
   """Forward + backward of one module: gradient of the sum of its float outputs with respect to
-  its parameters and array inputs (``args`` / ``kwargs``: shapes, the rest static).
+  its parameters and array inputs (``args`` / ``kwargs``: shapes, the rest static);
+  ``collections``: its other variables (``batch_stats``, ``constants``).
 
   Returns:
     ``(fn, arrays)``: ``fn(params, arrays)`` and random arrays of the inputs' shapes.
@@ -245,7 +246,7 @@ def _part_fn(module, batch_stats, dtype, args, kwargs):
   def fwd(params, arrays):
     it = iter(arrays)
     a, k = treedef.unflatten([next(it) if flag else x for x, flag in zip(leaves, is_array)])
-    variables = {"params": params, "batch_stats": batch_stats}
+    variables = {"params": params, **collections}
     out, _ = train.step._apply(
       module,
       variables,
@@ -273,8 +274,8 @@ def breakdown(config, b, t, frame_shape, body_model, runs, precision):
   parts = {}
   for path, module, args, kwargs in calls:
     params = _subtree(variables["params"], path)
-    stats = _subtree(variables["batch_stats"], path)
-    fn, arrays = _part_fn(module, stats, dtype, args, kwargs)
+    rest = {c: _subtree(variables[c], path) for c in ("batch_stats", CONSTANTS)}
+    fn, arrays = _part_fn(module, rest, dtype, args, kwargs)
     parts["  " * (len(path) - 1) + "/".join(path)] = (fn, (params, arrays))
   options = loss_config_of(config.loss.to_dict())
   weights = options.pop("weights")

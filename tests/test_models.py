@@ -78,7 +78,10 @@ def frappe():
 
   def loss(params, batch_stats, batch, weights, body_model, key):
     config = {"weights": weights, "rho": "squared", "pose_representation": "chordal"}
-    return train.loss_fn(model, params, batch_stats, batch, key, body_model, loss_config=config)
+    constants = variables["constants"]
+    return train.loss_fn(
+      model, params, batch_stats, batch, key, body_model, constants=constants, loss_config=config
+    )
 
   grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
   return model, variables, apply, grad

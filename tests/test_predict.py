@@ -241,6 +241,10 @@ def test_bad_input_is_named_and_nothing_is_half_written(run, tmp_path):
     shutil.copy(work / name, empty / name)
   with pytest.raises(FileNotFoundError, match="holds no complete checkpoint"):
     predict.predict(empty, data, out, **QUIET)
+  old = json.loads((empty / "run.json").read_text()) | {"version": 1}
+  (empty / "run.json").write_text(json.dumps(old))
+  with pytest.raises(ValueError, match=r"'version' must be 2, got 1: .* cannot restore; retrain"):
+    predict.load_trained(empty)
   (empty / "run.json").unlink()
   with pytest.raises(FileNotFoundError, match=r"holds no run\.json"):
     predict.load_trained(empty)

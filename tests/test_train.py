@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from frappe_jax import body, mat, train
+from frappe_jax import body, mat, models, train
 from frappe_jax._log import read_log
 from frappe_jax.data import pipeline
 from frappe_jax.train import checkpoints
@@ -92,6 +92,37 @@ def test_steps_on_a_fixed_batch_lower_the_loss(run):
   total = sum(weights[t] * float(m[f"loss/{t}"]) for t in weights)
   assert float(m["loss"]) == pytest.approx(total, rel=1e-5)
   assert float(m["lr"]) == pytest.approx(run.config.optim.learning_rate)
+
+
+def test_the_initial_pose_is_an_input_of_the_step(run):
+  """Another dataset's mean pose makes the same program (one compile serves both); the step reads
+  the pose from the state and never changes it."""
+  batch, key = _batch(run), jax.random.key(0)
+  other = run.config.model.copy_and_resolve_references()
+  moved = np.asarray(other.init_transl, np.float32) + np.float32([0.5, 0.0, 0.0])
+  other.init_transl = tuple(float(x) for x in moved)
+  step = train.make_train_step(models.build_model(other), run.optimizer, run.config.loss, run.mesh)
+  state = run.fresh_state()
+  lowered = step.lower(state, batch, key, run.body_model).as_text()
+  assert lowered == run.train_step.lower(state, batch, key, run.body_model).as_text()
+
+  start = state.constants["regressor"]
+  np.testing.assert_allclose(start["init_transl"], run.config.model.init_transl, rtol=1e-6)
+  np.testing.assert_allclose(start["init_pose6d"], run.config.model.init_pose6d, rtol=1e-6)
+  _, m = step(run.fresh_state(), batch, key, run.body_model)
+  shifted = {**state.constants, "regressor": {**start, "init_transl": jnp.asarray(moved)}}
+  after, m_shifted = step(state.replace(constants=shifted), batch, key, run.body_model)
+  # 0.5 m along x over the 3 translation values: about 0.5**2 / 3 more squared error.
+  assert float(m_shifted["loss/trans"]) > float(m["loss/trans"]) + 0.06
+  np.testing.assert_array_equal(after.constants["regressor"]["init_transl"], moved)
+
+  # init, too, is compiled at the fallback starting point; the model's own is put in after it.
+  variables = train.init_variables(run.model, batch, 0)
+  keys = dict(zip(("params", "dropout"), jax.random.split(jax.random.key(0))))
+  one = {k: np.asarray(v)[:1] for k, v in models.batch_inputs(run.model, batch).items()}
+  plain = jax.jit(run.model.init)(keys, **one)
+  assert jax.tree.structure(variables) == jax.tree.structure(plain)
+  assert _leaves_equal(variables, plain)
 
 
 def test_same_seed_same_run_other_seed_other_run(run, dataset, tmp_path):

@@ -42,6 +42,7 @@ for n in (1, 8):
   sharded = train.shard_batch(batch, mesh)
   grad = jax.jit(jax.grad(lambda p: train.loss_fn(model, p, variables["batch_stats"], sharded,
                                                   jax.random.key(2), body_model,
+                                                  constants=variables["constants"],
                                                   loss_config=loss_config)[0]))
   grads = [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(jax.device_get(grad(
     jax.device_put(variables["params"], replicated(mesh)))))]

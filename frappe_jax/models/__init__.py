@@ -19,14 +19,16 @@ from .nets import (
   fallback_init,
   load_mean_pose,
   model_config,
+  model_variables,
   param_counts,
   param_table,
 )
-from .regressor import Regressor
+from .regressor import CONSTANTS, Regressor
 from .temporal import TemporalEncoder, TorchGRUCell
 from .torch_import import encoder_from_torchvision, import_torch_state_dict, torch_layout
 
 __all__ = [
+  "CONSTANTS",
   "FCAM",
   "FRAPPE",
   "ImageNet",
@@ -46,6 +48,7 @@ __all__ = [
   "import_torch_state_dict",
   "load_mean_pose",
   "model_config",
+  "model_variables",
   "param_counts",
   "param_table",
   "torch_layout",

@@ -34,7 +34,7 @@ from frappe_jax.render import encoder
 
 from .attention import ATTENTION_AXES, FCAM, FFN_ACTIVATIONS, LSAM, attend
 from .encoders import PressureEncoder
-from .regressor import ACTIVATIONS, NUM_BETAS, NUM_JOINTS, Regressor
+from .regressor import ACTIVATIONS, CONSTANTS, NUM_BETAS, NUM_JOINTS, Regressor
 from .temporal import TemporalEncoder
 
 KINDS = ("pressure", "image", "frappe")
@@ -147,7 +147,9 @@ def model_config(
   - ``init_pose6d`` ``(24, 6)`` / ``init_transl`` ``(3,)``: the regressor's starting point as
     nested tuples (None: ``fallback_init``; a run fills them with the training-set mean pose);
     ``init_betas`` ``(10,)`` (None: zeros, the mean shape), read with ``estimate_shape`` only.
-    ``import_torch_state_dict`` fills all three from a release checkpoint's buffers.
+    ``import_torch_state_dict`` fills all three from a release checkpoint's buffers. ``init``
+    copies them into the ``"constants"`` variables the regressor reads, so they are inputs of
+    the compiled steps, not constants in them: one compiled step serves every dataset.
   """
   if size not in SIZES:
     raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
@@ -241,6 +243,16 @@ def build_model(config) -> nn.Module:
   return cls(**{name: values[name] for name in names})
 
 
+def model_variables(variables) -> dict:
+  """The collections of a ``model.init`` result (or of its shapes) that a run keeps:
+  ``{"params", "batch_stats", "constants"}``, ``batch_stats`` empty without BatchNorm."""
+  return {
+    "params": variables["params"],
+    "batch_stats": variables.get("batch_stats", {}),
+    CONSTANTS: variables[CONSTANTS],
+  }
+
+
 def _outputs(pose6d, transl, betas):
   out = {"pose6d": pose6d, "rotmat": body.rot6d_to_matrix(pose6d), "transl": transl}
   return out if betas is None else {**out, "betas": betas}
@@ -316,7 +328,20 @@ class PressureNet(nn.Module):
         self.self_attention = nn.MultiHeadDotProductAttention(num_heads=self.num_heads)
     self.regressor = self._regressor()
 
-  def _regressor(self) -> Regressor:
+  def constants(self) -> dict:
+    """The ``"constants"`` collection ``init`` makes (the regressor's starting point) as NumPy
+    float32 arrays, without initialising anything (the model need not be bound)."""
+    return {"regressor": self._regressor(parent=None).starting_point()}
+
+  def at_fallback_start(self) -> nn.Module:
+    """This model with the fallback starting point (``fallback_init``): the same parameters from
+    the same key, and one ``init`` program for every starting point (``train.init_variables``
+    compiles this one's and puts ``constants()`` in afterwards)."""
+    pose, transl = fallback_init()
+    zeros = _as_tuple(np.zeros(NUM_BETAS))
+    return self.clone(init_pose6d=_as_tuple(pose), init_transl=_as_tuple(transl), init_betas=zeros)
+
+  def _regressor(self, **kwargs) -> Regressor:
     return Regressor(
       self.init_pose6d,
       self.init_transl,
@@ -326,6 +351,7 @@ class PressureNet(nn.Module):
       self.regressor_activation,
       self.estimate_shape,
       self.init_betas,
+      **kwargs,
     )
 
   def _lsam(self, self_attend: bool) -> LSAM:

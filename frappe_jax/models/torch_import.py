@@ -39,14 +39,15 @@ from flax import traverse_util
 from frappe_jax._pickle import load_pth
 from frappe_jax._torch import LEAF_NAMES, quote_keys, state_dict_of
 
-from .nets import _check, abstract_variables
-from .regressor import NUM_BETAS, NUM_JOINTS
+from .nets import _check, abstract_variables, model_variables
+from .regressor import CONSTANTS
 
 WRAPPERS = ("model_state_dict", "state_dict", "model")  # the release's train script: the first
+# The regressor's constants (``CONSTANTS``) <- the release's buffers, each of torch shape (1, n).
 REGRESSOR_BUFFERS = {
-  "init_pose": ("init_pose6d", (1, NUM_JOINTS * 6)),
-  "init_shape": ("init_betas", (1, NUM_BETAS)),
-  "init_trans": ("init_transl", (1, 3)),
+  "init_pose6d": "init_pose",
+  "init_betas": "init_shape",
+  "init_transl": "init_trans",
 }
 _TOP = {
   "pressure_encoder": "resnet",
@@ -105,7 +106,10 @@ def _torch_entries(config) -> dict[str, tuple[tuple[int, ...], list]]:
 
   for path, leaf in flat.items():
     module = path[1:-1]
-    if module[:-1] in attention:
+    if path[0] == CONSTANTS:
+      key = f"regressor.{REGRESSOR_BUFFERS[path[-1]]}"
+      add(key, (1, leaf.size), path, lambda x, shape=leaf.shape: x.reshape(shape))
+    elif module[:-1] in attention:
       _attention_entry(add, path, leaf.shape)
     elif len(module) > 2 and re.fullmatch(r"gru_l\d+(_reverse)?", module[-2]):
       # TorchGRUCell ``gru_l<l>[_reverse]/{ih, hh}`` -> ``gru.{weight, bias}_{ih, hh}_l<l>[...]``.
@@ -203,13 +207,7 @@ def _check_keys(have, need, source, what) -> None:
 
 def torch_layout(config) -> dict[str, tuple[int, ...]]:
   """The torch state dict ``build_model(config)`` imports: ``{key: shape}``, buffers included."""
-  layout = {k: shape for k, (shape, _) in _torch_entries(config).items()}
-  layout.update({f"regressor.{k}": shape for k, (_, shape) in _buffers(config).items()})
-  return layout
-
-
-def _buffers(config) -> dict:
-  return {k: v for k, v in REGRESSOR_BUFFERS.items() if k != "init_shape" or config.estimate_shape}
+  return {k: shape for k, (shape, _) in _torch_entries(config).items()}
 
 
 def import_torch_state_dict(
@@ -228,7 +226,8 @@ def import_torch_state_dict(
   Returns:
     ``(config, variables)``: a copy of ``model_config`` with the regressor's initial pose,
     translation (and, with ``estimate_shape``, shape) from the buffers ``regressor.init_pose`` /
-    ``init_trans`` / ``init_shape``, and ``{"params", "batch_stats"}`` float32 arrays, so that
+    ``init_trans`` / ``init_shape``, and ``{"params", "batch_stats", "constants"}`` float32
+    arrays (the constants hold the same starting point), so that
     ``build_model(config).apply(variables, pressure, mask, image_features=..., train=False)``
     gives the release's eval-mode outputs (with ``attention_axis="windows"`` on the same batch).
 
@@ -247,20 +246,15 @@ def import_torch_state_dict(
   obj, source = _load(path_or_mapping)
   state = _state_dict(obj, source)
   entries = _torch_entries(model_config)
-  buffers = {f"regressor.{k}": v for k, v in _buffers(model_config).items()}
   what = f"the release's {model_config.kind} network at D={model_config.feature_dim}"
-  _check_keys(state, [*entries, *buffers], source, what)
+  _check_keys(state, list(entries), source, what)
   flat = _fill(state, entries, source, what)
   config = copy.deepcopy(model_config)
-  for key, (field, shape) in buffers.items():
-    value = state[key]
-    if value.shape != shape:
-      raise ValueError(f"{source}: {key!r} has shape {value.shape}, {what} expects {shape}")
-    value = np.asarray(value, np.float64).reshape(-1)
-    config[field] = _nested(value.reshape(NUM_JOINTS, 6) if field == "init_pose6d" else value)
+  for path, value in flat.items():
+    if path[0] == CONSTANTS:  # the config says what the run starts from, as a stored run's does
+      config[path[-1]] = _nested(np.asarray(value, np.float64))
   _check(config)
-  variables = traverse_util.unflatten_dict(flat)
-  return config, {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+  return config, model_variables(traverse_util.unflatten_dict(flat))
 
 
 def _nested(x):
@@ -283,7 +277,7 @@ def encoder_from_torchvision(variables, path_or_mapping, *, where="model.encoder
   file's must be the encoder's: 64 for ResNet-18).
 
   Args:
-    variables: ``{"params", "batch_stats"}`` of a model with a ``pressure_encoder``.
+    variables: ``{"params", "batch_stats", "constants"}`` of a model with a ``pressure_encoder``.
     path_or_mapping: the torchvision ``resnet18-*.pth`` (read without torch) or its state dict.
     where: the name of the setting in errors.
 
@@ -311,8 +305,6 @@ def encoder_from_torchvision(variables, path_or_mapping, *, where="model.encoder
   kept = {k: v for k, v in state.items() if not k.startswith(TORCHVISION_FRESH)}
   _check_keys(kept, list(entries), source, "a torchvision ResNet-18 of this encoder's width")
   flat = _fill(kept, entries, source, "the pressure encoder")
-  out = traverse_util.flatten_dict(
-    {"params": variables["params"], "batch_stats": variables["batch_stats"]}
-  )
+  out = traverse_util.flatten_dict(dict(variables))
   out.update(flat)
   return traverse_util.unflatten_dict(out)

@@ -11,7 +11,7 @@ import ml_collections
 import numpy as np
 
 from frappe_jax import body, mat, train
-from frappe_jax.models import batch_inputs, build_model
+from frappe_jax.models import batch_inputs, build_model, model_variables
 from frappe_jax.train import runinfo
 from frappe_jax.train.step import replicated
 
@@ -25,7 +25,7 @@ class Trained:
     config: its ``config.json`` (the model section holds the initial pose it was trained from).
     info: its ``run.json`` (``geometry`` as a ``MatGeometry``, ``body_model``, ``image``).
     model: the Flax module.
-    variables: ``{"params", "batch_stats"}`` of the chosen checkpoint (replicated on ``mesh``).
+    variables: ``{"params", "batch_stats", "constants"}`` of the chosen checkpoint (replicated on ``mesh``).
     step: that checkpoint's step.
     body_model: the run's body model (checked against ``run.json``).
     mesh: the one-axis data mesh over every device.
@@ -97,7 +97,7 @@ def _restore(trained: Trained, checkpoint) -> tuple[dict, int]:
   inputs = trained.example_inputs()
   keys = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
   shapes = jax.eval_shape(lambda: model.init(keys, **batch_inputs(model, inputs)))
-  variables = {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}
+  variables = model_variables(shapes)
   optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
   state = jax.eval_shape(lambda v: train.create_state(v, optimizer), variables)
   sharding = replicated(trained.mesh)

@@ -27,6 +27,7 @@ from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers
 
 from frappe_jax import _files
+from frappe_jax.models import CONSTANTS
 
 from .step import TrainState
 
@@ -323,7 +324,7 @@ def restore_variables(run, checkpoint="best", out=print) -> tuple[dict, int]:
   best, the next newest), saying so through ``out``; a damaged step number is an error.
 
   Returns:
-    ``({"params", "batch_stats"}, step)``.
+    ``({"params", "batch_stats", "constants"}, step)``.
   """
   with open_checkpoints(run, out) as checkpoints:
     state, step = checkpoints.restore(checkpoints.candidates(checkpoint), abstract_state(run))
@@ -332,4 +333,4 @@ def restore_variables(run, checkpoint="best", out=print) -> tuple[dict, int]:
 
 def variables_of(state: TrainState) -> dict:
   """The model variables of a state (what ``model.apply`` takes)."""
-  return {"params": state.params, "batch_stats": state.batch_stats}
+  return {"params": state.params, "batch_stats": state.batch_stats, CONSTANTS: state.constants}

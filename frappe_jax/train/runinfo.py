@@ -19,7 +19,9 @@ from frappe_jax import _files, body, mat
 
 RUN_FILE = "run.json"
 FORMAT = "frappe_run"
-VERSION = 1
+# 2: a checkpoint's state holds the regressor's starting point (``TrainState.constants``), so
+# version 1's checkpoints do not restore into this version's state.
+VERSION = 2
 IMAGE_INPUTS = ("image_features", "frames")
 
 
@@ -69,7 +71,11 @@ def load_run_info(workdir, *, required=False) -> dict | None:
   if not isinstance(info, dict) or info.get("format") != FORMAT:
     raise ValueError(f"{path}: field 'format' must be {FORMAT!r}")
   if info.get("version") != VERSION:
-    raise ValueError(f"{path}: field 'version' must be {VERSION}, got {info.get('version')!r}")
+    raise ValueError(
+      f"{path}: field 'version' must be {VERSION}, got {info.get('version')!r}: the run was "
+      "trained by a frappe-jax whose checkpoints this one cannot restore; retrain it, or "
+      "evaluate it with the version that trained it"
+    )
   try:
     info["geometry"] = mat.get_geometry(info.get("geometry"))
   except (TypeError, ValueError) as e:

@@ -13,7 +13,7 @@ from flax import struct
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
 from frappe_jax import losses
-from frappe_jax.models import batch_inputs
+from frappe_jax.models import CONSTANTS, batch_inputs, model_variables
 
 LOSS_FIELDS = ("theta", "transl", "contact", "betas", "cam_R", "mask")
 LOSS_OPTIONS = ("rho", "pose_representation", "betas")  # config.loss fields total_loss takes
@@ -33,6 +33,8 @@ class TrainState:
     step: int32 scalar, steps taken (skipped non-finite ones included).
     params: the model's parameters.
     batch_stats: BatchNorm running statistics.
+    constants: the regressor's starting point (``models.CONSTANTS``: the dataset's mean pose and
+      translation), an input of the step rather than a constant compiled into it; never changed.
     opt_state: the optax state of ``Optimizer.tx``.
     plateau: ``optax.contrib`` reduce-on-plateau state (its ``scale`` multiplies the learning
       rate; fed a validation loss once per evaluation or per epoch, ``optim.plateau_every``).
@@ -42,6 +44,7 @@ class TrainState:
   step: jax.Array
   params: Any
   batch_stats: Any
+  constants: Any
   opt_state: Any
   plateau: Any
   nonfinite: jax.Array
@@ -161,6 +164,7 @@ def loss_fn(
   rng,
   body_model,
   *,
+  constants,
   loss_config,
   train: bool = True,
   precision: str = "float32",
@@ -170,6 +174,7 @@ def loss_fn(
   Args:
     model: ``PressureNet``, ``ImageNet`` or ``FRAPPE``.
     params, batch_stats: the model's variables.
+    constants: its ``models.CONSTANTS`` collection (not differentiated).
     batch: a docs/data.md#the-batch batch (pressure stays uint8: the model scales it).
     rng: the dropout key (unused when ``train`` is False).
     body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
@@ -180,7 +185,7 @@ def loss_fn(
   Returns:
     ``(total, (terms, new_batch_stats, pred))``.
   """
-  variables = {"params": params, "batch_stats": batch_stats}
+  variables = {"params": params, "batch_stats": batch_stats, CONSTANTS: constants}
   inputs = batch_inputs(model, batch)
   dtype = compute_dtype(precision)
   if train:
@@ -284,6 +289,7 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
       batch,
       key,
       body_model,
+      constants=state.constants,
       loss_config=loss_config,
       precision=precision,
     )
@@ -350,11 +356,18 @@ def tree_finite(tree) -> jax.Array:
 
 
 def init_variables(model, example_batch, seed: int) -> dict:
-  """``model.init`` (jitted) on one window of ``example_batch`` with ``jax.random.key(seed)``."""
+  """``model.init`` (jitted) on one window of ``example_batch`` with ``jax.random.key(seed)``:
+  ``{"params", "batch_stats", "constants"}`` (``batch_stats`` empty without BatchNorm).
+
+  No parameter depends on the regressor's starting point, so the program initialises the model
+  at the fallback one and the model's own (``model.constants()``) is put in afterwards: one
+  compiled ``init`` serves every dataset's mean pose, as one train step does.
+  """
   one = {k: np.asarray(v)[:1] for k, v in batch_inputs(model, example_batch).items()}
   params_key, dropout_key = jax.random.split(jax.random.key(seed))
-  variables = jax.jit(model.init)({"params": params_key, "dropout": dropout_key}, **one)
-  return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+  init = jax.jit(model.at_fallback_start().init)
+  variables = model_variables(init({"params": params_key, "dropout": dropout_key}, **one))
+  return {**variables, CONSTANTS: jax.tree.map(jnp.asarray, model.constants())}
 
 
 def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
@@ -371,6 +384,7 @@ def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
       step=jnp.zeros((), jnp.int32),
       params=params,
       batch_stats=variables["batch_stats"],
+      constants=variables[CONSTANTS],
       opt_state=optimizer.tx.init(params),
       plateau=optimizer.plateau.init(params),
       nonfinite=jnp.zeros((), jnp.int32),

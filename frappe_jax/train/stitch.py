@@ -16,6 +16,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec
 
 from frappe_jax.data import pipeline
+from frappe_jax.models import CONSTANTS
 
 from .step import DATA_AXIS, data_mesh, loss_config_of, loss_fn, replicated, shard_global_batch
 
@@ -92,6 +93,7 @@ def make_eval_step(model, loss_config, mesh=None):
       batch,
       None,
       body_model,
+      constants=variables[CONSTANTS],
       loss_config=loss_config,
       train=False,
     )
