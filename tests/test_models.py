@@ -347,6 +347,29 @@ def test_frames_go_through_the_frozen_encoder():
   assert params["image_proj"]["kernel"].shape == (256, TINY["feature_dim"])  # the encoder's F
 
 
+def test_init_variables_start_the_regressor_where_the_config_says():
+  """``train.init_variables`` compiles ``init`` at the fallback starting point (one program for
+  every dataset's mean pose) and puts the model's own in: the variables of the model's ``init``."""
+  betas = tuple(float(x) for x in np.linspace(-1.0, 1.0, 10))
+  transl = (0.1, -0.2, 0.8)
+  config = _tiny("image", init_transl=transl, estimate_shape=True, init_betas=betas)
+  model, batch = build_model(config), _batch()
+  variables = train.init_variables(model, batch, 3)
+  keys = dict(zip(("params", "dropout"), jax.random.split(jax.random.key(3))))
+  one = {k: np.asarray(v)[:1] for k, v in batch_inputs(model, batch).items()}
+  plain = jax.jit(model.init)(keys, **one)
+  assert set(plain) == {"params", "constants"} and variables["batch_stats"] == {}
+  for c in plain:
+    assert jax.tree.structure(variables[c]) == jax.tree.structure(plain[c]), c
+    for a, b in zip(jax.tree.leaves(variables[c]), jax.tree.leaves(plain[c])):
+      np.testing.assert_array_equal(a, b, err_msg=c)
+  start = variables["constants"]["regressor"]
+  np.testing.assert_array_equal(start["init_transl"], np.float32(transl))
+  np.testing.assert_array_equal(start["init_betas"], np.float32(betas))
+  pose, _ = fallback_init()
+  np.testing.assert_allclose(start["init_pose6d"], pose, rtol=1e-6)
+
+
 def test_image_only_model_has_no_pressure_path_and_ignores_pressure():
   """ImageNet = FRAPPE's image branch, its LSAM and the regressor: hand count from FRAPPE's blocks;
   its outputs do not change with the pressure (which ``batch_inputs`` does not even pass)."""

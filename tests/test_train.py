@@ -116,14 +116,6 @@ def test_the_initial_pose_is_an_input_of_the_step(run):
   assert float(m_shifted["loss/trans"]) > float(m["loss/trans"]) + 0.06
   np.testing.assert_array_equal(after.constants["regressor"]["init_transl"], moved)
 
-  # init, too, is compiled at the fallback starting point; the model's own is put in after it.
-  variables = train.init_variables(run.model, batch, 0)
-  keys = dict(zip(("params", "dropout"), jax.random.split(jax.random.key(0))))
-  one = {k: np.asarray(v)[:1] for k, v in models.batch_inputs(run.model, batch).items()}
-  plain = jax.jit(run.model.init)(keys, **one)
-  assert jax.tree.structure(variables) == jax.tree.structure(plain)
-  assert _leaves_equal(variables, plain)
-
 
 def test_same_seed_same_run_other_seed_other_run(run, dataset, tmp_path):
   batch = _batch(run)
