@@ -19,10 +19,11 @@ class Regressor(nn.Module):
   ``fc1 -> activation -> dropout -> fc2 -> activation -> dropout`` and adds the decoded updates to
   the pose, shape and translation, starting from the ``"constants"`` variables ``init_pose6d`` /
   ``init_transl`` (/ ``init_betas`` with ``estimate_shape``): not parameters, and not trained;
-  ``init`` fills them from the attributes of the same names. The decoders of pose and shape start near zero (Xavier-uniform with
-  gain 0.01, as VIBE), so an untrained network predicts the initial pose. By default shape is
-  neither an input nor an output: it is fixed per subject (docs/design.md#regressor);
-  ``estimate_shape`` adds it (the release's ``decshape``) and the predicted betas are returned.
+  ``init`` fills them from the attributes of the same names. The decoders of pose and shape
+  start near zero (Xavier-uniform with gain 0.01, as VIBE), so an untrained network predicts the
+  initial pose. By default shape is neither an input nor an output: it is fixed per subject
+  (docs/design.md#regressor); ``estimate_shape`` adds it (the release's ``decshape``) and the
+  predicted betas are returned.
 
   Attributes:
     init_pose6d: ``(24, 6)`` nested tuple, the initial per-joint 6D rotation (interleaved layout),
