@@ -34,7 +34,7 @@ from frappe_jax.render import encoder
 
 from .attention import ATTENTION_AXES, FCAM, FFN_ACTIVATIONS, LSAM, attend
 from .encoders import PressureEncoder
-from .regressor import ACTIVATIONS, CONSTANTS, NUM_BETAS, NUM_JOINTS, Regressor
+from .regressor import ACTIVATIONS, CONSTANTS, NUM_BETAS, NUM_JOINTS, START_SHAPES, Regressor
 from .temporal import TemporalEncoder
 
 KINDS = ("pressure", "image", "frappe")
@@ -214,11 +214,7 @@ def _check(config) -> None:
     )
   if d % config.num_heads:
     raise ValueError(f"model.feature_dim ({d}) must divide by num_heads ({config.num_heads})")
-  for field, shape in (
-    ("init_pose6d", (NUM_JOINTS, 6)),
-    ("init_transl", (3,)),
-    ("init_betas", (NUM_BETAS,)),
-  ):
+  for field, shape in START_SHAPES.items():
     if config[field] is not None and np.shape(config[field]) != shape:
       raise ValueError(f"model.{field} must be {shape}, got {np.shape(config[field])}")
 

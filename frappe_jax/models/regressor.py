@@ -9,6 +9,8 @@ NUM_BETAS = 10
 # The variable collection of the starting point: inputs of the compiled programs, not constants
 # baked into them (two datasets' mean poses share one compiled train step), and never trained.
 CONSTANTS = "constants"
+# The starting point's fields (model config, module attributes, CONSTANTS variables): shapes.
+START_SHAPES = {"init_pose6d": (NUM_JOINTS, 6), "init_transl": (3,), "init_betas": (NUM_BETAS,)}
 ACTIVATIONS = {None: lambda x: x, "relu": nn.relu}
 
 
@@ -49,7 +51,7 @@ class Regressor(nn.Module):
   def starting_point(self) -> dict:
     """``{name: float32 array}``: the values ``init`` gives the ``"constants"`` variables, from the
     attributes (``init_betas`` with ``estimate_shape`` only)."""
-    names = ("init_pose6d", "init_transl") + (("init_betas",) if self.estimate_shape else ())
+    names = [name for name in START_SHAPES if name != "init_betas" or self.estimate_shape]
     return {name: np.asarray(getattr(self, name), np.float32) for name in names}
 
   @nn.compact
@@ -58,13 +60,12 @@ class Regressor(nn.Module):
 
     ``betas`` is ``(..., 10)`` with ``estimate_shape``, else None.
     """
-    shapes = {"init_pose6d": (NUM_JOINTS, 6), "init_transl": (3,), "init_betas": (NUM_BETAS,)}
     start = {}
     for name, value in self.starting_point().items():
       value = self.variable(CONSTANTS, name, lambda value=value: jnp.asarray(value)).value
-      if value.shape != shapes[name]:
+      if value.shape != START_SHAPES[name]:
         raise ValueError(
-          f"the regressor's {name} must have shape {shapes[name]}, got {value.shape}"
+          f"the regressor's {name} must have shape {START_SHAPES[name]}, got {value.shape}"
         )
       start[name] = value.astype(features.dtype)
     if self.activation not in ACTIVATIONS:

@@ -25,7 +25,8 @@ class Trained:
     config: its ``config.json`` (the model section holds the initial pose it was trained from).
     info: its ``run.json`` (``geometry`` as a ``MatGeometry``, ``body_model``, ``image``).
     model: the Flax module.
-    variables: ``{"params", "batch_stats", "constants"}`` of the chosen checkpoint (replicated on ``mesh``).
+    variables: ``{"params", "batch_stats", "constants"}`` of the chosen checkpoint (replicated
+      on ``mesh``).
     step: that checkpoint's step.
     body_model: the run's body model (checked against ``run.json``).
     mesh: the one-axis data mesh over every device.
