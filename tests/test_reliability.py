@@ -365,6 +365,50 @@ def test_changing_best_metric_on_resume_is_refused(trained, tiny_dataset, tmp_pa
   assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["2", "4"]
 
 
+def test_resuming_from_an_edited_config_json_is_refused(trained, tmp_path, capsys):
+  # Issue 28, attack 1: the file is edited, not --set; the resume reads the edited file back.
+  workdir = _copy(trained, tmp_path)
+  path = workdir / "config.json"
+  before = path.read_bytes()
+  edited = json.loads(before)
+  edited["train"]["best_metric"] = "val/mpjpe"
+  edited["train"]["num_steps"] = 6
+  path.write_text(json.dumps(edited, indent=2))
+  code, _, err = _cli(capsys, "train", "--workdir", workdir, "--resume")
+  assert code == 2, err
+  assert "config.json was edited after the run started" in err
+  assert "(train.best_metric, train.num_steps differ from the config recorded in run.json" in err
+  assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["2", "4"]
+  assert path.read_text() == json.dumps(edited, indent=2)  # nothing rewritten
+  # Restored, it resumes; --set changes what may change, and run.json records the new config.
+  path.write_bytes(before)
+  code, out, err = _cli(
+    capsys, "train", "--workdir", workdir, "--resume", "--set", "train.num_steps=6"
+  )
+  assert code == 0, err
+  assert json.loads((workdir / "run.json").read_text())["config"]["train"]["num_steps"] == 6
+
+
+def test_retention_keeps_checkpoints_it_cannot_rank(tmp_path):
+  # Checkpoints ranked by one metric, then opened by another (an edited best_metric, or runs of an
+  # earlier version that recorded only the ranking metric): retention keeps what it cannot rank.
+  state = {"w": np.zeros(3, np.float32)}
+  workdir = tmp_path / "w"
+  with ckpt.Checkpoints(workdir, "val/a", keep_best=2) as c:
+    c.save(1, state, metrics={"val/a": 5.0})  # as an earlier version recorded: this metric only
+    c.save(2, state, metrics={"val/a": 3.0})
+    assert c.steps() == [1, 2] and c.best_step() == 2
+  with ckpt.Checkpoints(workdir, "val/b", keep_best=1) as c:
+    c.save(3, state, metrics={"val/a": 9.0, "val/b": 7.0, "val/loss": float("nan")})
+    c.save(4, state)  # not evaluated: the latest, then prunable
+    c.save(5, state, metrics={"val/a": 1.0, "val/b": 8.0})
+    # 1 and 2 lack val/b: kept; 3 is the best by val/b; 4 was never evaluated: pruned.
+    assert c.steps() == [1, 2, 3, 5] and c.best_step() == 3
+    assert c.candidates("best")[0] == 3
+  with ckpt.Checkpoints(workdir, "val/a", keep_best=1) as c:
+    assert c.best_step() == 5  # every finite eval value is kept with its checkpoint
+
+
 def test_cli_names_the_bad_argument(trained, tmp_path, capsys):
   code, _, err = _cli(
     capsys, "train", "--config", "smoke", "--workdir", tmp_path, "--set", "model=3"

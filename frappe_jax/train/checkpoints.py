@@ -15,6 +15,7 @@ whose checkpoints has a manifest (written before manifests existed) is read unch
 import hashlib
 import json
 import math
+import numbers
 import os
 import re
 import shutil
@@ -68,6 +69,7 @@ class Checkpoints:
         [
           checkpoint_managers.LatestN(n=1),
           checkpoint_managers.BestN(get_metric_fn=self._rank, reverse=True, n=keep_best),
+          _KeepUnranked(self._unranked),
         ]
       ),
     )
@@ -86,9 +88,17 @@ class Checkpoints:
       self.set_aside(damaged)
       self._manager = manager()
 
+  def _unranked(self, metrics) -> bool:
+    """Whether a checkpoint was evaluated but not on ``best_metric`` (saved while another metric
+    ranked the run, or before every metric was recorded): nothing says it is worse, so it stays."""
+    metrics = metrics or {}
+    return self.best_metric not in metrics and any(_finite(v) for v in metrics.values())
+
   def _rank(self, metrics) -> float:
+    # Unevaluated (only an infinite best_metric recorded), non-finite and unranked checkpoints
+    # sort last: none of them is "best".
     value = (metrics or {}).get(self.best_metric)
-    return math.inf if value is None or not math.isfinite(value) else value
+    return value if _finite(value) else math.inf
 
   def __enter__(self):
     return self
@@ -109,17 +119,18 @@ class Checkpoints:
   def best_step(self) -> int | None:
     return self._manager.best_step()
 
-  def save(self, step: int, state: TrainState, iterator=None, value=None) -> None:
-    """Save ``state`` (and ``iterator``'s position, when given) as ``step``, ranked by ``value``
-    (the eval-log value of ``best_metric``; None: not evaluated), then its manifest."""
+  def save(self, step: int, state: TrainState, iterator=None, metrics=None) -> None:
+    """Save ``state`` (and ``iterator``'s position, when given) as ``step``, then its manifest.
+
+    ``metrics``: the step's eval record (None: not evaluated). Every finite number in it is kept
+    with the checkpoint, so the checkpoint can be ranked by any of them; it ranks by
+    ``best_metric``, a missing or non-finite one last."""
+    record = {k: float(v) for k, v in (metrics or {}).items() if _finite(v)}
+    record.setdefault(self.best_metric, math.inf)
     items = {"state": ocp.args.StandardSave(state)}
     if iterator is not None:
       items["data"] = grain.checkpoint.CheckpointSave(iterator)
-    saved = self._manager.save(
-      step,
-      args=ocp.args.Composite(**items),
-      metrics={self.best_metric: math.inf if value is None else value},
-    )
+    saved = self._manager.save(step, args=ocp.args.Composite(**items), metrics=record)
     self._manager.wait_until_finished()
     if not saved:
       raise ValueError(
@@ -264,6 +275,21 @@ class Checkpoints:
     if step not in steps:
       raise ValueError(f"no checkpoint at step {step} in {self.directory}; have {steps}")
     return step
+
+
+def _finite(value) -> bool:
+  return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+class _KeepUnranked(checkpoint_managers.PreservationPolicy):
+  """Preserves the checkpoints that ``unranked(metrics)`` says cannot be ranked: retention never
+  deletes a checkpoint because it lacks the metric that ranks the others."""
+
+  def __init__(self, unranked):
+    self.unranked = unranked
+
+  def should_preserve(self, checkpoints, *, context):
+    return [self.unranked(c.metrics) for c in checkpoints]
 
 
 def _remove_unfinished(directory) -> None:

@@ -13,6 +13,9 @@ import numpy as np
 from frappe_jax import _files
 from frappe_jax._log import read_log
 
+# The fields every log record carries; the rest are its measured values.
+RECORD_KEYS = ("kind", "step", "time")
+
 
 class RunLog:
   """The run's JSONL log and TensorBoard scalars (README "Logs").
@@ -51,7 +54,7 @@ class RunLog:
         f.write(json.dumps(record) + "\n")
       if self._tb is not None:
         for k, v in record.items():
-          if k not in ("kind", "step", "time") and isinstance(v, (int, float)) and v is not None:
+          if k not in RECORD_KEYS and isinstance(v, (int, float)) and v is not None:
             self._tb.add_scalar(k if "/" in k else f"{kind}/{k}", v, step)
     return record
 

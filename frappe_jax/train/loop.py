@@ -31,10 +31,10 @@ from frappe_jax.models import param_counts
 
 from .checkpoints import Checkpoints, abstract_state, open_checkpoints, variables_of
 from .config import save_config, stored_config, validate_config
-from .logs import Progress, RunLog
+from .logs import RECORD_KEYS, Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
-from .runinfo import run_info, save_run_info
+from .runinfo import RUN_FILE, edited_fields, load_run_info, run_info, save_run_info
 from .step import TrainState, plateau_update, shard_batch, tree_finite
 
 # Every step of this long a stretch skipped: the parameters (unchanged by skipped steps) fail on
@@ -170,6 +170,7 @@ def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
         f"{workdir} already holds checkpoints (latest step {latest}); pass "
         f"--resume to continue, or use another --workdir"
       )
+    _check_unedited(workdir, out)
     _check_resumable(stored_config(workdir), run.config, workdir, out)
   # Only now: a refused run must not overwrite the stored config of the run it was refused.
   save_config(run.config, workdir)
@@ -222,7 +223,7 @@ def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progr
         if epoch and step % epoch == 0:
           state = _epoch_plateau(run, state, last_eval["val/loss"] if evaluated else None)
         if evaluated:
-          checkpoints.save(step, state, iterator, value=last_eval.get(tr.best_metric))
+          checkpoints.save(step, state, iterator, metrics=_eval_values(last_eval))
         elif step % tr.checkpoint_every == 0 or step == end or stop:
           # Between evaluations (on schedule, at stop_after, or interrupted): keep the work,
           # evaluate nothing (an extra evaluation would move the plateau rule off the
@@ -312,6 +313,11 @@ def _evaluate(run: Run, state: TrainState, log: RunLog, step: int):
   return log.write("eval", step, values), state
 
 
+def _eval_values(record: dict) -> dict:
+  """An eval log record's measured values (without its kind, step and time)."""
+  return {k: v for k, v in record.items() if k not in RECORD_KEYS}
+
+
 def _epoch_steps(run: Run) -> int | None:
   """Steps per epoch when the plateau rule is fed once per epoch (``optim.plateau_every``), else
   None: ``ceil(training windows / global batch)``, the length of the release's torch loader."""
@@ -349,6 +355,25 @@ RESUME_FIXED = (
   # Ranks the kept checkpoints: another metric would make orbax delete the earlier best one.
   "train.best_metric",
 )
+
+
+def _check_unedited(workdir, out) -> None:
+  """Refuse to resume from a ``config.json`` edited since the run started (its ``run.json``
+  records the config it was started with)."""
+  info = load_run_info(workdir)
+  edited = None if info is None else edited_fields(info, workdir)
+  if edited is None:
+    out(
+      f"WARNING: {workdir}/{RUN_FILE} records no config (written by an earlier version): edits "
+      "of its config.json since the run started cannot be detected"
+    )
+  elif edited:
+    shown = ", ".join(edited[:8]) + (f" and {len(edited) - 8} more" if len(edited) > 8 else "")
+    raise ValueError(
+      f"cannot resume {workdir}: its config.json was edited after the run started ({shown} "
+      f"differ from the config recorded in {RUN_FILE}, under which its checkpoints were made); "
+      "restore config.json, change what may change on resume with --set, or start a new --workdir"
+    )
 
 
 def _check_resumable(stored, config, workdir, out) -> None:

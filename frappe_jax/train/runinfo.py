@@ -7,6 +7,10 @@ body model (name and hash of its arrays) and FRAPPE's image input (``image_featu
 ``F``, or ``frames`` of shape ``(h, w)`` for the frozen encoder). Rebuilding the run on other data
 (``eval --data``, ``predict``) checks the data against it: a different geometry, body model or
 image input is an error naming both values, never a silently different model.
+
+It also records the config the run was (last) started with, as written to ``config.json``:
+``train --resume`` refuses a ``config.json`` edited since, naming the fields that differ
+(``edited_fields``), since its checkpoints were made under the recorded one.
 """
 
 import json
@@ -39,6 +43,7 @@ def run_info(config, dataset, body_model) -> dict:
     "geometry": dataset.geometry.to_dict(),
     "body_model": {"name": body_model.name, "sha256": body.body_model_sha256(body_model)},
     "image": image,
+    "config": json.loads(config.to_json()),
   }
 
 
@@ -98,7 +103,35 @@ def load_run_info(workdir, *, required=False) -> dict | None:
         f"{path}: field 'image' must be null, {{'input': 'image_features', 'feature_dim': F}} "
         f"or {{'input': 'frames', 'frame_shape': [h, w]}}, got {image!r}"
       )
+  if not isinstance(info.get("config", {}), dict):
+    raise ValueError(f"{path}: field 'config' must be the config as a JSON object")
   return info
+
+
+def edited_fields(info: dict, workdir) -> list[str] | None:
+  """The dotted fields of ``<workdir>/config.json`` that differ from the config ``info`` (the
+  run's ``run.json``) records; None when ``run.json`` records none (written by an earlier
+  version). Fields that only one of them has count as differing."""
+  recorded = info.get("config")
+  if recorded is None:
+    return None
+  path = os.path.join(workdir, "config.json")
+  try:
+    with open(path, encoding="utf-8") as f:
+      on_disk = json.load(f)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{path}: cannot be read ({e})") from None
+  a, b = _flat(recorded), _flat(on_disk)
+  return sorted(k for k in a.keys() | b.keys() if a.get(k, _MISSING) != b.get(k, _MISSING))
+
+
+_MISSING = object()
+
+
+def _flat(node, prefix="") -> dict:
+  if not isinstance(node, dict) or not node:
+    return {prefix.rstrip("."): node}
+  return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
 
 
 def _positive_ints(values) -> bool:
