@@ -2,7 +2,8 @@
 
 ``models.torch_import`` (the authors' FRAPPE) and ``vision.weights`` (CLIFF's HRNet) both read a
 ``load_pth`` result into Flax variables: the state dict unwrapped and checked, Flax leaves named
-as torch names them, and the keys that do not fit quoted in the error.
+as torch names them, each tensor checked (``float_weight``), and the keys that do not fit quoted in
+the error.
 """
 
 from collections.abc import Mapping
@@ -45,6 +46,32 @@ def state_dict_of(obj, source: str, *, wrappers: tuple[str, ...], wrapped: str) 
         f"{source}: a state dict maps names to tensors, but {key!r} holds a {type(value).__name__}"
       )
   return dict(obj)
+
+
+def float_weight(tensor: np.ndarray, shape, *, source: str, key: str, what: str) -> np.ndarray:
+  """``tensor`` as float32, once its shape, dtype and values are checked.
+
+  Non-finite weights are refused here rather than left to surface as NaN predictions: a run
+  imported from them would train or evaluate without a word (issue 28).
+
+  Raises:
+    ValueError: naming ``source`` and ``key``: a shape other than ``shape`` (``what`` expects it),
+      a dtype that is not floating point, or a NaN or infinite entry (how many, and the first).
+  """
+  if tensor.shape != tuple(shape):
+    raise ValueError(f"{source}: field {key!r} has shape {tensor.shape}, {what} expects {shape}")
+  if not np.issubdtype(tensor.dtype, np.floating):
+    raise ValueError(f"{source}: field {key!r} is {tensor.dtype}, expected floating point")
+  with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf: refused below
+    value = tensor.astype(np.float32)
+  bad = ~np.isfinite(value)
+  if bad.any():
+    first = tuple(int(i) for i in np.argwhere(bad)[0])
+    raise ValueError(
+      f"{source}: field {key!r} holds {int(bad.sum()):,d} NaN or infinite weights (first at "
+      f"index {first}: {float(tensor[first])}); a damaged or diverged checkpoint?"
+    )
+  return value
 
 
 def quote_keys(keys, limit: int = SHOWN) -> str:

@@ -255,6 +255,25 @@ def test_state_dicts_that_do_not_fit_name_the_key(state_dict):
     import_torch_state_dict({"model_state_dict": {}}, config)
 
 
+def test_non_finite_weights_are_refused_naming_the_first_tensor(state_dict):
+  # Issue 28, attack 6: NaN weights were imported ("imported 32,971 parameters") without a word.
+  config = _release().model
+  bad = dict(state_dict)
+  w = np.array(bad["module.ffn.w_1.weight"])
+  w[3, 5], w[7, 0] = np.nan, np.inf
+  bad["module.ffn.w_1.weight"] = w
+  with pytest.raises(
+    ValueError,
+    match=r"state dict: field 'ffn\.w_1\.weight' holds 2 NaN or infinite weights "
+    r"\(first at index \(3, 5\): nan\)",
+  ):
+    import_torch_state_dict(bad, config)
+  # float64 weights beyond float32's range would import as inf: refused the same way.
+  big = {**state_dict, "module.fc_output.bias": np.full(16, 1e300)}
+  with pytest.raises(ValueError, match=r"'fc_output\.bias' holds 16 NaN or infinite .*1e\+300"):
+    import_torch_state_dict(big, config)
+
+
 def test_a_checkpoint_of_another_network_names_the_keys_that_do_not_fit():
   with pytest.raises(
     ValueError,

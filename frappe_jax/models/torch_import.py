@@ -37,7 +37,7 @@ import numpy as np
 from flax import traverse_util
 
 from frappe_jax._pickle import load_pth
-from frappe_jax._torch import LEAF_NAMES, quote_keys, state_dict_of
+from frappe_jax._torch import LEAF_NAMES, float_weight, quote_keys, state_dict_of
 
 from .nets import _check, abstract_variables, model_variables
 from .regressor import CONSTANTS
@@ -176,15 +176,11 @@ def _load(path_or_mapping) -> tuple[dict, str]:
 
 
 def _fill(state, entries, source, what) -> dict:
-  """The Flax leaves of ``entries`` from ``state`` (every key used, shapes and dtypes checked)."""
+  """The Flax leaves of ``entries`` from ``state`` (every key used, each tensor checked by
+  ``float_weight``)."""
   flat = {}
   for key, (shape, targets) in entries.items():
-    tensor = state[key]
-    if tensor.shape != shape:
-      raise ValueError(f"{source}: {key!r} has shape {tensor.shape}, {what} expects {shape}")
-    if not np.issubdtype(tensor.dtype, np.floating):
-      raise ValueError(f"{source}: {key!r} is {tensor.dtype}, expected floating point")
-    value = tensor.astype(np.float32)
+    value = float_weight(state[key], shape, source=source, key=key, what=what)
     for flax_path, convert in targets:
       flat[flax_path] = jnp.asarray(np.ascontiguousarray(convert(value)))
   return flat
@@ -235,7 +231,8 @@ def import_torch_state_dict(
     UnsafePickleError: the file's pickle names anything but tensors and containers.
     ValueError: naming the file and the keys: not a state dict; keys missing or unexpected (the
       first of each, so a state dict of another architecture names the keys that do not fit);
-      a tensor whose shape differs (the key and both shapes) or that is not floating point.
+      a tensor whose shape differs (the key and both shapes), that is not floating point, or that
+      holds NaN or infinite weights (the first such tensor, in the network's order).
   """
   _check(model_config)
   if model_config.temporal != "release":

@@ -26,7 +26,7 @@ import numpy as np
 from flax import traverse_util
 
 from frappe_jax._pickle import load_pth
-from frappe_jax._torch import LEAF_NAMES, quote_keys, state_dict_of
+from frappe_jax._torch import LEAF_NAMES, float_weight, quote_keys, state_dict_of
 
 from .hrnet import HRNet
 
@@ -151,7 +151,8 @@ def hrnet_variables(
   Raises:
     ValueError: naming ``source`` and the keys: not a state dict, keys the model needs that it
       lacks or keys it has that the model does not (the first of each are named; a checkpoint
-      of another network fails here), a tensor of the wrong shape or a non-float dtype.
+      of another network fails here), a tensor of the wrong shape, a non-float dtype or NaN or
+      infinite weights (``float_weight``).
   """
   state = state_dict_of(
     state, source, wrappers=("model", "state_dict"), wrapped="CLIFF's {'model': state_dict}"
@@ -177,12 +178,6 @@ def hrnet_variables(
   flat = {}
   for key, (flax_path, shape) in layout.items():
     full, tensor = weights[key]
-    if tensor.shape != shape:
-      raise ValueError(
-        f"{source}: field {full!r} has shape {tensor.shape}, {_describe(model)} expects {shape}"
-      )
-    if not np.issubdtype(tensor.dtype, np.floating):
-      raise ValueError(f"{source}: field {full!r} is {tensor.dtype}, expected floating point")
-    value = tensor.astype(np.float32)
+    value = float_weight(tensor, shape, source=source, key=full, what=_describe(model))
     flat[flax_path] = jnp.asarray(value.transpose(2, 3, 1, 0) if value.ndim == 4 else value)
   return model, traverse_util.unflatten_dict(flat)
