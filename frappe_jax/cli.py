@@ -705,6 +705,35 @@ def out_of_memory_message(error, config=None) -> str | None:
   )
 
 
+def host_memory_message(error: MemoryError, args) -> str:
+  """One line for a ``MemoryError``: what failed to allocate and the file being read.
+
+  Readers check sizes against the file before allocating (``_pickle``), so this is a last resort:
+  the file is the innermost frame's ``path`` or ``source`` that names an existing file, else the
+  command's file arguments.
+  """
+  files = []
+  tb = error.__traceback__
+  while tb is not None:
+    names = tb.tb_frame.f_locals
+    for name in ("path", "source"):
+      value = names.get(name)
+      if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
+        files.append(os.fspath(value))
+    tb = tb.tb_next
+  if not files:
+    files = [
+      os.fspath(v)
+      for v in vars(args).values()
+      if isinstance(v, (str, os.PathLike)) and os.path.isfile(v)
+    ]
+  reading = f" while reading {files[-1]}" if files else ""
+  return (
+    f"out of host memory{reading} ({error or 'MemoryError'}): a damaged or hostile file claiming "
+    "a huge size, or an input too large for this machine"
+  )
+
+
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   for name in ("batch", "runs"):
@@ -724,6 +753,9 @@ def main(argv=None) -> int:
     return 3
   except (ValueError, OSError) as e:
     print(f"frappe-jax: error: {e}", file=sys.stderr)
+    return 2
+  except MemoryError as e:
+    print(f"frappe-jax: error: {host_memory_message(e, args)}", file=sys.stderr)
     return 2
   except jax.errors.JaxRuntimeError as e:
     message = out_of_memory_message(e, getattr(args, "run_config", None))

@@ -213,6 +213,28 @@ def zmp_outside_support(
   return np.asarray(mat.point_polygon_distance(jnp.asarray(zmp, jnp.float32), pts, valid))
 
 
+def _refuse_non_finite(preds, names, where) -> None:
+  """Refuse predictions with NaN or inf frames before anything is tracked: the humanoid would
+  fail on them only after minutes of simulating the other rows, naming no sequence.
+
+  Raises:
+    ValueError: naming ``where``, the sequences (up to 5) and how many of their frames.
+  """
+  bad = []
+  for name, rotmat, transl in zip(names, preds.rotmat, preds.transl):
+    frames = ~(
+      np.isfinite(rotmat).reshape(len(rotmat), -1).all(axis=1) & np.isfinite(transl).all(axis=1)
+    )
+    if frames.any():
+      bad.append(f"{name} ({int(frames.sum())} of {len(frames)} frames)")
+  if bad:
+    raise ValueError(
+      f"{where} predicts NaN or inf for {len(bad)} of {len(names)} validation sequences: "
+      f"{', '.join(bad[:5])}{', ...' if len(bad) > 5 else ''}; nothing was tracked (a diverged "
+      "checkpoint? choose another with --checkpoint)"
+    )
+
+
 def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **report_options) -> dict:
   """``frappe-jax humanoid``: the humanoid table of a trained run, the ground truth and B1.
 
@@ -224,6 +246,10 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
     ``{"step", "markdown", "reports": {label: dict}, "sequences": {label: [dict]},
     "seconds": {label: s}, "ground_truth_feasibility": [{"sequence", "complete",
     "zmp_outside"}]}`` (the last: ``zmp_outside_support`` per ground-truth sequence).
+
+  Raises:
+    ValueError: the checkpoint predicts NaN or inf frames (the sequences named, nothing tracked
+      or written); a symlink under ``<workdir>/humanoid`` leads out of ``workdir``.
   """
   from frappe_jax import train
 
@@ -238,9 +264,11 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
   names = [dataset.sequences[i].name for i in seq_ids]
   masses = [float(dataset.array("mass")[i]) for i in seq_ids]
   label = f"{config.model.kind} ({config.model.size}, step {step})"
+  predictions = run.predict(variables, "val")
+  _refuse_non_finite(predictions, names, f"{workdir}: checkpoint step {step}")
   rows = {"ground truth": truth}
   for row, preds in (
-    (label, run.predict(variables, "val")),
+    (label, predictions),
     ("B1 mean pose", train.baseline_predictions(dataset, run.body_model, seq_ids, "B1")),
   ):
     rows[row] = [
@@ -291,8 +319,8 @@ def humanoid_workdir(workdir, *, data=None, checkpoint="best", out=print, **repo
   }
   folder = os.path.join(workdir, "humanoid")
   _files.atomic_write_bytes(
-    os.path.join(folder, "report.json"), json.dumps(result, indent=2).encode()
+    os.path.join(folder, "report.json"), json.dumps(result, indent=2).encode(), inside=workdir
   )
-  _files.atomic_write_bytes(os.path.join(folder, "report.md"), markdown.encode())
+  _files.atomic_write_bytes(os.path.join(folder, "report.md"), markdown.encode(), inside=workdir)
   result["markdown"] = markdown
   return result

@@ -12,8 +12,12 @@ with a warning for the next one in order, and ``train`` moves the ones it skippe
 whose checkpoints has a manifest (written before manifests existed) is read unchecked.
 """
 
+import contextlib
+import errno
+import gc
 import hashlib
 import json
+import logging
 import math
 import numbers
 import os
@@ -34,6 +38,10 @@ from .step import TrainState
 
 MANIFEST = "frappe_manifest.json"
 _UNFINISHED = re.compile(r"\d+\.orbax-checkpoint-tmp.*")
+
+
+class CheckpointWriteError(OSError):
+  """A checkpoint could not be written (a full disk, a file-size limit): the earlier ones stand."""
 
 
 class DamagedCheckpoint(ValueError):
@@ -130,20 +138,80 @@ class Checkpoints:
     items = {"state": ocp.args.StandardSave(state)}
     if iterator is not None:
       items["data"] = grain.checkpoint.CheckpointSave(iterator)
-    saved = self._manager.save(step, args=ocp.args.Composite(**items), metrics=record)
-    self._manager.wait_until_finished()
+    failure = self._no_room(step, state)
+    if failure is not None:  # refused up front: orbax's failing writer threads flood stderr
+      raise failure
+    with _quiet_asyncio():
+      try:
+        saved = self._manager.save(step, args=ocp.args.Composite(**items), metrics=record)
+        self._manager.wait_until_finished()
+        if saved and jax.process_index() == 0:
+          self._write_manifest(step)
+      except (OSError, ValueError) as e:  # tensorstore reports a failed write as a ValueError
+        failure = self._write_failure(step, e)
+      if failure is not None:
+        # orbax's abandoned write futures log "exception was never retrieved" with a traceback
+        # each when collected: collected here, quietly, so the one-line error is all a user sees.
+        gc.collect()
+    if failure is not None:
+      raise failure
     if not saved:
       raise ValueError(
         f"checkpoint {step} was not written to {self.directory}: it holds steps {self.steps()}"
       )
-    if jax.process_index() == 0:
-      folder = self._folder(step)
-      files = {
-        rel: {"size": os.path.getsize(path), "sha256": _sha256(path)}
-        for rel, path in _files_below(folder)
-      }
-      data = json.dumps({"step": step, "files": files}, indent=1).encode()
-      _files.atomic_write_bytes(os.path.join(folder, MANIFEST), data)
+
+  def _write_manifest(self, step: int) -> None:
+    folder = self._folder(step)
+    files = {
+      rel: {"size": os.path.getsize(path), "sha256": _sha256(path)}
+      for rel, path in _files_below(folder)
+    }
+    data = json.dumps({"step": step, "files": files}, indent=1).encode()
+    _files.atomic_write_bytes(os.path.join(folder, MANIFEST), data)
+
+  def _no_room(self, step: int, state) -> CheckpointWriteError | None:
+    """The error a save of ``state`` would end in for want of room, known before writing: less
+    free disk than the latest checkpoint took (else than the state's bytes), or a file-size limit
+    (``ulimit -f``) below the largest file of the latest checkpoint."""
+    latest = self.latest_step()
+    sizes = (
+      [] if latest is None else [os.path.getsize(p) for _, p in _files_below(self._folder(latest))]
+    )
+    need = sum(sizes) or sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(state))
+    free = shutil.disk_usage(self.directory).free
+    if free < need:
+      return self._write_failure(
+        step, OSError(errno.ENOSPC, f"{free / 1e6:.1f} MB free, it needs about {need / 1e6:.1f} MB")
+      )
+    limit = _file_size_limit()
+    if sizes and limit is not None and limit < max(sizes):
+      return self._write_failure(
+        step,
+        OSError(
+          errno.EFBIG,
+          f"{limit / 1e6:.2f} MB per file, its largest file needs {max(sizes) / 1e6:.2f} MB",
+        ),
+      )
+    return None
+
+  def _write_failure(self, step: int, error: Exception) -> CheckpointWriteError:
+    text = str(error)
+    codes = {errno.EFBIG: "a file-size limit (ulimit -f) was hit", errno.ENOSPC: "the disk is full"}
+    code = getattr(error, "errno", None)
+    if code not in codes:  # tensorstore's message carries the OS error's text and code
+      found = re.search(r"os_error_code='?(\d+)", text)
+      code = int(found.group(1)) if found else None
+    reason = codes.get(code) or (text.splitlines() or [type(error).__name__])[0][:300]
+    if code in codes and getattr(error, "strerror", None):
+      reason += f": {error.strerror}"
+    kept = [s for s in self.steps() if s != step]
+    failure = CheckpointWriteError(
+      f"{self.directory}: checkpoint {step} could not be written ({reason}); the checkpoints "
+      f"before it ({', '.join(map(str, kept)) or 'none'}) are intact: make room, then "
+      "train --resume continues from the latest"
+    )
+    failure.errno = code
+    return failure
 
   def verify(self, step: int) -> str | None:
     """Why checkpoint ``step`` cannot be trusted (None: its files match its manifest)."""
@@ -275,6 +343,26 @@ class Checkpoints:
     if step not in steps:
       raise ValueError(f"no checkpoint at step {step} in {self.directory}; have {steps}")
     return step
+
+
+def _file_size_limit() -> int | None:
+  """This process's ``RLIMIT_FSIZE`` in bytes (None: unlimited, or not POSIX)."""
+  try:
+    import resource
+  except ImportError:
+    return None
+  soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+  return None if soft == resource.RLIM_INFINITY else soft
+
+
+@contextlib.contextmanager
+def _quiet_asyncio():
+  logger = logging.getLogger("asyncio")
+  disabled, logger.disabled = logger.disabled, True
+  try:
+    yield
+  finally:
+    logger.disabled = disabled
 
 
 def _finite(value) -> bool:
