@@ -282,6 +282,9 @@ def cmd_import_torch(args):
   config.model, variables = models.import_torch_state_dict(args.checkpoint, config.model)
   optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
   state = train.create_state(variables, optimizer)
+  # The run's files go inside --workdir: a link there leading out is refused, not written through.
+  for name in ("config.json", "checkpoints"):
+    _files.check_inside(os.path.join(args.workdir, name), args.workdir)
   os.makedirs(args.workdir, exist_ok=True)
   with train.Checkpoints(args.workdir, config.train.best_metric, config.train.keep_best) as saved:
     if saved.steps():

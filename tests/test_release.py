@@ -9,6 +9,7 @@ forward pass written in torch at D = 16 with random (SYNTHETIC) weights.
 
 import collections
 import math
+import os
 import pathlib
 import pickle
 
@@ -430,6 +431,16 @@ def test_import_torch_writes_a_work_directory_that_eval_accepts(dataset_path, tm
     == 2
   )
   assert "not the release's network" in capsys.readouterr().err
+  # Issue 28: the run's files stay inside --workdir; a link there leading out is refused.
+  elsewhere = tmp_path / "elsewhere"
+  elsewhere.mkdir()
+  planted = tmp_path / "planted"
+  planted.mkdir()
+  (planted / "checkpoints").symlink_to(elsewhere)
+  assert cli.main([*args, "--workdir", str(planted)]) == 2
+  err = capsys.readouterr().err
+  assert f"{planted / 'checkpoints'} is a symlink to {elsewhere}, which leads out" in err
+  assert not any(elsewhere.iterdir()) and sorted(os.listdir(planted)) == ["checkpoints"]
 
 
 # --------------------------------------------------------------------------- heading alignment
