@@ -115,6 +115,17 @@ def test_wrong_shape_is_named(tiny_state):
     vision.hrnet_variables(_state(tiny_state, add=bad), source="ckpt.pt")
 
 
+def test_non_finite_weights_are_refused_naming_the_tensor(tiny_state):
+  # Issue 28, attack 6: features from NaN weights would be written without a word.
+  key = "module.encoder.conv1.weight"
+  w = np.array(tiny_state["model"][key])
+  w[0, 0, 0, 1] = -np.inf
+  with pytest.raises(
+    ValueError, match=r"ckpt\.pt: field 'module\.encoder\.conv1\.weight' holds 1 NaN or infin"
+  ):
+    vision.hrnet_variables(_state(tiny_state, add={key: w}), source="ckpt.pt")
+
+
 def test_checkpoint_of_another_network_names_keys_that_do_not_fit():
   resnet = {
     "conv1.weight": np.zeros((64, 3, 7, 7), np.float32),
@@ -367,6 +378,25 @@ def test_features_follow_their_frames(tiny):
     vision.extract_features(
       [frames[0], frames[1][:, :32]], BOXES[:2], model, variables, source="clip"
     )
+
+
+def test_boxes_outside_the_frame_are_refused_or_counted(tiny):
+  # Issue 28, attack 7: boxes that miss the 64 x 48 frame gave features of black crops silently.
+  model, variables = tiny
+  frames = [_frame(t) for t in range(4)]
+  away = BOXES + np.float32([100, 0, 100, 0])  # every box right of the frame (x1 >= 64)
+  with pytest.raises(
+    ValueError, match=r"clip: all 4 boxes entirely outside the 64 x 48 \(width x height\) frames"
+  ):
+    vision.extract_features(frames, away, model, variables, batch_size=3, source="clip")
+  some = BOXES.copy()
+  some[1] = [-30, 0, 0, 47]  # ends on the left edge: no pixel of the frame
+  some[3] = [10, 48, 20, 60]  # starts on the bottom edge
+  with pytest.warns(
+    UserWarning, match=r"clip: 2 of 4 frames have boxes entirely outside .*\[1, 3\]"
+  ):
+    out = vision.extract_features(frames, some, model, variables, batch_size=3, source="clip")
+  assert out.shape == (4, 64)
 
 
 def test_cli_features_plug_into_prepare(tmp_path, tiny, capsys):

@@ -3,6 +3,8 @@
 
 import functools
 import io
+import os
+import warnings
 from collections.abc import Callable, Iterable
 
 import jax
@@ -49,7 +51,11 @@ def extract_features(
 
   Raises:
     ValueError: naming ``source``: a frame that is not ``(H, W, 3)`` uint8 or differs in size
-      from the first, or a frame count other than ``T``.
+      from the first, a frame count other than ``T``, or every box entirely outside the frame.
+
+  Warns:
+    UserWarning: naming ``source``, how many frames and the first of them: some boxes lie
+      entirely outside the frame (their features are those of a black crop).
   """
   boxes = np.asarray(boxes, np.float32)
   if boxes.ndim != 2 or boxes.shape[1] != 4 or not np.isfinite(boxes).all():
@@ -75,6 +81,7 @@ def extract_features(
         raise ValueError(
           f"{source}: frame 0 is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8 RGB"
         )
+      _check_visible(boxes, frame.shape[:2], source)
     elif frame.shape != shape or frame.dtype != np.uint8:
       raise ValueError(
         f"{source}: frame {t} is {frame.shape} {frame.dtype}, but frame 0 is {shape} uint8"
@@ -93,12 +100,47 @@ def extract_features(
   return np.concatenate([np.asarray(o) for o in outputs]).astype(np.float32)
 
 
-def save_features(path, features) -> None:
+def _check_visible(boxes: np.ndarray, size: tuple[int, int], source: str) -> None:
+  """Refuse boxes that all miss the frame; warn, with the count, when some do.
+
+  A box wholly outside the frame crops nothing but the zero padding: its feature describes a black
+  image, not the person, and a model fed it is silently blind on those frames (issue 28).
+  """
+  rows, cols = size
+  x1, y1, x2, y2 = boxes.T
+  outside = (x2 <= 0) | (y2 <= 0) | (x1 >= cols) | (y1 >= rows)
+  if not outside.any():
+    return
+  first = np.flatnonzero(outside)[:5].tolist()
+  where = f"boxes entirely outside the {cols} x {rows} (width x height) frames"
+  if outside.all():
+    raise ValueError(
+      f"{source}: all {len(boxes)} {where} (box 0 is {boxes[0].tolist()}): boxes of another "
+      "video, or of another resolution?"
+    )
+  warnings.warn(
+    f"{source}: {int(outside.sum())} of {len(boxes)} frames have {where} (frames {first}"
+    f"{', ...' if outside.sum() > len(first) else ''}): their features describe black crops",
+    stacklevel=3,
+  )
+
+
+def save_features(path, features, *, inside=None) -> None:
   """Write ``(T, F)`` features as a float32 ``.npy`` atomically (``prepare`` reads
-  ``feature_hrnet.npy`` in a sequence folder as the release's ``feature_hrnet.pth``)."""
+  ``feature_hrnet.npy`` in a sequence folder as the release's ``feature_hrnet.pth``).
+
+  The file stays inside ``inside`` (default: the folder ``path`` names it in): a symlink on the
+  way, or ``path`` itself being one, that leads out of that folder is refused rather than
+  replaced or written through (``_files.check_inside``), nothing written.
+
+  Raises:
+    ValueError: features not ``(T, F)``.
+    OutsideFolderError: (a ``ValueError``) naming ``path``, the link and the folder.
+  """
   features = np.asarray(features, np.float32)
   if features.ndim != 2:
     raise ValueError(f"features must have shape (T, F), got {features.shape}")
   buffer = io.BytesIO()
   np.save(buffer, features)
-  atomic_write_bytes(path, buffer.getvalue())
+  folder = os.path.dirname(os.path.abspath(path)) if inside is None else inside
+  atomic_write_bytes(path, buffer.getvalue(), inside=folder)
