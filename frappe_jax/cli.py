@@ -541,7 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument(
     "--force",
     action="store_true",
-    help="replace an earlier synthetic dataset at --out (any other non-empty folder is refused)",
+    help="replace an earlier synthetic dataset at --out: deletes only what an earlier synth wrote "
+    "there (its frappe_synthetic.json lists it) and refuses, naming them, when --out holds anything "
+    "else (any other non-empty folder is refused)",
   )
   p.set_defaults(fn=cmd_synth)
   p = sub.add_parser("prepare", help="convert a MotionPRO-layout dataset into the training form")

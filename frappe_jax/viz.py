@@ -28,7 +28,7 @@ from mpl_toolkits.mplot3d import Axes3D
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from frappe_jax import _checks, body, mat
-from frappe_jax._files import atomic_write_bytes
+from frappe_jax._files import atomic_write_bytes, makedirs
 from frappe_jax._log import read_log
 
 PRESSURE_CMAP = "inferno"  # perceptually uniform, dark at low load and light at full load
@@ -70,15 +70,19 @@ def _figure(ax, figsize, projection=None):
   return fig, fig.add_subplot(projection=projection)
 
 
-def save_png(fig, path) -> str:
+def save_png(fig, path, *, inside=None) -> str:
   """Write ``fig`` (its root figure, for a subfigure) to ``path`` as a PNG, atomically.
+
+  ``inside``: the output folder the file must stay inside (``_files.check_inside``: a symlink
+  under it that leads out is refused with ``OutsideFolderError``, a ``ValueError``); None: no
+  check.
 
   Returns:
     ``path`` as a string.
   """
   buf = io.BytesIO()
   fig.figure.savefig(buf, format="png")
-  atomic_write_bytes(path, buf.getvalue())
+  atomic_write_bytes(path, buf.getvalue(), inside=inside)
   return str(path)
 
 
@@ -688,6 +692,7 @@ def save_eval_figures(
   log=None,
   name="sequence",
   label="prediction",
+  inside=None,
 ) -> list[str]:
   """The standard figures of one evaluated sequence, as PNGs in ``out_dir``.
 
@@ -712,9 +717,15 @@ def save_eval_figures(
     log: optional training log (path or records) for the training curves.
     name: the sequence's name: the titles' and (sanitised) the file names' prefix.
     label: the model's name in the titles and legends, e.g. ``"FRAPPE (small, step 400)"``.
+    inside: the output folder ``out_dir`` and the figures must stay inside (``save_png``), e.g.
+      the run's folder for ``<run>/eval``; None: no check.
 
   Returns:
     The paths written, in the order above.
+
+  Raises:
+    OutsideFolderError: (a ``ValueError``) ``out_dir`` or a figure leads out of ``inside``
+      through a symlink.
   """
   geometry = mat.get_geometry(geometry)
   press = np.asarray(pressure)
@@ -731,7 +742,7 @@ def save_eval_figures(
     )
   verts = None if vertices is None else _array("vertices", vertices, [(t, None, 3)])
   out = pathlib.Path(out_dir)
-  out.mkdir(parents=True, exist_ok=True)
+  makedirs(out, inside=inside)
   stem = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)) or "sequence"
   k = int(np.argmax(np.asarray(mat.total_force(press, geometry))))
   when = f"{name}, frame {k} ({k / fps:.2f} s)"
@@ -747,6 +758,7 @@ def save_eval_figures(
         title=f"{when}\n{label}\npressure, ground-truth contacts",
       ),
       out / f"{stem}_pressure.png",
+      inside=inside,
     ),
     save_png(
       plot_skeleton(
@@ -759,10 +771,12 @@ def save_eval_figures(
         labels=pair,
       ),
       out / f"{stem}_skeleton.png",
+      inside=inside,
     ),
     save_png(
       plot_root_height(pred, gt, fps=fps, title=f"{name}: root height\n{versus}", labels=pair),
       out / f"{stem}_root_height.png",
+      inside=inside,
     ),
     save_png(
       plot_trajectory(
@@ -773,10 +787,13 @@ def save_eval_figures(
         labels=pair,
       ),
       out / f"{stem}_trajectory.png",
+      inside=inside,
     ),
   ]
   if log is not None:
-    paths.append(save_png(plot_training_curves(log, title=label), out / f"{stem}_training.png"))
+    paths.append(
+      save_png(plot_training_curves(log, title=label), out / f"{stem}_training.png", inside=inside)
+    )
   return paths
 
 
@@ -793,6 +810,7 @@ def animate_prediction(
   fps=30.0,
   stride=1,
   title=None,
+  inside=None,
 ) -> str:
   """An animation of a predicted sequence: each pressure frame with its centre of pressure
   (``COP_COLOR``) beside the predicted skeleton (``PRED_COLOR``) over the floor, and a frame
@@ -808,6 +826,7 @@ def animate_prediction(
     fps: frames per second of the recording (30 for MotionPRO).
     stride: draw every ``stride``-th frame (the animation keeps real time).
     title: a label above the counter (e.g. the sequence name).
+    inside: the output folder the file must stay inside (``save_png``); None: no check.
 
   Returns:
     ``path`` as a string.
@@ -910,5 +929,5 @@ def animate_prediction(
       for a in images:
         container.mux(stream.encode(av.VideoFrame.from_ndarray(a, format="rgb24")))
       container.mux(stream.encode())
-  atomic_write_bytes(path, buf.getvalue())
+  atomic_write_bytes(path, buf.getvalue(), inside=inside)
   return str(path)

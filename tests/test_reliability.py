@@ -12,6 +12,7 @@ import errno
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -409,6 +410,135 @@ def test_retention_keeps_checkpoints_it_cannot_rank(tmp_path):
     assert c.best_step() == 5  # every finite eval value is kept with its checkpoint
 
 
+@pytest.fixture
+def file_size_limit():
+  """``limit(n)``: this process may write no file beyond ``n`` bytes (``ulimit -f``) until the
+  test ends or ``limit(None)``; a write past it fails with EFBIG instead of killing the process
+  (SIGXFSZ)."""
+  resource = pytest.importorskip("resource")
+  before = resource.getrlimit(resource.RLIMIT_FSIZE)
+  handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+  yield lambda n: resource.setrlimit(resource.RLIMIT_FSIZE, before if n is None else (n, before[1]))
+  resource.setrlimit(resource.RLIMIT_FSIZE, before)
+  signal.signal(signal.SIGXFSZ, handler)
+
+
+def test_a_full_disk_during_train_is_one_line_and_loses_nothing(
+  trained, tmp_path, capsys, monkeypatch, file_size_limit
+):
+  # Issue 28, untried case: ``ulimit -f`` during ``train``. The checkpoint that does not fit is
+  # refused before orbax writes it; the earlier ones stay verified and the run resumes from them.
+  workdir = _copy(trained, tmp_path)
+  more = ("train", "--workdir", workdir, "--resume", "--set", "train.num_steps=8")
+  file_size_limit(200_000)  # the smoke checkpoint's largest file is 250-350 kB
+  code, _, err = _cli(capsys, *more)
+  line = _error_line(err, progress="frappe [")
+  assert code == 2
+  largest = max(os.path.getsize(p) for p in (workdir / "checkpoints" / "4").rglob("*"))
+  assert line == (
+    f"frappe-jax: error: {workdir / 'checkpoints'}: checkpoint 6 could not be written (a "
+    f"file-size limit (ulimit -f) was hit: 0.20 MB per file, its largest file needs "
+    f"{largest / 1e6:.2f} MB); the checkpoints before it (2, 4) are intact: make room, then train "
+    "--resume continues from the latest"
+  )
+  assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["2", "4"]
+  # Past the check (a disk filling up while orbax writes): orbax's own failure, told the same way.
+  monkeypatch.setattr(ckpt.Checkpoints, "_no_room", lambda *a: None)
+  code, _, err = _cli(capsys, *more)
+  assert code == 2
+  last = err.strip().splitlines()[-1]  # orbax's writer threads log above it
+  assert re.fullmatch(
+    rf"frappe-jax: error: {re.escape(str(workdir / 'checkpoints'))}: checkpoint 6 could not be "
+    r"written \(a file-size limit \(ulimit -f\) was hit(: File too large)?\); the checkpoints "
+    r"before it \(2, 4\) are intact: .*",
+    last,
+  ), last
+  monkeypatch.undo()
+  file_size_limit(None)  # room again: the run resumes from step 4
+  code, _, err = _cli(capsys, *more)
+  assert code == 0, err
+  with ckpt.Checkpoints(workdir, "val/loss") as c:
+    assert c.steps()[-1] == 8 and all(c.verify(s) is None for s in c.steps())
+  assert [r["step"] for r in read_log(workdir / "log.jsonl") if r["kind"] == "eval"] == [2, 4, 6, 8]
+
+
+def test_humanoid_refuses_nan_predictions_before_tracking(trained, tmp_path, capsys, monkeypatch):
+  # Issue 28, untried case: a diverged checkpoint's NaN predictions fed to the humanoid.
+  workdir = _copy(trained, tmp_path)
+  restore = train.restore_variables
+
+  def diverged(run, checkpoint, **kwargs):
+    variables, step = restore(run, checkpoint, **kwargs)
+    params = jax.tree.map(lambda x: x * jnp.nan, variables["params"])
+    return {**variables, "params": params}, step
+
+  monkeypatch.setattr(train, "restore_variables", diverged)
+  code, _, err = _cli(capsys, "humanoid", "--workdir", workdir)
+  assert code == 2, err
+  assert f"{workdir}: checkpoint step 4 predicts NaN or inf for 2 of 2 validation sequences" in err
+  assert "S06/synth/walk (15 of 15 frames); nothing was tracked" in err
+  assert not (workdir / "humanoid").exists()
+
+
+def test_label_contacts_killed_part_way_is_finished_by_a_rerun(tiny_dataset, tmp_path, capsys):
+  # Issue 28, untried case: ``kill -9`` during ``label-contacts``.
+  raw = os.path.dirname(tiny_dataset.path) + "/raw"
+  names = ["S01/synth/stand", "S01/synth/walk", "S02/synth/stand"]
+  roots = {}
+  for label in ("killed", "clean"):
+    root = roots[label] = tmp_path / label
+    for name in names:
+      shutil.copytree(f"{raw}/{name}", root / name)
+      (root / name / "contact.npy").unlink()
+    shutil.copy(f"{raw}/frappe_synthetic.json", root)
+  command = [sys.executable, "-m", "frappe_jax.cli", "label-contacts", str(roots["killed"])]
+  proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+  for line in proc.stdout:
+    if "wrote contact.npy" in line:
+      proc.kill()  # SIGKILL: no handler runs
+      break
+  assert proc.wait(timeout=60) == -signal.SIGKILL
+  # A kill that lands mid-write leaves the atomic write's temporary (here: of a dead process).
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  planted = roots["killed"] / names[2] / f".contact.npy.{dead.pid}-x1y2.tmp"
+  planted.write_bytes(b"\x93NUMPY half a file")
+  present = sorted(roots["killed"].glob("*/*/*/contact.npy"))
+  assert 1 <= len(present) < len(names)
+  for path in present:  # what a kill leaves is whole or absent, never torn
+    assert np.load(path).shape == (15, 10)
+  code, out, err = _cli(capsys, "label-contacts", roots["killed"])
+  assert code == 0, err
+  assert f"{names[2]}: removed {planted.name}, left by a run killed while writing" in out
+  assert out.count("contact.npy kept") == len(present)
+  assert _cli(capsys, "label-contacts", roots["clean"])[0] == 0
+  for name in names:
+    got, want = (np.load(roots[k] / name / "contact.npy") for k in ("killed", "clean"))
+    np.testing.assert_array_equal(got, want)
+  assert not list(roots["killed"].rglob(".*"))
+
+
+def test_cli_turns_a_readers_memory_error_into_one_line_naming_the_file(
+  tmp_path, capsys, monkeypatch
+):
+  # Issue 28: a MemoryError escaped as a traceback (the CLI caught only ValueError and OSError).
+  boxes = tmp_path / "bbox.npy"
+  boxes.write_bytes(b"\x93NUMPY")
+
+  def read_boxes(path):
+    return np.empty(10**16)  # 80 PB: refused by the allocator, as a lying header would be
+
+  monkeypatch.setattr(cli.vision, "read_boxes", read_boxes)
+  code, _, err = _cli(
+    capsys, "features", "--video", tmp_path, "--boxes", boxes, "--weights", boxes, "--out", "f"
+  )
+  assert code == 2
+  lines = err.strip().splitlines()
+  assert len(lines) == 1 and "Traceback" not in err, err
+  assert lines[0].startswith(f"frappe-jax: error: out of host memory while reading {boxes} (")
+  assert "Unable to allocate" in lines[0]
+
+
 def test_cli_names_the_bad_argument(trained, tmp_path, capsys):
   code, _, err = _cli(
     capsys, "train", "--config", "smoke", "--workdir", tmp_path, "--set", "model=3"
@@ -578,3 +708,269 @@ def test_training_interrupted_survives_pickling():
   e = pickle.loads(pickle.dumps(TrainingInterrupted(signal.SIGTERM, 42, "/runs/p")))
   assert (e.signum, e.step, e.workdir) == (signal.SIGTERM, 42, "/runs/p")
   assert str(e).startswith("SIGTERM: stopped at step 42") and "--workdir /runs/p --resume" in str(e)
+
+
+# --- issue 28: writes stay inside their folders
+# Each attack plants a link (or a user's files) where a command writes, then checks the command
+# refuses in one line naming the path, and that the user's file outside is byte-for-byte intact.
+
+
+def _error_line(err, progress=None):
+  """The CLI's one error line (stderr holds nothing else but, for ``progress``, its bar)."""
+  lines = [x for x in err.strip().splitlines() if not (progress and x.startswith(progress))]
+  assert len(lines) == 1 and lines[0].startswith("frappe-jax: error: "), err
+  return lines[0]
+
+
+def _users_file(tmp_path, rel, content=b"the user's"):
+  """A file of the user's outside every output folder: ``tmp_path/elsewhere/rel``."""
+  path = tmp_path / "elsewhere" / rel
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_bytes(content)
+  return path
+
+
+def _tree(root):
+  return sorted(
+    (str(p.relative_to(root)), None if p.is_dir() else p.read_bytes()) for p in root.rglob("*")
+  )
+
+
+def test_predict_refuses_a_sequence_folder_linked_out_of_out(
+  trained, tiny_dataset, tmp_path, capsys, monkeypatch
+):
+  raw = os.path.dirname(tiny_dataset.path) + "/raw"
+  elsewhere = tmp_path / "elsewhere"
+  user = _users_file(tmp_path, "synth/stand/pred_smpl.npz")  # where S01's result would land
+  before = _tree(elsewhere)
+  out = tmp_path / "out"
+  out.mkdir()
+  (out / "S01").symlink_to(elsewhere)
+  monkeypatch.chdir(tmp_path)  # --out relative, as typed
+  code, _, err = _cli(capsys, "predict", "--workdir", trained, "--data", raw, "--out", "out")
+  assert code == 2, err
+  line = _error_line(err)
+  assert line.startswith("frappe-jax: error: out/S01/synth/stand/pred_smpl.npz: refusing")
+  assert f"{out / 'S01'} is a symlink to {os.path.realpath(elsewhere)}, which leads out" in line
+  assert user.read_bytes() == b"the user's" and _tree(elsewhere) == before
+  assert os.listdir(out) == ["S01"]  # checked before the first prediction: nothing written
+
+
+def test_prepare_refuses_an_output_name_linked_out_of_out(tiny_dataset, tmp_path, capsys):
+  raw = os.path.dirname(tiny_dataset.path) + "/raw"
+  user = _users_file(tmp_path, "index.json")
+  out = tmp_path / "out"
+  out.mkdir()
+  for name in ("index.json", "pressure.npy"):
+    link = out / name
+    link.symlink_to(user)
+    code, _, err = _cli(capsys, "prepare", "--data", raw, "--out", out)
+    assert code == 2, err
+    line = _error_line(err)
+    assert f"{link}: refusing to write there: {link} is a symlink to" in line, line
+    assert f"leads out of the output folder {out}" in line
+    assert user.read_bytes() == b"the user's"
+    assert sorted(os.listdir(out)) == [".lock", name]  # no temporary folder either
+    link.unlink()
+  # The lock file is truncated and written when taken: a link there must not reach the user's.
+  (out / ".lock").unlink()
+  (out / ".lock").symlink_to(user)
+  code, _, err = _cli(capsys, "prepare", "--data", raw, "--out", out)
+  assert code == 2 and f"{out / '.lock'} is a symlink to" in _error_line(err)
+  assert user.read_bytes() == b"the user's" and os.listdir(out) == [".lock"]
+
+
+def test_eval_refuses_an_eval_folder_linked_out_of_the_workdir(trained, tmp_path, capsys):
+  workdir = _copy(trained, tmp_path)
+  shutil.rmtree(workdir / "eval", ignore_errors=True)
+  elsewhere = tmp_path / "elsewhere"
+  user = _users_file(tmp_path, "report.json")
+  (workdir / "eval").symlink_to(elsewhere)
+  code, _, err = _cli(capsys, "eval", "--workdir", workdir, "--no-figures")
+  assert code == 2, err
+  line = _error_line(err)
+  assert f"{workdir / 'eval' / 'report.json'}: refusing to write there" in line
+  assert f"{workdir / 'eval'} is a symlink to {os.path.realpath(elsewhere)}" in line
+  assert user.read_bytes() == b"the user's" and os.listdir(elsewhere) == ["report.json"]
+
+
+def test_eval_on_raw_data_refuses_a_prepared_folder_linked_out(
+  trained, tiny_dataset, tmp_path, capsys
+):
+  workdir = _copy(trained, tmp_path)
+  elsewhere = tmp_path / "elsewhere"
+  elsewhere.mkdir()
+  (workdir / "prepared").symlink_to(elsewhere)
+  raw = os.path.dirname(tiny_dataset.path) + "/raw"
+  code, _, err = _cli(capsys, "eval", "--workdir", workdir, "--data", raw, "--no-figures")
+  assert code == 2, err
+  assert f"{workdir / 'prepared'} is a symlink to {elsewhere}, which leads out" in err
+  assert not any(elsewhere.iterdir())
+
+
+def test_features_refuses_an_out_file_linked_out_of_its_folder(tmp_path, capsys, monkeypatch):
+  from frappe_jax import vision
+
+  # No network and no video: the extraction is stubbed; what is checked is where it is written.
+  np.save(tmp_path / "bbox.npy", np.tile(np.float32([4, 6, 30, 40]), (3, 1)))
+  frames = type("Frames", (), {"count": 3, "source": "clip"})()
+  monkeypatch.setattr(vision, "open_frames", lambda video: frames)
+  monkeypatch.setattr(vision, "import_hrnet", lambda weights: (None, None))
+  monkeypatch.setattr(vision, "extract_features", lambda *a, **k: np.ones((3, 8), np.float32))
+  user = _users_file(tmp_path, "feature_hrnet.npy")
+  seq = tmp_path / "seq"
+  seq.mkdir()
+  (seq / "feature_hrnet.npy").symlink_to(user)
+  args = ["features", "--video", "clip", "--boxes", tmp_path / "bbox.npy", "--weights", "w.pt"]
+  code, _, err = _cli(capsys, *args, "--out", seq / "feature_hrnet.npy")
+  assert code == 2, err
+  line = _error_line(err)
+  assert f"{seq / 'feature_hrnet.npy'}: refusing to write there" in line
+  assert f"leads out of the output folder {seq}" in line
+  assert user.read_bytes() == b"the user's" and os.listdir(seq) == ["feature_hrnet.npy"]
+  # The folder named may itself be a link (the user's choice): written there, inside it.
+  (tmp_path / "alias").symlink_to(seq)
+  (seq / "feature_hrnet.npy").unlink()
+  code, _, err = _cli(capsys, *args, "--out", tmp_path / "alias" / "feature_hrnet.npy")
+  assert code == 0, err
+  assert np.load(seq / "feature_hrnet.npy").shape == (3, 8)
+  assert user.read_bytes() == b"the user's"
+
+
+def test_label_contacts_refuses_a_contact_file_linked_out_of_its_sequence(
+  tiny_dataset, tmp_path, capsys
+):
+  raw = os.path.dirname(tiny_dataset.path) + "/raw"
+  root = tmp_path / "raw"
+  for name in ("S01/synth/stand", "S02/synth/stand"):
+    shutil.copytree(f"{raw}/{name}", root / name)
+  shutil.copy(f"{raw}/frappe_synthetic.json", root)
+  kept = (root / "S01/synth/stand/contact.npy").read_bytes()
+  user = _users_file(tmp_path, "contact.npy")
+  link = root / "S02/synth/stand/contact.npy"
+  link.unlink()
+  link.symlink_to(user)
+  code, _, err = _cli(capsys, "label-contacts", root, "--force")
+  assert code == 2, err
+  line = _error_line(err)
+  assert f"{link}: refusing to write there: {link} is a symlink to {os.path.realpath(user)}" in line
+  assert user.read_bytes() == b"the user's" and link.is_symlink()
+  # Checked for every sequence before the first is labelled: S01 is not rewritten either.
+  assert (root / "S01/synth/stand/contact.npy").read_bytes() == kept
+  assert not [p for p in root.rglob(".*")]  # no temporary left
+  # A dangling link counts as no file (it would be written, without --force): refused too.
+  link.unlink()
+  link.symlink_to(tmp_path / "elsewhere" / "missing.npy")
+  code, _, err = _cli(capsys, "label-contacts", root)
+  assert code == 2 and f"{link} is a symlink to" in _error_line(err)
+  assert not (tmp_path / "elsewhere" / "missing.npy").exists()
+
+
+_SYNTH_CLI = (
+  *("--subjects", "1", "--seconds", "0.5", "--motions", "stand"),
+  *("--no-frames", "--no-features"),
+)
+
+
+def _synth(out, subjects=1, **kw):
+  from frappe_jax.data.synthetic import generate_dataset
+
+  kw = dict(seconds=0.5, motions=["stand"], frames=False, features=False, **kw)
+  return generate_dataset(out, num_subjects=subjects, **kw)
+
+
+def test_synth_force_refuses_a_root_holding_what_it_did_not_write(tmp_path, capsys):
+  root = tmp_path / "raw"
+  _synth(root, 2)
+  (root / "P07" / "20240101" / "walk").mkdir(parents=True)
+  (root / "P07" / "20240101" / "walk" / "pressure.npz").write_bytes(b"a real recording")
+  (root / "NOTES.txt").write_text("my notes")
+  before = _tree(tmp_path)
+  code, _, err = _cli(capsys, "synth", "--out", root, *_SYNTH_CLI, "--force")
+  assert code == 2, err
+  line = _error_line(err, progress="synth [")
+  assert f"{root} holds 2 entries that synth did not write (NOTES.txt, P07/)" in line
+  assert "so nothing is deleted" in line
+  assert _tree(tmp_path) == before  # nothing deleted, nothing written, no temporaries
+  # A link is never the generator's, whatever its name: one leading out is refused, not followed.
+  shutil.rmtree(root / "P07")
+  (root / "NOTES.txt").unlink()
+  user = _users_file(tmp_path, "pressure.npz")
+  planted = root / "S02" / "synth" / "stand" / "pressure.npz"
+  planted.unlink()
+  planted.symlink_to(user)
+  with pytest.raises(ValueError, match=r"1 entry that synth did not write \(S02/synth/stand/pre"):
+    _synth(root, 1, force=True)
+  assert planted.is_symlink() and user.read_bytes() == b"the user's"
+
+
+def test_synth_force_replaces_its_own_dataset_and_nothing_else(tmp_path, capsys):
+  root = tmp_path / "raw"
+  _synth(root, 2)
+  beside = _users_file(tmp_path, "beside.txt")  # next to the root: never touched
+  code, _, err = _cli(capsys, "synth", "--out", root, *_SYNTH_CLI, "--force")
+  assert code == 0, err
+  meta = json.loads((root / "frappe_synthetic.json").read_text())
+  written = {p.relative_to(root).as_posix() for p in root.rglob("*")}
+  assert written == {*meta["written"]["folders"], *meta["written"]["files"]}
+  assert "S02" not in written and "S01/synth/stand/pressure.npz" in written
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["elsewhere", "raw"]  # no temporaries
+  assert beside.read_bytes() == b"the user's"
+
+
+def test_synth_force_deletes_only_the_listed_files_even_past_its_checks(tmp_path, monkeypatch):
+  from frappe_jax.data.synthetic import generate
+
+  root = tmp_path / "raw"
+  _synth(root, 2)
+  (root / "S02" / "synth" / "stand" / "mine.txt").write_text("added while it ran")
+  (root / "NOTES.txt").write_text("my notes")
+  # As if both came after its last look (the instant between the check and the rename).
+  monkeypatch.setattr(generate, "_refuse_foreign", lambda *a: None)
+  with pytest.warns(UserWarning, match="kept what the earlier dataset"):
+    _synth(root, 1, force=True)
+  assert sorted(p.name for p in root.iterdir()) == ["S01", "frappe_synthetic.json"]
+  (aside,) = [p for p in tmp_path.iterdir() if p.name.startswith(".raw.old-")]
+  kept = aside / "dataset"
+  left = sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*"))
+  assert left == ["NOTES.txt", "S02", "S02/synth", "S02/synth/stand", "S02/synth/stand/mine.txt"]
+
+
+def test_synth_force_replaces_a_root_of_a_run_killed_midway(tmp_path):
+  killed = tmp_path / "killed"
+
+  def copy_then_die(done):  # a copy of the root taken mid-way, then the run is killed
+    (folder,) = tmp_path.glob(".src.synth-*")
+    shutil.copytree(folder, killed)
+    raise KeyboardInterrupt
+
+  with pytest.raises(KeyboardInterrupt):
+    _synth(tmp_path / "src", 2, progress=copy_then_die)
+  assert not (killed / "frappe_synthetic.json").exists()
+  assert (killed / "frappe_synthetic.incomplete").is_file()
+  # A temporary of an atomic write it was doing when killed is its own too.
+  (killed / "S01" / "synth" / "stand" / ".smpl.npy.k1ll3d.tmp").write_bytes(b"half")
+  with pytest.raises(ValueError, match="pass --force"):
+    _synth(killed, 1)
+  _synth(killed, 1, force=True)
+  assert not (killed / "frappe_synthetic.incomplete").exists()
+  assert not [p for p in killed.rglob(".*")]
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["killed"]
+
+
+def test_synth_force_refuses_an_older_dataset_that_lists_nothing(tmp_path):
+  root = tmp_path / "raw"
+  _synth(root, 1)
+  meta = json.loads((root / "frappe_synthetic.json").read_text())
+  del meta["written"]  # as versions before the listing wrote it
+  (root / "frappe_synthetic.json").write_text(json.dumps(meta))
+  before = _tree(tmp_path)
+  with pytest.raises(ValueError, match="made by an older frappe-jax") as e:
+    _synth(root, 1, force=True)
+  assert "cannot tell them from files of yours, so it deletes nothing" in str(e.value)
+  assert _tree(tmp_path) == before
+  (root / "frappe_synthetic.json").unlink()  # an older killed run: its marker was plain text
+  (root / "frappe_synthetic.incomplete").write_text("frappe-jax synth is writing this dataset\n")
+  with pytest.raises(ValueError, match="made by an older frappe-jax"):
+    _synth(root, 1, force=True)
+  assert (root / "S01" / "synth" / "stand" / "pressure.npz").is_file()

@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 from .. import _checks, mat
-from .._files import fsync_dir
+from .._files import check_inside, fsync_dir, process_alive
 from ..body import (
   BODY_DENSITY,
   BodyModel,
@@ -71,6 +71,11 @@ _HEADER_BYTES = 128  # fixed .npy header: magic (6) + version (2) + length (2) +
 _OPTIONAL = ("image_features", "frames")
 _TMP_PREFIX = ".prepare-"  # + the writing process's pid + "-" + a random part
 _PER_FRAME = ("pressure", "theta", "transl", "joints", "contact") + _OPTIONAL
+# Every name prepare writes (or removes) in its output folder.
+_OUTPUTS = tuple(f"{k}.npy" for k in (*_PER_FRAME, "betas", "mass", "cam_R", "cam_T")) + (
+  "mean_pose.npz",
+  "index.json",
+)
 
 
 # --------------------------------------------------------------------------- atomic files
@@ -276,6 +281,9 @@ def prepare(
       body-model mismatch without
       ``allow_model_mismatch``, a sequence that fails ``read_sequence``'s checks, or sequences
       that disagree on which optional streams (features, frames) they hold or their shapes.
+    OutsideFolderError: (a ``ValueError``) naming the file, the link and ``out_dir``: one of the
+      names prepare writes in ``out_dir`` is a symlink leading out of it (the rename would
+      replace the link, the user's file it points at left stale); nothing is written then.
   """
   start = time.perf_counter()
   if not isinstance(body_model, BodyModel):
@@ -296,6 +304,9 @@ def prepare(
   split = split_subjects([s.subject for s in sequences], val_every)
 
   out_path.mkdir(parents=True, exist_ok=True)
+  # A link there that leads out would have the rename below replace it: refused up front, and
+  # again right before the rename.
+  _check_outputs(out_path, _OUTPUTS)
   _remove_stale_temporaries(out_path)
   tmp = pathlib.Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{os.getpid()}-", dir=out_path))
   writer = None
@@ -358,18 +369,8 @@ def _remove_stale_temporaries(out: pathlib.Path) -> None:
   (killed, or failed without cleaning up); a running one's folder (its pid alive) is kept."""
   for path in out.glob(f"{_TMP_PREFIX}*"):
     pid = path.name[len(_TMP_PREFIX) :].split("-")[0]
-    if path.is_dir() and not path.is_symlink() and pid.isdigit() and not _alive(int(pid)):
+    if path.is_dir() and not path.is_symlink() and pid.isdigit() and not process_alive(int(pid)):
       shutil.rmtree(path, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-  try:
-    os.kill(pid, 0)
-  except ProcessLookupError:
-    return False
-  except PermissionError:  # someone else's process
-    return True
-  return True
 
 
 def sequences_of(root, layout: str = "auto"):
@@ -531,8 +532,17 @@ def _optional(seq) -> dict:
   return {"image_features": seq.image_features, "frames": seq.frames}
 
 
+def _check_outputs(out: pathlib.Path, names) -> None:
+  """Refuse (``OutsideFolderError``, a ``ValueError``) when one of ``names`` in ``out`` is a
+  symlink that leads out of ``out`` (``_files.check_inside``)."""
+  for name in names:
+    check_inside(out / name, out)
+
+
 def _commit(tmp: pathlib.Path, out: pathlib.Path, index: dict) -> None:
-  """Move the finished files of ``tmp`` into ``out``, the index last."""
+  """Move the finished files of ``tmp`` into ``out``, the index last; refused, nothing moved,
+  when a target name in ``out`` is a symlink leading out of it."""
+  _check_outputs(out, sorted({p.name for p in tmp.iterdir()} | set(_OUTPUTS)))
   fsync_dir(tmp)
   # From here on the directory mixes old and new arrays until the new index lands: without an
   # index it is not a dataset, so no reader can pair the old index with new arrays.

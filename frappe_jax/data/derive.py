@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import mat
-from .._files import atomic_write_bytes
+from .._files import atomic_write_bytes, check_inside, remove_stale_temporaries
 from .._pickle import NpzArchive
 from ..body import BodyModel, body_model_sha256, map_frames
 from .convert import _check_model, _read_meta, _resolve_geometry, derive_contact, fit_joints
@@ -56,7 +56,8 @@ def label_contacts(
   Each file is ``(T, 10)`` float64 0/1 (the dtype the release's script writes), columns in
   ``CONTACT_JOINTS`` order (the release's), one row per frame of the aligned streams (so
   ``read_sequence`` with the same ``repair`` reads it back), written atomically. An existing
-  ``contact.npy`` is kept unless ``force``.
+  ``contact.npy`` is kept unless ``force``, so a run killed part-way is finished by running it
+  again (the temporary a kill mid-write leaves is removed then).
 
   Args:
     root: the raw dataset root.
@@ -70,6 +71,11 @@ def label_contacts(
 
   Returns:
     ``{"written": [sequence names], "kept": [sequence names]}``.
+
+  Raises:
+    OutsideFolderError: (a ``ValueError``) a ``contact.npy`` to write is a symlink leading out
+      of its sequence folder (``_files.check_inside``): the rename would replace the link, not
+      the file it points at; checked for every sequence first, so nothing is written then.
   """
   root = pathlib.Path(root)
   meta = _model_check(root, body_model, allow_model_mismatch)
@@ -77,9 +83,17 @@ def label_contacts(
   sequences = find_sequences(root, "subject/date/motion")
   if not sequences:
     raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
+  # A sequence folder may itself be a link (a dataset assembled from links): only the file in it
+  # is checked. All before the first (slow) fit, so a refusal leaves no dataset half labelled.
+  for path in sequences:
+    target = path.path / "contact.npy"
+    if force or not target.exists():
+      check_inside(target, path.path)
   written, kept = [], []
   for path in sequences:
     target = path.path / "contact.npy"
+    for name in remove_stale_temporaries(target):
+      out(f"  {path.name}: removed {name}, left by a run killed while writing contact.npy")
     if target.exists() and not force:
       kept.append(path.name)
       out(f"  {path.name}: contact.npy kept (pass --force to replace it)")
@@ -89,7 +103,7 @@ def label_contacts(
     labels = derive_contact(seq.pressure, joints, geometry, chunk_frames=chunk_frames)
     buffer = io.BytesIO()
     np.save(buffer, labels.astype(np.float64))
-    atomic_write_bytes(target, buffer.getvalue())
+    atomic_write_bytes(target, buffer.getvalue(), inside=path.path)
     written.append(path.name)
     out(f"  {path.name}: wrote contact.npy {labels.shape} ({int(labels.sum())} contacts)")
   return {"written": written, "kept": kept}

@@ -2,9 +2,11 @@
 
 Per sequence folder of the data (``pressure.npz``, plus image features for FRAPPE), each frame is
 encoded once, the windows of its features slide and are stitched as evaluation does
-(``train.predict_split``: each frame from the window in which it is most central), and ``<out>/<sequence>/pred_smpl.npz`` holds the release's
-``smpl.npy`` fields and the predicted joints and contact states. Every file is written
-atomically; ``<out>/predict.json`` (the run, the checkpoint, one record per sequence) comes last.
+(``train.predict_split``: each frame from the window in which it is most central), and
+``<out>/<sequence>/pred_smpl.npz`` holds the release's ``smpl.npy`` fields and the predicted joints
+and contact states. Every file is written atomically and inside ``<out>`` (a symlink under it that
+leads out is refused, ``_files.check_inside``); ``<out>/predict.json`` (the run, the checkpoint,
+one record per sequence) comes last.
 """
 
 import io
@@ -48,7 +50,8 @@ def predict(
     data: a folder holding sequence folders (any depth; a folder with ``pressure.npz`` is one),
       or one sequence folder. Frames must have the run's mat geometry; a
       ``frappe_synthetic.json`` at its root that records another geometry is refused.
-    out: the output folder (sequence names become sub-folders).
+    out: the output folder (sequence names become sub-folders). It may itself be a symlink; a
+      symlink under it that leads out of it is refused before anything is written through it.
     checkpoint: ``"best"``, ``"latest"`` or a step number.
     betas: the shape ``(10,)`` for sequences without their own (``subject.json``'s ``betas``,
       else ``smpl.npy``'s); None: the neutral shape (zeros), with a warning.
@@ -67,6 +70,9 @@ def predict(
     ValueError: naming the file and field: frames of another shape than the run's geometry,
       NaN or negative readings, image features missing or of another width (FRAPPE), another
       recorded geometry; an unknown ``render``.
+    OutsideFolderError: (a ``ValueError``) naming the file, the link and ``out``: a symlink
+      under ``out`` (e.g. ``out/<subject> -> /elsewhere``) would take a write out of it; checked
+      for every sequence before the first is predicted, so nothing is written then.
   """
   if render not in (None, *RENDER_FORMATS):
     raise ValueError(f"render must be None or one of {RENDER_FORMATS}, got {render!r}")
@@ -78,6 +84,11 @@ def predict(
   sequences = find_sequences(root, "subject/date/motion")
   if not sequences:
     raise ValueError(f"{root}: no sequence folder (a folder holding pressure.npz) under it")
+  # Every target is checked before the first (slow) prediction, so a refusal costs nothing and
+  # leaves nothing half done; each write checks again.
+  names = [OUTPUT_FILE] + ([] if render is None else [f"pred.{render}"])
+  for target in [out / s.name / n for s in sequences for n in names] + [out / "predict.json"]:
+    _files.check_inside(target, out)
   records = []
   for path in sequences:
     rec = read_recording(path, geometry=trained.geometry)
@@ -103,7 +114,7 @@ def predict(
     if bar is not None:
       bar.close()
     folder = out / path.name
-    files = [_save_npz(folder / OUTPUT_FILE, result)]
+    files = [_save_npz(folder / OUTPUT_FILE, result, inside=out)]
     if render is not None:
       files.append(
         viz.animate_prediction(
@@ -114,6 +125,7 @@ def predict(
           parents=trained.body_model.parents,
           stride=render_stride,
           title=path.name,
+          inside=out,
         )
       )
     for f in files:
@@ -127,7 +139,9 @@ def predict(
     "step": trained.step,
     "sequences": records,
   }
-  _files.atomic_write_bytes(out / "predict.json", json.dumps(summary, indent=2).encode())
+  _files.atomic_write_bytes(
+    out / "predict.json", json.dumps(summary, indent=2).encode(), inside=out
+  )
   return summary
 
 
@@ -272,8 +286,8 @@ def _stages(trained: Trained):
   return _STAGES[key]
 
 
-def _save_npz(path: pathlib.Path, arrays: dict) -> str:
+def _save_npz(path: pathlib.Path, arrays: dict, *, inside) -> str:
   buffer = io.BytesIO()
   np.savez(buffer, **arrays)
-  _files.atomic_write_bytes(path, buffer.getvalue())
+  _files.atomic_write_bytes(path, buffer.getvalue(), inside=inside)
   return os.fspath(path)

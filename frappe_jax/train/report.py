@@ -194,8 +194,17 @@ def evaluate_workdir(
 
   Returns:
     ``{"step", "checkpoint", "reports": {label: dict}, "markdown", "figures": [paths]}``.
+
+  Raises:
+    OutsideFolderError: (a ``ValueError``, ``_files.check_inside``) ``<workdir>/eval``, or a file
+      in it, is a symlink leading out of ``workdir``: checked before the run is restored, so
+      nothing is evaluated or written then.
   """
   workdir = os.path.abspath(workdir)
+  eval_dir = os.path.join(workdir, "eval")
+  # A link planted there would have eval overwrite files elsewhere; refused before the slow part.
+  for name in ("report.json", "report.md"):
+    _files.check_inside(os.path.join(eval_dir, name), workdir)
   config = stored_config(workdir)
   run = build_run(config, workdir, data=data, out=out)
   variables, step = restore_variables(run, checkpoint, out=out)
@@ -203,8 +212,7 @@ def evaluate_workdir(
   reports, preds = compare(run, {label: variables})
   markdown = metrics.markdown_tables(list(reports.values()))
   out(markdown)
-  eval_dir = os.path.join(workdir, "eval")
-  os.makedirs(eval_dir, exist_ok=True)
+  _files.makedirs(eval_dir, inside=workdir)
   result = {
     "step": step,
     "checkpoint": checkpoint,
@@ -212,12 +220,16 @@ def evaluate_workdir(
   }
   if jax.process_index() == 0:
     _files.atomic_write_bytes(
-      os.path.join(eval_dir, "report.json"), json.dumps(result, indent=2).encode()
+      os.path.join(eval_dir, "report.json"), json.dumps(result, indent=2).encode(), inside=workdir
     )
-    _files.atomic_write_bytes(os.path.join(eval_dir, "report.md"), markdown.encode())
+    _files.atomic_write_bytes(
+      os.path.join(eval_dir, "report.md"), markdown.encode(), inside=workdir
+    )
   result["markdown"] = markdown
   result["figures"] = (
-    _figures(run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"), label, sequences)
+    _figures(
+      run, preds[label], eval_dir, os.path.join(workdir, "log.jsonl"), label, sequences, workdir
+    )
     if figures and jax.process_index() == 0
     else []
   )
@@ -261,8 +273,11 @@ def sequence_arrays(run: Run, predictions: SequencePredictions, index: int) -> d
   }
 
 
-def _figures(run: Run, preds: SequencePredictions, eval_dir, log_path, label, sequences):
-  """``training.png`` and the figures of every (or each named) validation sequence."""
+def _figures(
+  run: Run, preds: SequencePredictions, eval_dir, log_path, label, sequences, inside=None
+):
+  """``training.png`` and the figures of every (or each named) validation sequence, in
+  ``eval_dir`` (kept inside the folder ``inside``, when given)."""
   from frappe_jax import viz
 
   names = [run.dataset.sequences[s].name for s in preds.seq_ids]
@@ -275,7 +290,7 @@ def _figures(run: Run, preds: SequencePredictions, eval_dir, log_path, label, se
     curves = viz.plot_training_curves(
       log_path, names=metrics.NAMES, units=metrics.UNITS, title=f"{label}: training"
     )
-    paths.append(viz.save_png(curves, os.path.join(eval_dir, "training.png")))
+    paths.append(viz.save_png(curves, os.path.join(eval_dir, "training.png"), inside=inside))
   for i, name in enumerate(names):
     if name not in chosen:
       continue
@@ -290,5 +305,6 @@ def _figures(run: Run, preds: SequencePredictions, eval_dir, log_path, label, se
       parents=run.body_model.parents,
       name=name,
       label=label,
+      inside=inside,
     )
   return paths

@@ -18,7 +18,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from frappe_jax import body, losses, metrics
+from frappe_jax import _files, body, losses, metrics
 from frappe_jax.data import incomplete_reason, pipeline, prepare
 from frappe_jax.models import build_model, encoder_from_torchvision
 
@@ -71,6 +71,10 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", o
 
   Returns:
     the prepared dataset's path.
+
+  Raises:
+    OutsideFolderError: (a ``ValueError``) ``<workdir>/prepared...`` is to be written and is a
+      symlink leading out of ``workdir``.
   """
   _check_data_path(path)
   if is_prepared(path):
@@ -83,6 +87,8 @@ def prepare_if_raw(path, workdir, *, body_model, geometry=None, layout="auto", o
   if is_prepared(target):
     out(f"using {target} (prepared from {source})")
   else:
+    # A link there leading out would have prepare write the dataset (and its lock) elsewhere.
+    _files.check_inside(target, workdir)
     out(f"preparing {source} -> {target}")
     stored = runinfo.load_run_info(workdir)
     prepare(

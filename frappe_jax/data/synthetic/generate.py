@@ -5,9 +5,15 @@ with the files of the release (``pressure.npz``, ``smpl.npy``, ``keypoints.npy``
 ``feature_hrnet.npy``) and the generator's own (``frames.npy``, ``camera.json``, ``subject.json``),
 then ``<root>/frappe_synthetic.json``. Everything is deterministic by seed and written atomically;
 the whole dataset is written next to ``<root>`` and renamed into place at the end, so an earlier
-dataset there is replaced whole (``force``), never mixed with the new one.
+dataset there is replaced (``force``), never mixed with the new one.
 While it is written the new root holds ``frappe_synthetic.incomplete``, so a copy taken mid-way
 is recognised as interrupted.
+
+What the generator writes is listed (``_plan``: every folder and file, relative paths): the marker
+holds the plan from the start and ``frappe_synthetic.json`` (written last) holds it as
+``"written"``. ``force`` deletes only what such a listing names, and refuses a root that holds
+anything else (``_check_replaceable``), so a user's notes or real recordings that were put there
+are never deleted.
 
 Per sequence (``generate_sequence``):
 
@@ -36,6 +42,8 @@ import os
 import pathlib
 import secrets
 import shutil
+import stat
+import warnings
 import zipfile
 
 import jax
@@ -388,9 +396,11 @@ def generate_dataset(
 
   Args:
     out_dir: dataset root: new, or an empty folder, or (with ``force``) an earlier synthetic
-      dataset (its ``frappe_synthetic.json``), which is replaced whole once the new one is
-      complete. Any other non-empty folder is refused: real data must never be mixed with, or
-      labelled as, synthetic data.
+      dataset, which is replaced once the new one is complete: its files and folders, as its
+      ``frappe_synthetic.json`` lists them (``"written"``), are deleted, and nothing else. A run
+      killed mid-way counts as one (its ``frappe_synthetic.incomplete`` lists what it was
+      writing; the temporaries of its atomic writes are its own too). Any other non-empty folder
+      is refused: real data must never be mixed with, or labelled as, synthetic data.
     num_subjects: participants ``S01``, ``S02``, ...
     seconds: length of every sequence (s).
     motions: motion names (default: all of ``MOTIONS``).
@@ -400,12 +410,18 @@ def generate_dataset(
     frames: write ``frames.npy`` (rendered frontal frames).
     features: write ``feature_hrnet.npy`` from the frozen image encoder (renders frames for it).
     dead_cell_fraction: fraction of mat cells that always read 0 (the same cells everywhere).
-    force: replace an earlier synthetic dataset at ``out_dir``.
+    force: replace an earlier synthetic dataset at ``out_dir``. Refused, nothing deleted or
+      written, when ``out_dir`` also holds anything that dataset's listing does not name (the
+      error names the first few and their count), or when the dataset was made by a version
+      before the listing (its ``frappe_synthetic.json`` has no ``"written"``, or its marker is
+      the old plain text): then which files are the generator's cannot be told, so the user
+      deletes it.
     progress: optional ``progress(done)`` called with the number of sequences written so far
       after each one (up to ``num_subjects * len(motions)``), e.g. ``train.logs.Progress.update``.
 
   Returns:
-    The summary dict also written to ``frappe_synthetic.json``.
+    The summary dict also written to ``frappe_synthetic.json`` (``"written"``: ``{"folders",
+    "files"}``, the relative paths of what it wrote).
 
   Raises:
     ValueError: bad arguments (unknown motion, non-positive counts), or an ``out_dir`` that is
@@ -421,7 +437,7 @@ def generate_dataset(
   if not 0.0 <= dead_cell_fraction < 1.0:
     raise ValueError(f"dead_cell_fraction must be in [0, 1), got {dead_cell_fraction!r}")
   target = pathlib.Path(os.path.abspath(out_dir))
-  _check_replaceable(target, force)
+  listing = _check_replaceable(target, force)
   target.parent.mkdir(parents=True, exist_ok=True)
   root = _sibling(target, "synth")
   try:
@@ -438,18 +454,122 @@ def generate_dataset(
       dead_cell_fraction,
       progress,
     )
-    _replace(root, target)
+    _replace(root, target, listing)
   finally:
     shutil.rmtree(root, ignore_errors=True)
   return summary
 
 
-def _check_replaceable(target: pathlib.Path, force: bool) -> None:
+_META = "frappe_synthetic.json"
+
+
+def _sequence_files(frames: bool, features: bool) -> tuple[str, ...]:
+  """The files of one sequence folder, in the order ``_write_dataset`` writes them."""
+  names = ("pressure.npz", "smpl.npy", "keypoints.npy", "contact.npy", "camera.json")
+  return (
+    *names,
+    "subject.json",
+    *(("frames.npy",) if frames else ()),
+    *(("feature_hrnet.npy",) if features else ()),
+  )
+
+
+def _plan(num_subjects: int, names, frames: bool, features: bool) -> dict:
+  """``{"folders", "files"}``: the sorted relative POSIX paths of everything ``_write_dataset``
+  writes (the root's metadata files and its marker included), known before the first write."""
+  folders, files = set(), {_META, SYNTHETIC_INCOMPLETE}
+  for si in range(num_subjects):
+    subject = f"S{si + 1:02d}"
+    folders |= {subject, f"{subject}/{DATE}"}
+    for mname in names:
+      folder = f"{subject}/{DATE}/{mname}"
+      folders.add(folder)
+      files |= {f"{folder}/{n}" for n in _sequence_files(frames, features)}
+  return {"folders": sorted(folders), "files": sorted(files)}
+
+
+def _listing(target: pathlib.Path) -> tuple[set, set] | None:
+  """``(folders, files)`` an earlier run of the generator wrote in ``target``, as its
+  ``frappe_synthetic.json`` (``"written"``) or, for a run killed mid-way, its marker records;
+  None when neither holds a listing (an older version's, or neither file there)."""
+  for name in (_META, SYNTHETIC_INCOMPLETE):
+    path = target / name
+    if path.is_symlink() or not path.is_file():
+      continue  # the generator writes no links: a link there is not its file
+    try:
+      written = json.loads(path.read_bytes()).get("written")
+    except (OSError, ValueError, AttributeError):  # unreadable, not JSON, not an object
+      continue
+    if not isinstance(written, dict):
+      continue
+    folders, files = written.get("folders"), written.get("files")
+    if all(isinstance(x, list) and all(isinstance(e, str) for e in x) for x in (folders, files)):
+      return set(folders), set(files) | {_META, SYNTHETIC_INCOMPLETE}
+  return None
+
+
+def _own_file(rel: str, files: set) -> bool:
+  """Whether the file at ``rel`` is one of ``files`` or the temporary of an atomic write of one
+  (``.<name>.<random>.tmp`` beside it: a run killed mid-write leaves it)."""
+  if rel in files:
+    return True
+  folder, _, name = rel.rpartition("/")
+  if not (name.startswith(".") and name.endswith(".tmp")):
+    return False
+  stem = name[1 : -len(".tmp")].rpartition(".")[0]
+  return bool(stem) and (f"{folder}/{stem}" if folder else stem) in files
+
+
+def _rel(top: str, root: pathlib.Path, name: str) -> str:
+  return pathlib.Path(os.path.relpath(os.path.join(top, name), root)).as_posix()
+
+
+def _foreign(root: pathlib.Path, listing: tuple[set, set]) -> list[str]:
+  """What lies in ``root`` that ``listing`` does not name, sorted (folders end in ``/`` and are
+  not looked into). Links are never the generator's, whatever their names; none is followed."""
+  folders, files = listing
+  found = []
+  for top, dirs, names in os.walk(root):
+    keep = []
+    for d in sorted(dirs):
+      rel = _rel(top, root, d)
+      if os.path.islink(os.path.join(top, d)) or rel not in folders:
+        found.append(rel + "/")
+      else:
+        keep.append(d)
+    dirs[:] = keep
+    for n in sorted(names):
+      path, rel = os.path.join(top, n), _rel(top, root, n)
+      if os.path.islink(path) or not os.path.isfile(path) or not _own_file(rel, files):
+        found.append(rel)
+  return sorted(found)
+
+
+def _refuse_foreign(target: pathlib.Path, listing: tuple[set, set]) -> None:
+  found = _foreign(target, listing)
+  if found:
+    shown = ", ".join(found[:5]) + (f", ... ({len(found)} in all)" if len(found) > 5 else "")
+    raise ValueError(
+      f"{target} holds {len(found)} entr{'y' if len(found) == 1 else 'ies'} that synth did not "
+      f"write ({shown}): --force deletes only what an earlier synth wrote there, so nothing is "
+      "deleted; move them out or choose another folder"
+    )
+
+
+def _check_replaceable(target: pathlib.Path, force: bool) -> tuple[set, set] | None:
+  """What ``force`` may delete in ``target`` (``_listing``), or None when it holds nothing.
+
+  Raises:
+    ValueError: ``target`` is a file; it is not empty and holds no synthetic dataset (neither
+      ``frappe_synthetic.json`` nor the marker); it holds one and ``force`` is off; its dataset
+      lists nothing (an older version's: refused, since its files cannot be told from others);
+      it holds anything its listing does not name (``_refuse_foreign``).
+  """
   if not target.is_dir() or not any(target.iterdir()):
     if target.exists() and not target.is_dir():
       raise ValueError(f"{target} exists and is not a folder")
-    return
-  if not (target / "frappe_synthetic.json").is_file():
+    return None
+  if not any((target / n).is_file() for n in (_META, SYNTHETIC_INCOMPLETE)):
     raise ValueError(
       f"{target} is not empty and holds no synthetic dataset (no frappe_synthetic.json): "
       f"refusing to write into it; choose a new or empty folder"
@@ -458,18 +578,64 @@ def _check_replaceable(target: pathlib.Path, force: bool) -> None:
     raise ValueError(
       f"{target} holds an earlier synthetic dataset; pass --force (force=True) to replace it"
     )
+  listing = _listing(target)
+  if listing is None:
+    raise ValueError(
+      f"{target} holds a synthetic dataset made by an older frappe-jax, whose "
+      f"frappe_synthetic.json (or {SYNTHETIC_INCOMPLETE}) does not list the files it wrote: "
+      "--force cannot tell them from files of yours, so it deletes nothing; delete the folder "
+      "yourself or choose a new one"
+    )
+  _refuse_foreign(target, listing)
+  return listing
 
 
-def _replace(new: pathlib.Path, target: pathlib.Path) -> None:
-  """Rename the finished dataset ``new`` to ``target``, whose earlier content goes whole."""
-  if target.is_dir() and any(target.iterdir()):
+def _replace(new: pathlib.Path, target: pathlib.Path, listing: tuple[set, set] | None) -> None:
+  """Rename the finished dataset ``new`` to ``target``; an earlier dataset there (``listing``:
+  what it holds) is renamed aside first, then only its listed files and folders are deleted."""
+  if listing is not None and target.is_dir() and any(target.iterdir()):
+    _refuse_foreign(target, listing)  # again: the run took a while, a user may have added some
     old = _sibling(target, "old")
     os.replace(target, old / "dataset")
     os.replace(new, target)
-    shutil.rmtree(old, ignore_errors=True)
+    left = _remove_listed(old / "dataset", listing)
+    if left:  # only when something was added between the check and the rename
+      warnings.warn(
+        f"{old / 'dataset'}: kept what the earlier dataset at {target} did not list "
+        f"({', '.join(left[:5])}); move it back where it belongs",
+        stacklevel=3,
+      )
+    else:
+      os.rmdir(old)
   else:
-    os.replace(new, target)  # an empty folder is replaced in one rename
+    os.replace(new, target)  # a new name, or an empty folder, replaced in one rename
   fsync_dir(target.parent)
+
+
+def _remove_listed(root: pathlib.Path, listing: tuple[set, set]) -> list[str]:
+  """Delete the files and (emptied) folders under ``root`` that ``listing`` names, deepest first,
+  following no link (a link is removed only when it is ``root`` itself, not what it leads to);
+  returns what is left (``_foreign``), ``root`` gone when nothing is."""
+  if root.is_symlink():  # the user's link to a dataset: the link goes, the folder is kept
+    root.unlink()
+    return []
+  folders, files = listing
+  for top, dirs, names in os.walk(root, topdown=False):
+    for n in names:
+      path = os.path.join(top, n)
+      if stat.S_ISREG(os.lstat(path).st_mode) and _own_file(_rel(top, root, n), files):
+        os.unlink(path)
+    for d in dirs:
+      path = os.path.join(top, d)
+      if not os.path.islink(path) and _rel(top, root, d) in folders:
+        try:
+          os.rmdir(path)
+        except OSError:  # not empty: something unlisted is in it
+          pass
+  left = _foreign(root, listing)
+  if not left:
+    os.rmdir(root)
+  return left
 
 
 def _sibling(target: pathlib.Path, tag: str) -> pathlib.Path:
@@ -493,8 +659,13 @@ def _write_dataset(
   dead_cell_fraction,
   progress,
 ) -> dict:
-  """``generate_dataset``'s work, into the fresh folder ``root``."""
-  atomic_write_bytes(root / SYNTHETIC_INCOMPLETE, b"frappe-jax synth is writing this dataset\n")
+  """``generate_dataset``'s work, into the fresh folder ``root``: the marker (with the plan of
+  what is written, so ``force`` can replace a run killed mid-way), the sequences, then
+  ``frappe_synthetic.json`` (with the same listing). Every write stays inside ``root``
+  (``_files.check_inside``: a link planted there is refused, ``OutsideFolderError``)."""
+  plan = _plan(num_subjects, names, frames, features)
+  marker = {"note": "frappe-jax synth is writing this dataset", "written": plan}
+  atomic_write_bytes(root / SYNTHETIC_INCOMPLETE, _json_bytes(marker), inside=root)
   seeds = np.random.SeedSequence(seed)
   dead_rng, *subject_seeds = (np.random.default_rng(s) for s in seeds.spawn(1 + num_subjects))
   dead = dead_rng.random(geometry.shape) < dead_cell_fraction
@@ -552,8 +723,9 @@ def _write_dataset(
           ]
         )
         files["feature_hrnet.npy"] = _npy_bytes(feats.astype(np.float32))
+      assert tuple(files) == _sequence_files(frames, features)  # what the plan lists
       for name, data in files.items():
-        atomic_write_bytes(folder / name, data)
+        atomic_write_bytes(folder / name, data, inside=root)
       if progress is not None:
         progress(len(sequences) + 1)
       sequences.append(
@@ -587,7 +759,8 @@ def _write_dataset(
     "features": features,
     "motions": {m: MOTIONS[m].category for m in names},
     "sequences": sequences,
+    "written": {**plan, "files": [f for f in plan["files"] if f != SYNTHETIC_INCOMPLETE]},
   }
-  atomic_write_bytes(root / "frappe_synthetic.json", _json_bytes(summary))
+  atomic_write_bytes(root / _META, _json_bytes(summary), inside=root)
   (root / SYNTHETIC_INCOMPLETE).unlink()
   return summary
