@@ -54,7 +54,7 @@ def untrained_workdir(workdir, kind) -> None:
   )
   variables = train.init_variables(model, example, config.train.seed)
   optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
-  state = train.create_state(variables, optimizer, train.data_mesh())
+  state = train.create_state(variables, optimizer, train.data_mesh(), config.loss.weights)
   with train.Checkpoints(workdir, config.train.best_metric) as checkpoints:
     checkpoints.save(0, state)
   train.save_config(config, workdir)

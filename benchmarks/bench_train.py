@@ -59,7 +59,7 @@ from frappe_jax import losses, train  # noqa: E402
 from frappe_jax.body import builtin_body_model  # noqa: E402
 from frappe_jax.data import pipeline  # noqa: E402
 from frappe_jax.models import CONSTANTS, batch_inputs, build_model, param_counts  # noqa: E402
-from frappe_jax.train.step import compute_dtype, loss_config_of, step_keys  # noqa: E402
+from frappe_jax.train.step import compute_dtype, loss_options, step_keys, update_rule  # noqa: E402
 
 FEATURES = 256  # the synthetic features' width (frappe_jax.render.encoder)
 # Dense bfloat16 peak FLOP/s of known accelerators (vendor data sheets; substring of
@@ -120,7 +120,7 @@ def compiled_step(config, b, t, frame_shape, body_model, precision="float32"):
   init_s = time.perf_counter() - start
   optimizer = train.make_optimizer(config.optim, 1000, variables["params"])
   step = train.make_train_step(model, optimizer, config.loss.to_dict(), mesh, precision)
-  state = train.create_state(variables, optimizer, mesh)
+  state = train.create_state(variables, optimizer, mesh, config.loss.weights)
   sharded = train.shard_batch(batch, mesh, step_keys(model))
   key = jax.random.key(0)
   start = time.perf_counter()
@@ -277,8 +277,8 @@ def breakdown(config, b, t, frame_shape, body_model, runs, precision):
     rest = {c: _subtree(variables[c], path) for c in ("batch_stats", CONSTANTS)}
     fn, arrays = _part_fn(module, rest, dtype, args, kwargs)
     parts["  " * (len(path) - 1) + "/".join(path)] = (fn, (params, arrays))
-  options = loss_config_of(config.loss.to_dict())
-  weights = options.pop("weights")
+  options = loss_options(config.loss)
+  weights = dict(config.loss.weights)
   loss_batch = {k: jnp.asarray(batch[k]) for k in train.step.LOSS_FIELDS if k in batch}
   pred = jax.tree.map(partial(_random_like, rng=rng), pred_shape)
 
@@ -287,10 +287,11 @@ def breakdown(config, b, t, frame_shape, body_model, runs, precision):
 
   parts["body model + loss"] = (jax.value_and_grad(loss_part), (pred, loss_batch, body_model))
   optimizer = train.make_optimizer(config.optim, 1000, variables["params"])
-  opt_state = optimizer.tx.init(variables["params"])
+  tx = update_rule(optimizer.hyper, optimizer.hyper["learning_rate"], optimizer.frozen)
+  opt_state = tx.init(variables["params"])
 
   def update(grads, opt_state, params):
-    updates, opt_state = optimizer.tx.update(grads, opt_state, params)
+    updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state
 
   params = variables["params"]

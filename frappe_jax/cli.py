@@ -281,7 +281,7 @@ def cmd_import_torch(args):
     )
   config.model, variables = models.import_torch_state_dict(args.checkpoint, config.model)
   optimizer = train.make_optimizer(config.optim, config.train.num_steps, variables["params"])
-  state = train.create_state(variables, optimizer)
+  state = train.create_state(variables, optimizer, loss_weights=config.loss.weights)
   # The run's files go inside --workdir: a link there leading out is refused, not written through.
   for name in ("config.json", "checkpoints"):
     _files.check_inside(os.path.join(args.workdir, name), args.workdir)

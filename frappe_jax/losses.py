@@ -188,6 +188,16 @@ def _per_term(value, name, default):
   return dict.fromkeys(TERMS, value)
 
 
+def term_weights(weights) -> dict:
+  """``weights`` (a mapping of ``TERMS`` to numbers or scalar arrays, or one weight for every
+  term) as a dict of every term, a missing one weighing 0.
+
+  Raises:
+    ValueError: a term not in ``TERMS``.
+  """
+  return _per_term(weights, "weights", 0.0)
+
+
 def total_loss(
   pred,
   batch,
@@ -211,8 +221,9 @@ def total_loss(
     pred: the model output, ``{"rotmat": (B, T, 24, 3, 3), "transl": (B, T, 3), ...}``.
     batch: a docs/data.md#the-batch batch (``theta``, ``transl``, ``contact``, ``betas``, ``cam_R``,
       ``mask`` are read).
-    weights: mapping of the terms ``TERMS`` to weights (a missing term weighs 0; e.g.
-      ``FRAPPE_WEIGHTS``, ``PRESSURE_WEIGHTS``).
+    weights: mapping of the terms ``TERMS`` to weights, numbers or float32 scalar arrays (a
+      missing term weighs 0; e.g. ``FRAPPE_WEIGHTS``, ``PRESSURE_WEIGHTS``); as arrays they are
+      inputs of a compiled loss, a weight of 0 included (no term is left out for it).
     body_model: the ``body.BodyModel`` (a pytree argument, not closed over).
     rho: ``"squared"`` / ``"huber"`` for all terms, or a mapping term -> rho (missing: squared).
     pose_representation: ``"chordal"`` or ``"axis_angle"`` (``pose_loss``).
@@ -222,7 +233,7 @@ def total_loss(
   Returns:
     ``(total, {"pose", "joints3d", "proj2d", "trans", "contact": scalar})``.
   """
-  weights = _per_term(weights, "weights", 0.0)
+  weights = term_weights(weights)
   rhos = _per_term(rho, "rho", "squared")
   mask = batch["mask"]
   subject = jnp.asarray(batch["betas"])[..., None, :]  # one shape per window, over its frames

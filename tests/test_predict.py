@@ -243,7 +243,7 @@ def test_bad_input_is_named_and_nothing_is_half_written(run, tmp_path):
     predict.predict(empty, data, out, **QUIET)
   old = json.loads((empty / "run.json").read_text()) | {"version": 1}
   (empty / "run.json").write_text(json.dumps(old))
-  with pytest.raises(ValueError, match=r"'version' must be 2, got 1: .* cannot restore; retrain"):
+  with pytest.raises(ValueError, match=r"'version' must be 3, got 1: .* cannot restore; retrain"):
     predict.load_trained(empty)
   (empty / "run.json").unlink()
   with pytest.raises(FileNotFoundError, match=r"holds no run\.json"):

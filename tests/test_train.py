@@ -12,6 +12,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from frappe_jax import body, mat, models, train
@@ -102,6 +103,7 @@ def test_the_initial_pose_is_an_input_of_the_step(run):
   moved = np.asarray(other.init_transl, np.float32) + np.float32([0.5, 0.0, 0.0])
   other.init_transl = tuple(float(x) for x in moved)
   step = train.make_train_step(models.build_model(other), run.optimizer, run.config.loss, run.mesh)
+  assert step is run.train_step  # the starting point is not part of the step's structure
   state = run.fresh_state()
   lowered = step.lower(state, batch, key, run.body_model).as_text()
   assert lowered == run.train_step.lower(state, batch, key, run.body_model).as_text()
@@ -153,7 +155,9 @@ def test_frozen_blocks_get_no_update(run):
   config.optim.freeze = ("pressure_encoder",)
   opt = train.make_optimizer(config.optim, 10, run.untrained["params"])
   step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
-  state = train.create_state(jax.tree.map(jnp.copy, run.untrained), opt, run.mesh)
+  state = train.create_state(
+    jax.tree.map(jnp.copy, run.untrained), opt, run.mesh, config.loss.weights
+  )
   before = jax.device_get(state)
   state, m = step(state, _batch(run), jax.random.key(0), run.body_model)
   after = jax.device_get(state)
@@ -182,7 +186,7 @@ def test_schedules_and_plateau(run):
     plateau_factor=0.5,
   )
   opt = train.make_optimizer(config.optim, 20, run.untrained["params"])
-  sched = [float(opt.schedule(s)) for s in (0, 2, 4, 20)]
+  sched = train.step.learning_rate(opt.hyper, jnp.array([0, 2, 4, 20]))
   np.testing.assert_allclose(sched, [0.0, 5e-3, 1e-2, 1e-3], rtol=1e-6, atol=1e-9)
   config.optim.schedule = "triangle"
   with pytest.raises(ValueError, match="optim.schedule"):
@@ -191,9 +195,11 @@ def test_schedules_and_plateau(run):
   # call sets the best value) is tolerated twice and halves the scale at the third; an
   # improvement resets the count.
   # The logged learning rate is the one the update used: a skipped step does not advance the
-  # schedule (its count lives in the optimizer state that the guard holds back).
+  # schedule (it counts the updates applied: the steps less the skipped ones).
   step = train.make_train_step(run.model, opt, config.loss.to_dict(), run.mesh)
-  state = train.create_state(jax.tree.map(jnp.copy, run.untrained), opt, run.mesh)
+  state = train.create_state(
+    jax.tree.map(jnp.copy, run.untrained), opt, run.mesh, config.loss.weights
+  )
   batch = dict(_batch(run))
   bad = dict(batch, transl=batch["transl"].at[0, 0, 0].set(jnp.nan))
   lrs = []
@@ -207,6 +213,113 @@ def test_schedules_and_plateau(run):
     state = train.plateau_update(state, opt, value)
     scales.append(float(state.plateau.scale))
   assert scales == [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.25]
+
+
+def _other_numbers():
+  """The smoke config with other values of every number that is an input of the steps: the
+  schedule's (kind, rate, warmup, final factor, length), weight decay, clipping (from none to a
+  norm) and every loss weight (one of them 0)."""
+  config = _config(num_steps=9)
+  config.optim.update(
+    schedule="warmup_cosine",
+    learning_rate=3e-3,
+    warmup_steps=2,
+    final_lr_factor=0.2,
+    weight_decay=0.5,
+    clip_norm=0.25,
+  )
+  config.loss.weights = {"pose": 2.0, "joints3d": 3.0, "proj2d": 0.0, "trans": 0.5, "contact": 1.5}
+  return config
+
+
+def test_the_numbers_are_inputs_of_the_compiled_steps(run, dataset, tmp_path):
+  """A config that differs in numbers only gets the same jitted train and eval steps, lowering to
+  the same programs (what the persistent cache keys on in another process), and running them
+  traces and compiles nothing; the steps read the numbers from the state."""
+  batch, key = _batch(run), jax.random.key(0)
+  state = run.fresh_state()
+  weights = state.hyper["loss_weights"]
+  args = (batch, key, run.body_model)
+  # Compiled before counting, at the shapes used below (evaluation's windows are others).
+  run.train_step(run.fresh_state(), *args)
+  run.eval_step(train.variables_of(state), batch, run.body_model, weights)
+  run.predict(train.variables_of(state))
+  assert run.config.optim.clip_norm is None and run.config.optim.schedule == "constant"
+  compiles = []
+
+  def record(event, seconds, fun_name="", **kwargs):
+    if event.startswith("/jax/core/compile/") and "_step" in fun_name:
+      compiles.append((event, fun_name))
+
+  jax.monitoring.register_event_duration_secs_listener(record)
+  try:
+    other = train.build_run(_other_numbers(), tmp_path, data=dataset.path)
+    assert other.train_step is run.train_step and other.eval_step is run.eval_step
+    state_b = other.fresh_state()
+    for k, v in jax.device_get(state_b.hyper["loss_weights"]).items():
+      assert v == other.config.loss.weights[k], k
+    new, m = other.train_step(other.fresh_state(), *args)
+    total, terms = other.eval_step(
+      train.variables_of(new), batch, other.body_model, state_b.hyper["loss_weights"]
+    )[2:4]
+    preds = other.predict(train.variables_of(new))
+  finally:
+    jax.monitoring.unregister_event_duration_listener(record)
+  assert compiles == []  # neither traced, lowered nor compiled again
+  train_text = run.train_step.lower(state, *args).as_text()
+  assert other.train_step.lower(state_b, *args).as_text() == train_text
+  variables = train.variables_of(state)
+  lowered = [
+    r.eval_step.lower(variables, batch, r.body_model, s.hyper["loss_weights"]).as_text()
+    for r, s in ((run, state), (other, state_b))
+  ]
+  assert lowered[0] == lowered[1]
+  # The numbers took effect: the warmup's first rate is 0, the losses are the new weighted sums.
+  w = other.config.loss.weights
+  assert float(m["lr"]) == 0.0
+  assert float(m["loss"]) == pytest.approx(sum(w[t] * float(m[f"loss/{t}"]) for t in w), rel=1e-5)
+  assert float(total) == pytest.approx(sum(w[t] * float(terms[t]) for t in w), rel=1e-5)
+  assert preds.loss == pytest.approx(sum(w[t] * preds.terms[t] for t in w), rel=1e-5)
+
+
+def test_the_learning_rate_is_optax_schedule_and_the_state_sets_it(run):
+  """``step.learning_rate`` gives optax's schedules at every step (to float32 rounding), whatever
+  the numbers; a state with ten times the rate moves the parameters ten times as far."""
+  counts = jnp.arange(30, dtype=jnp.int32)
+  cases = [
+    ("constant", 0, 0.0, optax.constant_schedule(2e-3)),
+    ("constant", 5, 0.0, optax.linear_schedule(0.0, 2e-3, 5)),
+    ("cosine", 0, 0.1, optax.warmup_cosine_decay_schedule(2e-3, 2e-3, 0, 20, 2e-4)),
+    ("warmup_cosine", 4, 0.0, optax.warmup_cosine_decay_schedule(0.0, 2e-3, 4, 20, 0.0)),
+    ("warmup_cosine", 25, 0.5, optax.warmup_cosine_decay_schedule(0.0, 2e-3, 25, 26, 1e-3)),
+  ]
+  for schedule, warmup, final, reference in cases:
+    config = _config()
+    config.optim.update(
+      schedule=schedule, warmup_steps=warmup, final_lr_factor=final, learning_rate=2e-3
+    )
+    opt = train.make_optimizer(config.optim, 20, run.untrained["params"])
+    np.testing.assert_allclose(
+      train.step.learning_rate(opt.hyper, counts), reference(counts), rtol=2e-7, atol=0
+    )
+
+  batch, key = _batch(run), jax.random.key(0)
+  start = jax.device_get(run.fresh_state().params)
+  moved = {}
+  for factor in (1, 10):
+    state = run.fresh_state()
+    rate = state.hyper["learning_rate"] * factor
+    expected = float(rate)  # before the step: it donates the state, ``rate`` with it
+    state, m = run.train_step(
+      state.replace(hyper={**state.hyper, "learning_rate": rate}), batch, key, run.body_model
+    )
+    assert float(m["lr"]) == pytest.approx(expected)
+    moved[factor] = jax.tree.map(lambda a, b: np.float64(a) - b, state.params, start)
+  for p, small, large in zip(*(jax.tree.leaves(t) for t in (start, moved[1], moved[10]))):
+    # Each move is the float32 sum p + update minus p, rounded to half a unit in the last place
+    # of the sum (at most two of p's units): ten small moves may miss the large one by 11.
+    assert np.all(np.abs(large - 10 * small) <= 11 * np.spacing(np.abs(p)) + 1e-5 * np.abs(large))
+  assert any(np.any(x != 0) for x in jax.tree.leaves(moved[1]))
 
 
 def test_stitching_gives_each_frame_its_most_central_window(run, dataset):
@@ -326,7 +439,7 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   second = train.train(config, parted, data=dataset.path, progress=False, resume=True)
   assert second.steps == 6 and straight.steps == 6 and not junk.exists()  # ignored, then removed
   a, b = _final_state(tmp_path / "straight"), _final_state(parted)
-  for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite"):
+  for field in ("params", "batch_stats", "opt_state", "plateau", "step", "nonfinite", "hyper"):
     assert _leaves_equal(getattr(a, field), getattr(b, field)), field
   # Logs: the resumed run's records continue the first one's, nothing doubled.
   steps = [(r["kind"], r["step"]) for r in read_log(parted / "log.jsonl")]
@@ -335,6 +448,31 @@ def test_resume_continues_exactly_and_survives_a_half_written_checkpoint(dataset
   assert [s for k, s in steps if k == "train"] == [1, 2, 3, 4, 5, 6]
   assert [s for k, s in steps if k == "eval"] == [2, 4, 6]
   assert os.listdir(parted / "tensorboard")
+
+
+def test_a_resume_takes_the_numbers_of_its_config(dataset, tmp_path):
+  """The checkpoint holds the numbers a step was taken with; a resume takes the config's (here
+  ``--set optim.learning_rate=...``), as a fresh start does."""
+  config = _config(num_steps=2, eval_every=2, log_every=1)
+  train.train(config, tmp_path, data=dataset.path, progress=False, stop_after=1)
+  lr = float(jax.device_get(_final_state(tmp_path).hyper["learning_rate"]))
+  assert lr == pytest.approx(config.optim.learning_rate)
+  faster = train.apply_overrides(config, ["optim.learning_rate=4e-3"])
+  train.train(faster, tmp_path, data=dataset.path, progress=False, resume=True)
+  assert float(jax.device_get(_final_state(tmp_path).hyper["learning_rate"])) == np.float32(4e-3)
+  rates = [r["lr"] for r in read_log(tmp_path / "log.jsonl") if r["kind"] == "train"]
+  assert rates == pytest.approx([config.optim.learning_rate, 4e-3])
+
+
+def test_a_run_of_the_previous_version_is_refused_with_the_reason(run, tmp_path):
+  """A version-2 run's checkpoints hold no ``hyper``: its ``run.json`` is refused, saying so,
+  before anything is restored."""
+  info = train.runinfo.run_info(run.config, run.dataset, run.body_model)
+  (tmp_path / "run.json").write_text(json.dumps(info | {"version": 2}))
+  with pytest.raises(ValueError, match=r"'version' must be 3, got 2: .*lack the config's numbers"):
+    train.runinfo.load_run_info(tmp_path)
+  with pytest.raises(ValueError, match=r"retrain it.*TrainState\.hyper"):
+    train.build_run(run.config, tmp_path)
 
 
 def test_log_schema(dataset, tmp_path):

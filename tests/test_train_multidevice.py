@@ -37,7 +37,7 @@ loss_config = config.loss.to_dict()
 for n in (1, 8):
   mesh = train.data_mesh(jax.devices()[:n])
   opt = train.make_optimizer(config.optim, 10, variables["params"])
-  state = train.create_state(jax.tree.map(jnp.copy, variables), opt, mesh)
+  state = train.create_state(jax.tree.map(jnp.copy, variables), opt, mesh, config.loss.weights)
   step = train.make_train_step(model, opt, loss_config, mesh)
   sharded = train.shard_batch(batch, mesh)
   grad = jax.jit(jax.grad(lambda p: train.loss_fn(model, p, variables["batch_stats"], sharded,

@@ -35,7 +35,7 @@ from .logs import RECORD_KEYS, Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
 from .runinfo import RUN_FILE, edited_fields, load_run_info, run_info, save_run_info
-from .step import TrainState, plateau_update, shard_batch, tree_finite
+from .step import TrainState, plateau_update, replicated, shard_batch, tree_finite
 
 # Every step of this long a stretch skipped: the parameters (unchanged by skipped steps) fail on
 # every batch, so the run cannot recover.
@@ -179,6 +179,9 @@ def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
   if latest is None:
     return run.fresh_state(), iterator
   state, step = checkpoints.restore(checkpoints.candidates("latest"), abstract_state(run), iterator)
+  # The numbers come from the config, as a fresh run's do: a resume with --set
+  # optim.learning_rate=... continues at that rate (unchanged ones are the checkpoint's values).
+  state = state.replace(hyper=jax.device_put(run.hyper, replicated(run.mesh)))
   # The damaged newer ones go: orbax writes no step at or below its latest one.
   checkpoints.set_aside_newer(step)
   out(f"resumed {workdir} at step {int(state.step)}")
@@ -350,7 +353,6 @@ RESUME_FIXED = (
   "data.seed",
   "data.worker_count",
   "optim.freeze",
-  "optim.clip_norm",
   "train.seed",
   # Ranks the kept checkpoints: another metric would make orbax delete the earlier best one.
   "train.best_metric",

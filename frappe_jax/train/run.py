@@ -28,6 +28,7 @@ from .step import (
   TrainState,
   create_state,
   data_mesh,
+  hyperparameters,
   init_variables,
   make_optimizer,
   make_train_step,
@@ -156,9 +157,10 @@ class Run:
     body_model: the body model of the losses and metrics (replicated over ``mesh``).
     model: the Flax module.
     mesh: the one-axis data mesh over every device.
-    optimizer: AdamW, the plateau rule and the schedule.
+    optimizer: AdamW, the plateau rule and the schedule's numbers.
     train_step: the jitted ``train_step(state, batch, rng, body_model)``.
-    eval_step: the jitted evaluation step of ``stitch.make_eval_step``.
+    eval_step: the jitted evaluation step of ``stitch.make_eval_step`` (the loss weights an
+      argument).
     untrained: the initial variables (``train.seed``): the B2 baseline and step 0's state.
   """
 
@@ -195,15 +197,27 @@ class Run:
       shard_count=jax.process_count(),
     )
 
+  @property
+  def hyper(self) -> dict:
+    """The config's numbers, a state's ``hyper`` (``step.hyperparameters``): what a fresh state
+    holds and what a resumed one is given (so ``--set optim.learning_rate=...`` takes effect)."""
+    return hyperparameters(self.optimizer, self.config.loss.weights)
+
   def fresh_state(self) -> TrainState:
     """A step-0 state from (copies of) ``untrained``."""
-    return create_state(self.untrained, self.optimizer, self.mesh)
+    return create_state(self.untrained, self.optimizer, self.mesh, self.config.loss.weights)
 
   def predict(self, variables, split="val") -> SequencePredictions:
-    """Stitched per-frame predictions of ``variables`` on every sequence of ``split``."""
+    """Stitched per-frame predictions of ``variables`` on every sequence of ``split`` (the loss
+    weighted by the config's ``loss.weights``)."""
     data = self.config.data
+    weights = jax.device_put(self.hyper["loss_weights"], replicated(self.mesh))
+
+    def eval_step(variables, batch, body_model):
+      return self.eval_step(variables, batch, body_model, weights)
+
     return predict_split(
-      self.eval_step,
+      eval_step,
       variables,
       self.dataset,
       self.body_model,

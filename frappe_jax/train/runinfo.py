@@ -23,9 +23,18 @@ from frappe_jax import _files, body, mat
 
 RUN_FILE = "run.json"
 FORMAT = "frappe_run"
-# 2: a checkpoint's state holds the regressor's starting point (``TrainState.constants``), so
-# version 1's checkpoints do not restore into this version's state.
-VERSION = 2
+# 2: a checkpoint's state holds the regressor's starting point (``TrainState.constants``).
+# 3: it holds the config's numbers (``TrainState.hyper``) and the optimizer state of a rule built
+# from them. An earlier version's checkpoints do not restore into this version's state: why.
+VERSION = 3
+_OLDER = {
+  1: "lack the regressor's starting point (TrainState.constants)",
+  2: (
+    "lack the config's numbers (TrainState.hyper: the learning-rate schedule, weight decay, "
+    "clip norm and loss weights, now inputs of the compiled steps) and hold an optimizer state "
+    "of another layout"
+  ),
+}
 IMAGE_INPUTS = ("image_features", "frames")
 
 
@@ -75,11 +84,13 @@ def load_run_info(workdir, *, required=False) -> dict | None:
     raise ValueError(f"{path}: not valid JSON ({e})") from None
   if not isinstance(info, dict) or info.get("format") != FORMAT:
     raise ValueError(f"{path}: field 'format' must be {FORMAT!r}")
-  if info.get("version") != VERSION:
+  version = info.get("version")
+  if version != VERSION:
+    why = _OLDER.get(version) if type(version) is int else None
     raise ValueError(
-      f"{path}: field 'version' must be {VERSION}, got {info.get('version')!r}: the run was "
-      "trained by a frappe-jax whose checkpoints this one cannot restore; retrain it, or "
-      "evaluate it with the version that trained it"
+      f"{path}: field 'version' must be {VERSION}, got {version!r}: the run was trained by a "
+      "frappe-jax whose checkpoints this one cannot restore; retrain it, or evaluate it with the "
+      "version that trained it" + (f" (version {version}'s checkpoints {why})" if why else "")
     )
   try:
     info["geometry"] = mat.get_geometry(info.get("geometry"))

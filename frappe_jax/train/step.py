@@ -1,7 +1,15 @@
 """The training state and the one jitted train step: AdamW, plateau, freezing, the non-finite
-guard, data parallel over a one-axis mesh."""
+guard, data parallel over a one-axis mesh.
 
-from collections.abc import Callable, Mapping
+The config's numbers (the schedule's, weight decay, clip norm, the loss weights) are inputs of the
+compiled steps (``TrainState.hyper``), so changing one reuses the compiled program; what changes
+the program's structure (the frozen blocks, the loss's penalties and options, the precision, the
+model, the shapes) is static, and one jitted step is kept per structure (``make_train_step``).
+"""
+
+import functools
+import json
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -19,15 +27,18 @@ LOSS_FIELDS = ("theta", "transl", "contact", "betas", "cam_R", "mask")
 LOSS_OPTIONS = ("rho", "pose_representation", "betas")  # config.loss fields total_loss takes
 DATA_AXIS = "data"
 PLATEAU_EVERY = ("eval", "epoch")
+SCHEDULES = ("constant", "cosine", "warmup_cosine")
 # train.precision -> the compute dtype of the models' layers (parameters stay float32).
 PRECISIONS = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 # The layers whose inputs a reduced precision casts: the matrix products and convolutions.
 _CAST_LAYERS = (nn.Dense, nn.DenseGeneral, nn.Conv, nn.Einsum)
+# Jitted steps kept per static structure (each holds its compiled programs).
+STEPS_KEPT = 16
 
 
 @struct.dataclass
 class TrainState:
-  """Everything a step changes (a pytree; orbax saves and restores it as is).
+  """Everything a step changes or reads (a pytree; orbax saves and restores it as is).
 
   Attributes:
     step: int32 scalar, steps taken (skipped non-finite ones included).
@@ -35,7 +46,12 @@ class TrainState:
     batch_stats: BatchNorm running statistics.
     constants: the regressor's starting point (``models.CONSTANTS``: the dataset's mean pose and
       translation), an input of the step rather than a constant compiled into it; never changed.
-    opt_state: the optax state of ``Optimizer.tx``.
+    hyper: the config's numbers, inputs of the step rather than constants compiled into it
+      (``hyperparameters``): ``learning_rate``, ``warmup_steps``, ``total_steps``,
+      ``final_lr_factor``, ``weight_decay``, ``clip_norm`` (``Optimizer.hyper``) and
+      ``loss_weights`` (term -> weight, every term of ``losses.TERMS``); float32 scalars, the
+      step counts int32; never changed by a step.
+    opt_state: the optax state of ``update_rule``.
     plateau: ``optax.contrib`` reduce-on-plateau state (its ``scale`` multiplies the learning
       rate; fed a validation loss once per evaluation or per epoch, ``optim.plateau_every``).
     nonfinite: int32 scalar, steps whose loss or gradient was not finite (their update skipped).
@@ -45,63 +61,108 @@ class TrainState:
   params: Any
   batch_stats: Any
   constants: Any
+  hyper: Any
   opt_state: Any
   plateau: Any
   nonfinite: jax.Array
 
 
 class Optimizer(NamedTuple):
-  """AdamW (+ clipping, freezing), the plateau rule and the learning-rate schedule of a config."""
+  """The optimizer of a config: its structure (what the compiled step is built from) and its
+  numbers (``hyper``, which reach the step as inputs through ``TrainState.hyper``).
 
-  tx: optax.GradientTransformation
+  Attributes:
+    plateau: the reduce-on-plateau rule (``plateau_update``, outside the train step).
+    hyper: NumPy scalars: ``learning_rate``, ``weight_decay``, ``clip_norm`` (infinite for none),
+      ``final_lr_factor`` (1 for the constant schedule) float32; ``warmup_steps``,
+      ``total_steps`` int32 (``learning_rate``).
+    frozen: top-level parameter blocks that are not trained.
+  """
+
   plateau: optax.GradientTransformation
-  schedule: Callable
-  frozen: tuple = ()  # top-level parameter blocks that are not trained
+  hyper: dict
+  frozen: tuple = ()
 
 
-def _schedule(optim, num_steps):
-  lr, kind = optim.learning_rate, optim.schedule
-  warmup = optim.warmup_steps
-  if kind == "constant":
-    if warmup:
-      return optax.linear_schedule(0.0, lr, warmup)  # holds lr after the warmup
-    return optax.constant_schedule(lr)
-  if kind in ("cosine", "warmup_cosine"):
-    end = lr * optim.final_lr_factor
-    return optax.warmup_cosine_decay_schedule(
-      0.0 if warmup else lr, lr, max(warmup, 0), max(num_steps, warmup + 1), end
+def _optimizer_numbers(optim, num_steps) -> dict:
+  if optim.schedule not in SCHEDULES:
+    raise ValueError(
+      f"optim.schedule must be 'constant', 'cosine' or 'warmup_cosine', got {optim.schedule!r}"
     )
-  raise ValueError(f"optim.schedule must be 'constant', 'cosine' or 'warmup_cosine', got {kind!r}")
+  return {
+    "learning_rate": np.float32(optim.learning_rate),
+    "warmup_steps": np.int32(optim.warmup_steps),
+    "total_steps": np.int32(num_steps),
+    # The constant schedule is the cosine that ends where it starts: one program for all three.
+    "final_lr_factor": np.float32(1.0 if optim.schedule == "constant" else optim.final_lr_factor),
+    "weight_decay": np.float32(optim.weight_decay),
+    # No clipping is clipping at infinity: the same program, and for a finite gradient norm the
+    # same updates (a non-finite one skips the step either way).
+    "clip_norm": np.float32(np.inf if optim.clip_norm is None else optim.clip_norm),
+  }
+
+
+def learning_rate(hyper, count) -> jax.Array:
+  """The schedule's learning rate after ``count`` applied updates (int32, a scalar or an array).
+
+  A linear warmup from 0 over ``warmup_steps``, then a cosine from ``learning_rate`` down to
+  ``final_lr_factor`` times it at ``total_steps`` (held after; the decay spans at least one
+  step): optax's ``linear_schedule`` joined to its ``cosine_decay_schedule``
+  (``warmup_cosine_decay_schedule``), op for op, but with ``hyper``'s numbers as arrays, so one
+  program serves every value. ``final_lr_factor`` 1 is the constant schedule (after its warmup).
+  """
+  lr, warmup, factor = hyper["learning_rate"], hyper["warmup_steps"], hyper["final_lr_factor"]
+  frac = 1 - jnp.clip(count, 0, warmup) / jnp.maximum(warmup, 1)
+  warming = lr - lr * frac
+  decay_steps = jnp.maximum(hyper["total_steps"], warmup + 1) - warmup
+  cosine = 0.5 * (1 + jnp.cos(jnp.pi * jnp.minimum(count - warmup, decay_steps) / decay_steps))
+  return jnp.where(count < warmup, warming, lr * ((1 - factor) * cosine + factor))
+
+
+def update_rule(hyper, rate, frozen=()) -> optax.GradientTransformation:
+  """The update at learning rate ``rate`` (a scalar, or a traced array): the global gradient norm
+  clipped to ``hyper["clip_norm"]``, then AdamW with decoupled weight decay
+  ``hyper["weight_decay"]``; the top-level blocks ``frozen`` get a zero update (no decay
+  either). The structure of its state depends on ``frozen`` only, so the state ``create_state``
+  initialises fits the rule a step builds from the state's own numbers."""
+  tx = optax.chain(
+    optax.clip_by_global_norm(hyper["clip_norm"]),
+    optax.adamw(rate, weight_decay=hyper["weight_decay"]),
+  )
+  if not frozen:
+    return tx
+
+  def labels(params):
+    return {k: ("frozen" if k in frozen else "train") for k in params}
+
+  return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
 
 def make_optimizer(optim, num_steps: int, params) -> Optimizer:
   """The optimizer of ``config.optim`` for ``params`` (whose top-level blocks ``freeze`` names).
 
-  AdamW with decoupled weight decay; ``clip_norm`` clips the global gradient norm first; frozen
-  blocks get a zero update (no decay either) and keep their BatchNorm statistics. The plateau
-  rule multiplies the learning rate by ``plateau_factor`` after more than ``plateau_patience``
+  ``update_rule``: AdamW with decoupled weight decay, ``clip_norm`` clipping the global gradient
+  norm first, at the schedule's rate (``learning_rate``; ``num_steps`` is the cosine's length);
+  frozen blocks get a zero update and keep their BatchNorm statistics. The plateau rule
+  multiplies the learning rate by ``plateau_factor`` after more than ``plateau_patience``
   validation losses without a relative improvement of ``plateau_rtol`` (torch's
   ``ReduceLROnPlateau`` semantics); it is fed one per evaluation, or one per epoch
   (``plateau_every``; the loop feeds it).
+
+  Raises:
+    ValueError: an unknown ``schedule`` or ``plateau_every``, or ``freeze`` naming no block.
   """
   if optim.plateau_every not in PLATEAU_EVERY:
     raise ValueError(
       f"optim.plateau_every must be one of {PLATEAU_EVERY}, got {optim.plateau_every!r}"
     )
-  schedule = _schedule(optim, num_steps)
-  tx = optax.adamw(schedule, weight_decay=optim.weight_decay)
-  if optim.clip_norm is not None:
-    tx = optax.chain(optax.clip_by_global_norm(optim.clip_norm), tx)
+  hyper = _optimizer_numbers(optim, num_steps)
   freeze = tuple(optim.freeze or ())
-  if freeze:
-    unknown = sorted(set(freeze) - set(params))
-    if unknown:
-      raise ValueError(
-        f"optim.freeze names {unknown}, which are no parameter blocks; the "
-        f"model has {sorted(params)}"
-      )
-    labels = {k: ("frozen" if k in freeze else "train") for k in params}
-    tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+  unknown = sorted(set(freeze) - set(params))
+  if unknown:
+    raise ValueError(
+      f"optim.freeze names {unknown}, which are no parameter blocks; the model has {sorted(params)}"
+    )
   # torch's ReduceLROnPlateau (the published code) tolerates ``patience`` evaluations without
   # improvement and cuts at the next one; optax cuts at the ``patience``-th.
   plateau = optax.contrib.reduce_on_plateau(
@@ -109,18 +170,36 @@ def make_optimizer(optim, num_steps: int, params) -> Optimizer:
     patience=optim.plateau_patience + 1,
     rtol=optim.plateau_rtol,
   )
-  return Optimizer(tx, plateau, schedule, freeze)
+  return Optimizer(plateau, hyper, freeze)
 
 
-def loss_config_of(loss) -> dict:
-  """``config.loss`` (a ConfigDict or a mapping) as the plain dict the steps close over:
-  ``weights`` and the ``total_loss`` options it sets (``LOSS_OPTIONS``; an absent one keeps
-  ``total_loss``'s default); ``rho`` stays a string or becomes a dict term -> rho."""
-  out = {"weights": dict(loss["weights"])}
-  out.update({k: loss[k] for k in LOSS_OPTIONS if k in loss})
+def hyperparameters(optimizer: Optimizer, loss_weights=None) -> dict:
+  """A state's ``hyper``: ``optimizer.hyper`` and ``loss_weights`` (term -> weight, e.g.
+  ``config.loss.weights``; a missing term weighs 0, and None weighs every term 0: a state to
+  restore into, which trains nothing), as NumPy scalars.
+
+  Raises:
+    ValueError: ``loss_weights`` names a term not in ``losses.TERMS``.
+  """
+  weights = losses.term_weights(dict(loss_weights or {}))
+  return {**optimizer.hyper, "loss_weights": {t: np.float32(w) for t, w in weights.items()}}
+
+
+def loss_options(loss) -> dict:
+  """The options ``losses.total_loss`` takes from ``config.loss`` (a ConfigDict or a mapping):
+  those of ``LOSS_OPTIONS`` it sets (an absent one keeps ``total_loss``'s default), plain;
+  ``rho`` stays a string or becomes a dict term -> rho. They shape the compiled program; the
+  weights are not among them (they are inputs: ``TrainState.hyper``)."""
+  out = {k: loss[k] for k in LOSS_OPTIONS if k in loss}
   if not isinstance(out.get("rho", ""), str):
     out["rho"] = dict(out["rho"])
   return out
+
+
+def loss_options_key(loss) -> str:
+  """``loss_options(loss)`` as canonical JSON: part of the key of the steps kept per structure
+  (hashable, where ``rho`` may be a dict); ``json.loads`` gives the options back."""
+  return json.dumps(loss_options(loss), sort_keys=True)
 
 
 def compute_dtype(precision):
@@ -178,7 +257,9 @@ def loss_fn(
     batch: a docs/data.md#the-batch batch (pressure stays uint8: the model scales it).
     rng: the dropout key (unused when ``train`` is False).
     body_model: the ``BodyModel`` of the loss's joints (an argument, not a baked-in constant).
-    loss_config: ``weights`` and the options ``LOSS_OPTIONS`` (``loss_config_of(config.loss)``).
+    loss_config: ``weights`` (term -> weight: numbers, or float32 arrays as the steps pass the
+      state's ``hyper["loss_weights"]``) and the options ``LOSS_OPTIONS`` (``loss_options``),
+      e.g. ``config.loss``.
     train: train mode (dropout, BatchNorm batch statistics over the valid frames).
     precision: the layers' compute dtype, ``PRECISIONS`` (``_apply``).
 
@@ -195,9 +276,8 @@ def loss_fn(
     batch_stats = updates["batch_stats"]
   else:
     pred = _apply(model, variables, dtype, **inputs)
-  options = loss_config_of(loss_config)
-  weights = options.pop("weights")
-  total, terms = losses.total_loss(pred, batch, weights, body_model, **options)
+  weights = dict(loss_config["weights"])
+  total, terms = losses.total_loss(pred, batch, weights, body_model, **loss_options(loss_config))
   return total, (terms, batch_stats, pred)
 
 
@@ -263,24 +343,35 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
   """``train_step(state, batch, rng, body_model) -> (state, metrics)``, jitted, state donated.
 
   ``rng`` is the run's dropout key: each step folds in ``state.step``, so a resumed run draws
-  the same dropout masks as an uninterrupted one. A non-finite loss or gradient norm, or an
-  update that would make a parameter, an optimizer moment or a running statistic non-finite
-  (a learning rate past float32's range, a damaged optimizer state), leaves params, optimizer
-  state and batch statistics unchanged and counts in ``state.nonfinite`` (``step`` still
-  advances). ``metrics``: ``loss``,
-  ``loss/<term>`` for every term of ``losses.TERMS``, ``grad_norm`` (before clipping, frozen
-  blocks excluded), ``lr`` (the schedule at the updates applied so far times the plateau scale)
-  and ``finite``.
+  the same dropout masks as an uninterrupted one. The learning rate, weight decay, clip norm and
+  loss weights are read from ``state.hyper`` (inputs, not compiled in); the program depends
+  only on the structure: the model (its starting point aside, ``state.constants``), the frozen
+  blocks, the options of ``loss_config`` (``loss_options``; its weights are not read), ``mesh``
+  and ``precision``. Calls with the same structure return the same jitted function, so a config
+  that differs in numbers only reuses its compiled program. A non-finite loss or gradient norm,
+  or an update that would make a parameter, an optimizer moment or a running statistic
+  non-finite (a learning rate past float32's range, a damaged optimizer state), leaves params,
+  optimizer state and batch statistics unchanged and counts in ``state.nonfinite`` (``step``
+  still advances). ``metrics``: ``loss``, ``loss/<term>`` for every term of ``losses.TERMS``,
+  ``grad_norm`` (before clipping, frozen blocks excluded), ``lr`` (the schedule at the updates
+  applied so far times the plateau scale) and ``finite``.
 
   With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
   ``precision`` (``train.precision``): the layers' compute dtype (``loss_fn``); parameters,
   gradients, optimizer state and the loss stay float32.
   """
-  loss_config = loss_config_of(loss_config)
   compute_dtype(precision)
+  options = loss_options_key(loss_config)
+  return _train_step(model.at_fallback_start(), optimizer.frozen, options, mesh, precision)
+
+
+@functools.lru_cache(maxsize=STEPS_KEPT)
+def _train_step(model, frozen, options, mesh, precision):
+  options = json.loads(options)
 
   def train_step(state, batch, rng, body_model):
     key = jax.random.fold_in(rng, state.step)
+    hyper = state.hyper
     grad_fn = jax.value_and_grad(loss_fn, argnums=1, has_aux=True)
     (total, (terms, batch_stats, _)), grads = grad_fn(
       model,
@@ -290,22 +381,19 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
       key,
       body_model,
       constants=state.constants,
-      loss_config=loss_config,
+      loss_config={**options, "weights": hyper["loss_weights"]},
       precision=precision,
     )
     # Frozen blocks: a zero gradient (so XLA prunes their backward pass and a NaN there cannot
     # veto the update), and their running statistics stay as they are.
-    grads = {
-      k: jax.tree.map(jnp.zeros_like, g) if k in optimizer.frozen else g for k, g in grads.items()
-    }
-    batch_stats = {
-      k: state.batch_stats[k] if k in optimizer.frozen else v for k, v in batch_stats.items()
-    }
+    grads = {k: jax.tree.map(jnp.zeros_like, g) if k in frozen else g for k, g in grads.items()}
+    batch_stats = {k: state.batch_stats[k] if k in frozen else v for k, v in batch_stats.items()}
     grad_norm = optax.tree.norm(grads)
     # The schedule counts the updates applied (skipped non-finite steps hold its count back).
+    rate = learning_rate(hyper, state.step - state.nonfinite)
     scale = state.plateau.scale
-    lr = optimizer.schedule(state.step - state.nonfinite) * scale
-    updates, opt_state = optimizer.tx.update(grads, state.opt_state, state.params)
+    tx = update_rule(hyper, rate, frozen)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
     updates = jax.tree.map(lambda u: (u * scale).astype(u.dtype), updates)
     params = optax.apply_updates(state.params, updates)
     finite = (
@@ -330,7 +418,7 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
       "loss": total,
       **{f"loss/{k}": v for k, v in terms.items()},
       "grad_norm": grad_norm,
-      "lr": lr,
+      "lr": rate * scale,
       "finite": finite,
     }
     return state, out
@@ -370,14 +458,16 @@ def init_variables(model, example_batch, seed: int) -> dict:
   return {**variables, CONSTANTS: jax.tree.map(jnp.asarray, model.constants())}
 
 
-def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
-  """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``).
+def create_state(variables, optimizer: Optimizer, mesh=None, loss_weights=None) -> TrainState:
+  """A step-0 ``TrainState`` from ``init_variables``' output (replicated over ``mesh``), its
+  ``hyper`` from ``hyperparameters(optimizer, loss_weights)`` (``loss_weights`` None: all 0, a
+  state to restore into).
 
   The state holds copies of ``variables``, so a step that donates it leaves them intact. It is
   built by one jitted program: eagerly, every leaf's zeros and copy was a compile of its own.
   """
 
-  def build(variables):
+  def build(variables, hyper):
     variables = jax.tree.map(jnp.copy, variables)
     params = variables["params"]
     return TrainState(
@@ -385,14 +475,16 @@ def create_state(variables, optimizer: Optimizer, mesh=None) -> TrainState:
       params=params,
       batch_stats=variables["batch_stats"],
       constants=variables[CONSTANTS],
-      opt_state=optimizer.tx.init(params),
+      hyper=hyper,
+      opt_state=update_rule(hyper, hyper["learning_rate"], optimizer.frozen).init(params),
       plateau=optimizer.plateau.init(params),
       nonfinite=jnp.zeros((), jnp.int32),
     )
 
+  hyper = hyperparameters(optimizer, loss_weights)
   if mesh is None:
-    return jax.jit(build)(variables)
-  return jax.jit(build, out_shardings=replicated(mesh))(variables)
+    return jax.jit(build)(variables, hyper)
+  return jax.jit(build, out_shardings=replicated(mesh))(variables, hyper)
 
 
 def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:

@@ -6,6 +6,8 @@ central (``owner_starts``).
 """
 
 import dataclasses
+import functools
+import json
 import math
 
 import grain
@@ -18,7 +20,15 @@ from jax.sharding import NamedSharding, PartitionSpec
 from frappe_jax.data import pipeline
 from frappe_jax.models import CONSTANTS
 
-from .step import DATA_AXIS, data_mesh, loss_config_of, loss_fn, replicated, shard_global_batch
+from .step import (
+  DATA_AXIS,
+  STEPS_KEPT,
+  data_mesh,
+  loss_fn,
+  loss_options_key,
+  replicated,
+  shard_global_batch,
+)
 
 # The batch fields of a prediction step: ``encoded_`` + the keys of ``model.encode``'s output.
 ENCODED = "encoded_"
@@ -68,14 +78,28 @@ class SequencePredictions:
 
 
 def make_eval_step(model, loss_config, mesh=None):
-  """``eval_step(variables, batch, body_model) -> (rotmat, transl, total, terms, frames)``.
+  """``eval_step(variables, batch, body_model, loss_weights) -> (rotmat, transl, total, terms,
+  frames)``, jitted.
 
-  ``loss_config`` None makes a prediction step for recordings (no ground truth): its windows
-  hold the per-frame features of ``model.encode`` (fields ``encoded_<name>``, computed once per
-  frame rather than once per overlapping window) and it runs ``model.decode`` on them;
-  ``total`` is NaN and ``terms`` empty (``body_model`` is not used).
+  ``loss_weights`` (term -> weight, every term of ``losses.TERMS``: a state's
+  ``hyper["loss_weights"]``) is an input, not compiled in: the program depends on the model (its
+  starting point aside, ``variables["constants"]``), the options of ``loss_config``
+  (``step.loss_options``; its weights are not read) and ``mesh``, and calls with the same ones
+  return the same jitted function.
+
+  ``loss_config`` None makes a prediction step ``predict_step(variables, batch, body_model)``
+  for recordings (no ground truth): its windows hold the per-frame features of ``model.encode``
+  (fields ``encoded_<name>``, computed once per frame rather than once per overlapping window)
+  and it runs ``model.decode`` on them; ``total`` is NaN and ``terms`` empty (``body_model`` is
+  not used).
   """
-  if loss_config is None:
+  options = None if loss_config is None else loss_options_key(loss_config)
+  return _eval_step(model.at_fallback_start(), options, mesh)
+
+
+@functools.lru_cache(maxsize=STEPS_KEPT)
+def _eval_step(model, options, mesh):
+  if options is None:
 
     def predict_step(variables, batch, body_model):
       encoded = {k[len(ENCODED) :]: v for k, v in batch.items() if k.startswith(ENCODED)}
@@ -83,9 +107,9 @@ def make_eval_step(model, loss_config, mesh=None):
       return pred["rotmat"], pred["transl"], jnp.float32(jnp.nan), {}, jnp.sum(batch["mask"])
 
     return _jit_step(predict_step, mesh)
-  loss_config = loss_config_of(loss_config)
+  options = json.loads(options)
 
-  def eval_step(variables, batch, body_model):
+  def eval_step(variables, batch, body_model, loss_weights):
     total, (terms, _, pred) = loss_fn(
       model,
       variables["params"],
@@ -94,21 +118,25 @@ def make_eval_step(model, loss_config, mesh=None):
       None,
       body_model,
       constants=variables[CONSTANTS],
-      loss_config=loss_config,
+      loss_config={**options, "weights": loss_weights},
       train=False,
     )
     frames = jnp.sum(batch["mask"])
     return pred["rotmat"], pred["transl"], total, terms, frames
 
-  return _jit_step(eval_step, mesh)
+  return _jit_step(eval_step, mesh, inputs=4)
 
 
-def _jit_step(step, mesh):
+def _jit_step(step, mesh, inputs=3):
+  """``step`` (of ``inputs`` arguments) jitted; with ``mesh``, its second argument (the batch)
+  and its per-window outputs are sharded along ``B``, everything else replicated."""
   if mesh is None:
     return jax.jit(step)
   repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
   return jax.jit(
-    step, in_shardings=(repl, data, repl), out_shardings=(data, data, repl, repl, repl)
+    step,
+    in_shardings=(repl, data) + (repl,) * (inputs - 2),
+    out_shardings=(data, data, repl, repl, repl),
   )
 
 
