@@ -26,6 +26,7 @@ training run failed (its parameters or too many of its steps were not finite); 1
 """
 
 import argparse
+import contextlib
 import importlib.metadata
 import json
 import math
@@ -51,6 +52,7 @@ from frappe_jax.apps.reproduce import reproduce  # noqa: E402
 from frappe_jax.configs import quickstart as quickstart_experiment  # noqa: E402
 from frappe_jax.configs import reproduce as reproduce_experiment  # noqa: E402
 from frappe_jax.data import synthetic  # noqa: E402
+from frappe_jax.train import compiles  # noqa: E402
 from frappe_jax.train.logs import Progress  # noqa: E402
 from frappe_jax.train.loop import workdir_lock  # noqa: E402
 
@@ -541,9 +543,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument(
     "--force",
     action="store_true",
-    help="replace an earlier synthetic dataset at --out: deletes only what an earlier synth wrote "
-    "there (its frappe_synthetic.json lists it) and refuses, naming them, when --out holds anything "
-    "else (any other non-empty folder is refused)",
+    help="replace an earlier synthetic dataset at --out: deletes only what an earlier synth "
+    "wrote there (its frappe_synthetic.json lists it) and refuses, naming them, when --out holds "
+    "anything else (any other non-empty folder is refused)",
   )
   p.set_defaults(fn=cmd_synth)
   p = sub.add_parser("prepare", help="convert a MotionPRO-layout dataset into the training form")
@@ -745,8 +747,11 @@ def main(argv=None) -> int:
     if getattr(args, name, 1) < 1:
       print(f"frappe-jax: error: --{name} must be at least 1", file=sys.stderr)
       return 2
+  # The commands that compile models say, once, what compiling cost them (issue 27).
+  counted = args.fn in (cmd_train, cmd_quickstart, cmd_reproduce, cmd_predict)
   try:
-    args.fn(args)
+    with compiles.reported(print) if counted else contextlib.nullcontext():
+      args.fn(args)
   except train.TrainingInterrupted as e:
     print(f"frappe-jax: {e}", file=sys.stderr)
     return 128 + e.signum

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -157,11 +158,17 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   assert "trained 6 steps" in r.stdout and "val/mpjpe" in r.stdout
   assert (work / "prepared" / "index.json").is_file() and (work / "config.json").is_file()
   assert "frappe [" in r.stderr and "steps/s" in r.stderr  # the progress bar
+  # One line of what compiling cost the process (issue 27).
+  assert re.search(
+    r"^\[compiled \d+ programs in [\d.]+ s of [\d.]+ s \(\+[\d.]+ s tracing", r.stdout, re.M
+  )
   r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
   assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
   r = _run("train", "--workdir", str(work), "--resume", "--set", "train.num_steps=9", cwd=tmp_path)
   assert r.returncode == 0, r.stderr
   assert "resumed" in r.stdout and "trained 9 steps" in r.stdout
+  served = re.search(r"the persistent cache \(.*\) served (\d+) of (\d+)\]", r.stdout)
+  assert served and 0 < int(served[1]) <= int(served[2]), r.stdout  # the first run filled it
   records = [json.loads(line) for line in (work / "log.jsonl").read_text().splitlines()]
   assert [r_["step"] for r_ in records if r_["kind"] == "train"] == list(range(1, 10))
   r = _run("eval", "--workdir", str(work), "--checkpoint", "latest", cwd=tmp_path)
@@ -221,6 +228,8 @@ def test_quickstart_at_smoke_size(tmp_path):
   ):
     assert row in out, row
   assert "the pressure-only model on MPJPE" in out and "phases:" in out
+  for name in ("pressure_only", "frappe"):  # each training process reports its own compiles
+    assert re.search(rf"^\[{name}: compiled \d+ programs in", out, re.M), out
   result = json.loads((work / "quickstart_report.json").read_text())
   assert result["synthetic"] and set(result["logs"]) == {"pressure_only", "frappe"}
   mpjpe = result["mpjpe"]

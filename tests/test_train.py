@@ -631,3 +631,24 @@ def test_bfloat16_compute_tracks_float32(run):
   config = _config(precision="half")
   with pytest.raises(ValueError, match="train.precision"):
     train.validate_config(config)
+
+
+def test_compiles_counts_programs_and_says_what_the_cache_did(monkeypatch):
+  from frappe_jax.train import compiles
+
+  x = jnp.ones(7, jnp.float32).block_until_ready()
+  before = compiles.counts()
+  f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 0.5)  # a program nothing else compiles
+  f(x).block_until_ready()
+  f(x).block_until_ready()  # the same program again: no new compile
+  done = compiles.counts() - before
+  assert done.programs == 1 and done.seconds > 0 and done.tracing > 0
+  line = compiles.summary(done, 2.0)
+  assert line.startswith(f"compiled 1 programs in {done.seconds:.1f} s of 2.0 s (+")
+  monkeypatch.setattr(compiles, "_cache_dir", lambda: None)
+  assert compiles.summary(done).endswith("the persistent compilation cache is off")
+  lines = []
+  with pytest.raises(RuntimeError), compiles.reported(lines.append, "run"):
+    jax.jit(lambda x: x - 1.25)(x).block_until_ready()
+    raise RuntimeError("stopped")
+  assert len(lines) == 1 and lines[0].startswith("[run: compiled 1 programs in ")

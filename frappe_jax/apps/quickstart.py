@@ -22,6 +22,7 @@ from frappe_jax import _files, body, mat, metrics, train
 from frappe_jax.configs import quickstart as experiment
 from frappe_jax.data import prepare, synthetic
 from frappe_jax.data.pipeline import PreparedDataset
+from frappe_jax.train import compiles
 
 MARKER = "frappe_quickstart.json"
 TARGET = 0.25  # both models at least 25 % below B1 and B2 on MPJPE and GTraj
@@ -175,7 +176,9 @@ def _train_and_evaluate(kind, size, workdir, data):
 
 def _child(name, fn, args, results):
   try:
-    results.put((name, "ok", fn(*args)))
+    with compiles.reported(print, name):
+      value = fn(*args)
+    results.put((name, "ok", value))
   except BaseException as e:  # reported to the parent, which raises it
     try:
       pickle.dumps(e)

@@ -13,6 +13,7 @@ the order a run uses them:
 - ``report``: baselines B1-B3, metric tables, ``compare``, ``evaluate_workdir`` (``frappe-jax eval``).
 - ``logs``: ``log.jsonl`` + TensorBoard, the progress bar.
 - ``loop``: ``train`` -> ``TrainResult`` (the work-directory layout is in its docstring).
+- ``compiles``: what compiling cost the process (programs, seconds, persistent-cache hits).
 
 Everything runs unchanged on one CPU, on every device of one host (data parallel: the batch is
 sharded over a one-axis mesh, parameters are replicated) and on several hosts
