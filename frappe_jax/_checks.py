@@ -23,3 +23,11 @@ def positive(value, name: str, *, what: str = "number") -> float:
   if not (ok and math.isfinite(value) and value > 0):
     raise ValueError(f"{name} must be a positive finite {what}, got {value!r}")
   return float(value)
+
+
+def first_few(items, limit: int = 5) -> str:
+  """The first ``limit`` of ``items`` joined by commas, and how many more there are: what an
+  error shows of a long list (``"a, b, c and 4 more"``)."""
+  items = [str(x) for x in items]
+  shown = ", ".join(items[:limit])
+  return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")

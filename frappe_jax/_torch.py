@@ -10,6 +10,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from frappe_jax._checks import first_few
+
 # (collection, Flax leaf) -> the torch parameter or buffer name.
 LEAF_NAMES = {
   ("params", "kernel"): "weight",
@@ -76,6 +78,4 @@ def float_weight(tensor: np.ndarray, shape, *, source: str, key: str, what: str)
 
 def quote_keys(keys, limit: int = SHOWN) -> str:
   """The first ``limit`` keys, quoted, and how many more there are."""
-  keys = list(keys)
-  shown = ", ".join(repr(k) for k in keys[:limit])
-  return shown + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
+  return first_few((repr(k) for k in keys), limit)

@@ -25,7 +25,7 @@ import time
 
 import jax
 
-from frappe_jax import _files
+from frappe_jax import _checks, _files
 from frappe_jax.data import pipeline
 from frappe_jax.models import param_counts
 
@@ -370,10 +370,10 @@ def _check_unedited(workdir, out) -> None:
       "of its config.json since the run started cannot be detected"
     )
   elif edited:
-    shown = ", ".join(edited[:8]) + (f" and {len(edited) - 8} more" if len(edited) > 8 else "")
     raise ValueError(
-      f"cannot resume {workdir}: its config.json was edited after the run started ({shown} "
-      f"differ from the config recorded in {RUN_FILE}, under which its checkpoints were made); "
+      f"cannot resume {workdir}: its config.json was edited after the run started "
+      f"({_checks.first_few(edited, 8)} differ from the config recorded in {RUN_FILE}, under "
+      "which its checkpoints were made); "
       "restore config.json, change what may change on resume with --set, or start a new --workdir"
     )
 

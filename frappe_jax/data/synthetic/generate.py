@@ -548,11 +548,10 @@ def _foreign(root: pathlib.Path, listing: tuple[set, set]) -> list[str]:
 def _refuse_foreign(target: pathlib.Path, listing: tuple[set, set]) -> None:
   found = _foreign(target, listing)
   if found:
-    shown = ", ".join(found[:5]) + (f", ... ({len(found)} in all)" if len(found) > 5 else "")
     raise ValueError(
       f"{target} holds {len(found)} entr{'y' if len(found) == 1 else 'ies'} that synth did not "
-      f"write ({shown}): --force deletes only what an earlier synth wrote there, so nothing is "
-      "deleted; move them out or choose another folder"
+      f"write ({_checks.first_few(found)}): --force deletes only what an earlier synth wrote "
+      "there, so nothing is deleted; move them out or choose another folder"
     )
 
 
