@@ -1,20 +1,26 @@
 """Reading untrusted files: restricted unpickling; ``.npy``, ``.npz``, ``.pth`` within size limits.
 
 A pickle is a program: loading one calls whatever callables it names. SMPL's ``.pkl`` files and
-MotionPRO's ``smpl.npy`` are downloaded from the internet, so they go through an unpickler whose
-``find_class`` resolves a name only from a fixed allowlist:
+MotionPRO's ``smpl.npy`` are downloaded from the internet, so they go through an unpickler that
+rebuilds data and nothing else. Its ``find_class`` resolves a name only from a fixed allowlist,
+and every allowed name is a reconstructor of data, written here, that checks its arguments:
 
-- numpy arrays, dtypes and scalars (the reconstructors numpy itself pickles with);
-- builtin containers and plain values (``dict``, ``list``, ``set``, ``bytes``, ...);
+- numpy arrays, dtypes and scalars (numpy's own reconstructors, given only the states numpy
+  writes);
+- builtin containers and plain values (``dict``, ``list``, ``set``, ``bytes``, ...), rebuilt from
+  plain values only: nothing that formats or iterates its argument (``str`` of a list, ``list`` of
+  an array), since nested lists sharing references make a 300-byte pickle whose text or items
+  run into gigabytes;
 - ``chumpy.*`` classes, mapped to ``ChumpyStub`` (SMPL files hold chumpy objects, and chumpy no
   longer imports on current numpy and Python);
 - ``scipy.sparse`` csc/csr/coo matrices and arrays, mapped to ``SparseMatrixStub``, which densifies
   with numpy alone (the old ``scipy.sparse.csc`` module names in SMPL files are gone from SciPy).
 
-Any other name raises ``UnsafePickleError`` before anything is called. Readers of other pickled
-formats extend the allowlist per call with ``extra_globals`` and resolve storages with
-``persistent_load``: ``load_pth`` reads torch's zip ``.pth`` files that way, without torch, allowing
-only torch's tensor-rebuild functions and storage types (mapped to NumPy stand-ins).
+Any other name raises ``UnsafePickleError`` before anything is called, and so does a call of
+anything but those reconstructors. Readers of other pickled formats extend the allowlist per call
+with ``extra_globals`` and resolve storages with ``persistent_load``: ``load_pth`` reads torch's zip
+``.pth`` files that way, without torch, allowing only torch's tensor-rebuild functions and storage
+types (mapped to NumPy stand-ins).
 
 Allowed names are not enough: numpy trusts the states it is handed (an object array whose list is
 shorter than its shape, or a dtype state with forged flags, make it read memory it does not own),
@@ -22,17 +28,28 @@ and sizes in a file can ask for any amount of memory. So the readers also check,
 allocated, and refuse with a ``BadFileError`` naming the file (``OversizeError`` for sizes,
 ``UnsafePickleError`` for names and forged states; all are ``ValueError``):
 
-- a pickle's arrays are numpy's own states (consistent data length, plain dtypes only); builtins
-  are called with plain values only (never an array, whose iteration could build a huge list);
-- what a pickle's calls and sized opcodes may allocate (``bytearray(n)``, arrays, numpy scalars,
-  dense sparse matrices) is at most ``pickle_limit`` of its size: the bytes it holds, a few times
-  over (its Python objects cost a bounded multiple of their opcodes);
-- ``.npy`` data must lie in the file after its header; ``.npz`` and ``.pth`` members must be stored
-  or deflated, lie within the archive, stay under deflate's maximum ratio, and in total under
-  ``zip_limit`` of the archive's size; an array's header must fit its member's declared size; a
-  torch storage must have its declared size, and a tensor view may not repeat its storage's
-  elements (a stride 0 on a huge size) nor exceed it;
+- a pickle's arrays are numpy's own states (consistent data length, plain dtypes of a non-zero
+  item size only);
+- one budget per file, ``pickle_limit`` of its size, pays for everything the unpickler builds:
+  each opcode is charged what its objects cost CPython (a list, a memo entry, a slot in a
+  container) before it runs, each read what it copies out of the file, each reconstructor and
+  BUILD its output (arrays, scalars, ``bytearray(n)``, sets) before allocating it, and a sparse
+  matrix its dense array when it is densified. What a pickle can make is a bounded multiple of
+  its size, whatever it does;
+- work is bounded too: dict keys and set items are strings, bytes and numbers (hashing nested
+  tuples takes time exponential in their depth, and numbers whose hashes collide are bounded in
+  number), memo indices are 32-bit, and an object array may hold object arrays only
+  ``MAX_OBJECT_NESTING`` deep (freeing a deeper chain overflows the C stack);
+- ``.npy`` data must lie in the file after its header, with a dtype of a non-zero item size;
+  ``.npz`` and ``.pth`` members must be stored or deflated, lie within the archive, stay under
+  deflate's maximum ratio, and in total under ``zip_limit`` of the archive's size; an array's
+  header must fit its member's declared size; a torch storage must have its declared size, and a
+  tensor view may not repeat its storage's elements (a stride 0 on a huge size) nor exceed it;
 - only regular files are opened (reading a FIFO would wait forever).
+
+What a pickle returns is data: error messages describe its values by type and size, never by
+``repr`` (whose text is what the attack above grows), and ``plain_array`` is how consumers turn a
+pickled value into an array (``np.asarray`` of nested lists would expand them).
 
 The unpickler is CPython's pure-Python one: its memo is a dict, where the C unpickler's memo is an
 array that a 12-byte pickle resizes to gigabytes, and its opcodes can be overridden. This module
@@ -43,6 +60,7 @@ import io
 import math
 import os
 import pickle
+import pickletools
 import re
 import stat
 import struct
@@ -56,14 +74,17 @@ from numpy.lib import format as npy_format
 __all__ = [
   "BadFileError",
   "ChumpyStub",
+  "MAX_OBJECT_NESTING",
   "NpzArchive",
   "OversizeError",
   "SparseMatrixStub",
   "UnsafePickleError",
+  "load_npy",
   "load_pickled_npy",
   "load_pth",
   "open_regular",
   "pickle_limit",
+  "plain_array",
   "safe_load_pickle",
   "zip_limit",
 ]
@@ -74,7 +95,8 @@ class BadFileError(ValueError):
 
 
 class UnsafePickleError(BadFileError):
-  """A pickle names a global outside the allowlist; the refused global was never called."""
+  """A pickle names a global outside the allowlist, or asks an allowed one for something it does
+  not rebuild; the refused global was never called."""
 
 
 class OversizeError(BadFileError):
@@ -83,20 +105,24 @@ class OversizeError(BadFileError):
 
 # --------------------------------------------------------------------------- limits
 
-# A pickle's arrays are copies of bytes it holds; the floor leaves small files room for numpy's
-# scalars and a dense sparse matrix (SMPL's J_regressor, 24 x 6890 float64, comes from a 40 MB file).
-PICKLE_FLOOR = 1 << 20
-PICKLE_EXPANSION = 4
+# A pickle's arrays cost what their data does, a few times over (a Python 2 string is read,
+# decoded, then encoded back), but its Python objects cost far more than their opcodes: a 3-byte
+# EMPTY_LIST and BINPUT make a 56-byte list and a memo entry, and plain containers of numbers and
+# strings are charged 15 to 30 times their pickle's size. The floor leaves small files room for
+# a dense sparse matrix (SMPL's J_regressor, 24 x 6890 float64, is 1.3 MB).
+PICKLE_FLOOR = 8 << 20
+PICKLE_EXPANSION = 32
 # Deflate-compressed members (np.savez_compressed) of mostly-zero pressure frames legitimately
 # expand hundreds of times, so an archive's budget is generous; deflate itself cannot exceed 1032:1.
 ZIP_FLOOR = 64 << 20
 ZIP_EXPANSION = 64
 DEFLATE_MAX_RATIO = 1032
+MAX_OBJECT_NESTING = 64  # object arrays directly inside object arrays, levels
 _CHUNK = 1 << 24  # bytes read at a time into a preallocated array
 
 
 def pickle_limit(size: int) -> int:
-  """Bytes that a pickle of ``size`` bytes may allocate through calls and sized opcodes."""
+  """Bytes that unpickling a pickle of ``size`` bytes may build, all of it counted."""
   return PICKLE_FLOOR + PICKLE_EXPANSION * int(size)
 
 
@@ -165,6 +191,62 @@ def _file_size(f) -> int:
 # --------------------------------------------------------------------------- stubs
 
 
+def _describe(value) -> str:
+  """What untrusted ``value`` is, in a few words, in time and memory bounded by its size.
+
+  Never its ``repr``: the text of nested lists sharing references is exponentially longer than the
+  pickle that built them, and ``repr`` of an int of more than 4,300 digits raises.
+  """
+  if value is None or type(value) in (bool, float, complex):
+    return repr(value)
+  if type(value) is int:
+    return repr(value) if value.bit_length() <= 64 else f"an int of {value.bit_length()} bits"
+  if type(value) in (str, bytes, bytearray):
+    head = repr(value[:80])
+    return head if len(value) <= 80 else f"{head}... ({len(value):,} long)"
+  if isinstance(value, np.dtype):
+    return f"dtype {value.str!r}"
+  if isinstance(value, np.ndarray):
+    return f"a {value.dtype.str} array of shape {value.shape}"
+  if isinstance(value, (_ArrayClass, _ChumpyClass, _TorchStorageType)):
+    return repr(value)
+  if isinstance(value, type):
+    return f"class {value.__qualname__[:80]}"
+  name = type(value).__name__[:80]
+  if type(value) in (tuple, list) and len(value) <= 8 and all(map(_is_small_number, value)):
+    return repr(value)  # a shape, a stride: short whatever they hold
+  if isinstance(value, (tuple, list, dict, set, frozenset)):
+    return f"a {name} of {len(value):,} items"
+  return f"a {name}"
+
+
+def _is_small_number(value) -> bool:
+  return type(value) in (bool, float) or (type(value) is int and value.bit_length() <= 64)
+
+
+def plain_array(value, where: str) -> np.ndarray:
+  """``value``, read from a pickle, as an array when it holds one already.
+
+  Arrays, numpy scalars and Python numbers convert; so do the stubs (``ChumpyStub`` to its ``x``,
+  ``SparseMatrixStub`` densified within its file's budget).
+
+  Raises:
+    ValueError: starting with ``where``, for anything else, and for arrays of Python objects.
+      Lists and tuples are refused, not converted: ``np.asarray`` expands nested lists that share
+      references into their full tree (2**30 elements from 30 levels of ``[x, x]``), and object
+      arrays would convert element by element whatever their elements hold.
+  """
+  if isinstance(value, (ChumpyStub, SparseMatrixStub)):
+    value = value.toarray() if isinstance(value, SparseMatrixStub) else value.x
+  elif isinstance(value, np.generic) or type(value) in (bool, int, float, complex):
+    value = np.asarray(value)
+  if not isinstance(value, np.ndarray):
+    raise ValueError(f"{where}: holds {_describe(value)}, expected an array")
+  if value.dtype.hasobject:
+    raise ValueError(f"{where}: holds an array of Python objects, expected numbers")
+  return value
+
+
 class ChumpyStub:
   """Inert stand-in for a pickled ``chumpy`` object.
 
@@ -174,7 +256,7 @@ class ChumpyStub:
 
   Attributes:
     state: the pickled ``__dict__``.
-    chumpy_class: the pickled class as ``"module.name"`` (set on the per-class subclass).
+    chumpy_class: the pickled class as ``"module.name"``.
   """
 
   chumpy_class = "chumpy"
@@ -184,11 +266,16 @@ class ChumpyStub:
 
   @property
   def x(self) -> np.ndarray:
-    """The stored value as an array."""
+    """The stored value as an array.
+
+    Raises:
+      ValueError: the object holds no ``x`` (a derived chumpy node), or an ``x`` that is not an
+        array of numbers (``plain_array``).
+    """
     state = getattr(self, "state", None)
     if not isinstance(state, dict) or "x" not in state:
       raise ValueError(f"a {self.chumpy_class} object holds no array (a derived chumpy node)")
-    return np.asarray(state["x"])
+    return plain_array(state["x"], f"a {self.chumpy_class} object")
 
   def __array__(self, dtype=None, copy=None):
     return np.array(self.x, dtype=dtype, copy=copy)
@@ -210,9 +297,8 @@ class SparseMatrixStub:
   """
 
   format = ""
-  # (file, byte limit) of the pickle it came from, set by the unpickler; the class default is the
-  # limit of an empty pickle.
-  _origin = ("a pickled sparse matrix", PICKLE_FLOOR)
+  # The budget of the pickle it came from, set by the unpickler: the dense matrix is charged to it.
+  _budget = None
 
   def __setstate__(self, state):
     self.state = state
@@ -229,31 +315,37 @@ class SparseMatrixStub:
   @property
   def shape(self) -> tuple[int, int]:
     shape = self._field("_shape", "shape")
-    try:
-      rows, cols = (int(n) for n in shape)
-    except (TypeError, ValueError):
-      msg = f"a pickled {self.format} matrix has shape {shape!r}, expected 2 ints"
-      raise ValueError(msg) from None
+    ok = isinstance(shape, (tuple, list)) and len(shape) == 2
+    ok = ok and all(type(n) is int or isinstance(n, np.integer) for n in shape)
+    if not ok:
+      raise ValueError(
+        f"a pickled {self.format} matrix has shape {_describe(shape)}, expected 2 ints"
+      )
+    rows, cols = (int(n) for n in shape)
     if rows < 0 or cols < 0:
       raise ValueError(f"a pickled {self.format} matrix has negative shape {(rows, cols)}")
     return rows, cols
 
   def toarray(self) -> np.ndarray:
-    """The dense ``(rows, cols)`` matrix, in the dtype of ``data``.
+    """The dense ``(rows, cols)`` matrix, in the dtype of ``data`` (a new one at every call).
 
     Raises:
-      OversizeError: the dense matrix would take more than ``pickle_limit`` of the size of the
-        file the matrix was unpickled from (checked before anything is allocated).
+      OversizeError: the dense matrix would take more than what is left of the budget of the
+        file the matrix was unpickled from (``pickle_limit`` of its size; checked before anything
+        is allocated).
       ValueError: inconsistent or out-of-range indices, or a malformed state.
     """
     rows, cols = self.shape
     data = _index_or_data(self.format, "data", self._field("data"), numeric=True)
-    source, limit = self._origin
+    budget = self._budget
+    if budget is None:  # made outside the unpickler: the budget of an empty pickle
+      budget = _Budget("a pickled sparse matrix", PICKLE_FLOOR, "an empty pickle")
     nbytes = rows * cols * data.dtype.itemsize
-    if nbytes > limit:
+    if nbytes > budget.left:
       raise OversizeError(
-        f"{source}: a pickled {self.format} matrix of shape {(rows, cols)} needs {nbytes:,} bytes "
-        f"dense, more than its file accounts for ({limit:,}): corrupt or malicious"
+        f"{budget.source}: a pickled {self.format} matrix of shape {(rows, cols)} needs "
+        f"{nbytes:,} bytes dense, more than its file accounts for ({budget.left:,} of "
+        f"{budget.limit:,} bytes left): corrupt or malicious"
       )
     if self.format == "coo":
       if "coords" in self.state:  # self.shape has checked that the state is a dict
@@ -282,6 +374,7 @@ class SparseMatrixStub:
       raise ValueError(f"a pickled {self.format} matrix has index and data arrays of unequal size")
     if row.size and (row.min() < 0 or row.max() >= rows or col.min() < 0 or col.max() >= cols):
       raise ValueError(f"a pickled {self.format} matrix indexes outside its shape {(rows, cols)}")
+    budget.charge(nbytes, f"a pickled {self.format} matrix of shape {(rows, cols)}, dense")
     dense = np.zeros((rows, cols), dtype=data.dtype)
     np.add.at(dense, (row, col), data)
     return dense
@@ -294,7 +387,7 @@ class SparseMatrixStub:
 
 
 def _index_or_data(fmt, key, value, numeric=False):
-  a = np.asarray(value).reshape(-1)
+  a = plain_array(value, f"a pickled {fmt} matrix's {key}").reshape(-1)
   ok = np.issubdtype(a.dtype, np.number) if numeric else np.issubdtype(a.dtype, np.integer)
   if not ok:
     want = "numeric" if numeric else "integer"
@@ -302,26 +395,46 @@ def _index_or_data(fmt, key, value, numeric=False):
   return a
 
 
+class _ChumpyClass:
+  """What a ``chumpy.*`` global unpickles to: makes ``ChumpyStub`` instances naming the class
+  (one stub class for every name, so that a pickle naming many classes makes no new types)."""
+
+  def __init__(self, name: str):
+    self.name = name
+
+  def make(self) -> ChumpyStub:
+    stub = ChumpyStub.__new__(ChumpyStub)
+    stub.chumpy_class = self.name
+    return stub
+
+  def __repr__(self):
+    return f"<chumpy class {self.name[:80]!r} stand-in>"
+
+
 _SPARSE_STUBS = {
   fmt: type(f"{fmt.capitalize()}MatrixStub", (SparseMatrixStub,), {"format": fmt})
   for fmt in ("csc", "csr", "coo")
 }
-_CHUMPY_STUBS: dict[str, type] = {}
-_STUB_BASES = (ChumpyStub, SparseMatrixStub)
 
 
-def _stub_class(module: str, name: str) -> type | None:
-  """The stub class for a chumpy or scipy.sparse global, or None when it is neither."""
+def _stub_class(module: str, name: str):
+  """The stand-in for a chumpy or scipy.sparse global, or None when it is neither."""
   if module == "chumpy" or module.startswith("chumpy."):
-    full = f"{module}.{name}"
-    if full not in _CHUMPY_STUBS:
-      _CHUMPY_STUBS[full] = type(f"ChumpyStub[{full}]", (ChumpyStub,), {"chumpy_class": full})
-    return _CHUMPY_STUBS[full]
+    return _ChumpyClass(f"{module}.{name}")
   fmt, _, kind = name.partition("_")
   if fmt in _SPARSE_STUBS and kind in ("matrix", "array"):
     # SciPy renamed scipy.sparse.csc to scipy.sparse._csc (1.8) and drops the old names in 2.0.
     if module in ("scipy.sparse", f"scipy.sparse.{fmt}", f"scipy.sparse._{fmt}"):
       return _SPARSE_STUBS[fmt]
+  return None
+
+
+def _make_stub(cls):
+  """A new stub instance for what ``_stub_class`` returned, or None when ``cls`` is not one."""
+  if isinstance(cls, _ChumpyClass):
+    return cls.make()
+  if isinstance(cls, type) and issubclass(cls, SparseMatrixStub) and cls.format:
+    return cls.__new__(cls)
   return None
 
 
@@ -331,27 +444,71 @@ def _stub_class(module: str, name: str) -> type | None:
 # functions under numpy 1 (numpy.core) and numpy 2 (numpy._core) names.
 _RECONSTRUCT = np.empty(0).__reduce__()[0]
 _SCALAR = np.float64(0).__reduce__()[0]
-_FROMBUFFER = np.empty(1).__reduce_ex__(5)[0]  # protocol >= 5 pickles arrays through it
 _NUMPY_CORES = ("numpy.core", "numpy._core")
 _DTYPE_CODE = re.compile(r"[A-Za-z][0-9]*")  # what numpy's dtype.__reduce__ writes: 'f8', 'U5', ...
-# Builtins a pickle may call, and the only argument types they get (an array argument would be
-# iterated: a zero-byte array of shape (10**9, 0) makes a list of 10**9 views).
-_BUILTINS = (bool, bytearray, bytes, complex, dict, float, frozenset, int, list, set, str, tuple)
-_PLAIN_TYPES = frozenset(_BUILTINS) | {OrderedDict, type(None)}
 # Python 2 names: pickle's own find_class renames these, but an override sees them verbatim.
 _PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}
 _PY2_NAMES = {
   ("__builtin__", "unicode"): ("builtins", "str"),
   ("__builtin__", "long"): ("builtins", "int"),
 }
-_TEXT_CODECS = ("latin1", "latin-1", "iso-8859-1", "iso8859-1", "utf8", "utf-8", "ascii")
+_LATIN_CODECS = ("latin1", "latin-1", "iso-8859-1", "iso8859-1", "ascii")
+_TEXT_CODECS = (*_LATIN_CODECS, "utf8", "utf-8")
+_NUMBERS = (bool, int, float)
+_SEQUENCES = (list, tuple, set, frozenset)
+# Dict keys and set items: hashing them takes time bounded by their size, and few can be made to
+# collide (strings and bytes hash with a per-process random key; ints below 2**64 share a hash
+# with at most 16 others, floats with at most a few thousand). A tuple's hash recurses without
+# a limit (a deep one overflows the C stack) and visits a shared element once per reference.
+_KEY_TYPES = (str, bytes, bool, float, type(None))
+_KEY_INT = 1 << 64
+_MEMO_INDEX = 1 << 32  # LONG_BINPUT's range: larger text indices could be made to collide
+
+# What the objects an opcode makes cost CPython (64-bit), in bytes; charged before it runs.
+_SLOT = 8  # a reference on the stack, in a list or in a tuple
+_OBJECT = 64  # a small object: an int, a float, an empty list or dict, a short tuple
+_ENTRY = 112  # a dict, set or memo entry (hash, key, value), with its table's spare room
+_ARRAY = 128  # an ndarray or dtype object, without its data
+
+
+def _opcode_costs() -> list:
+  """Per opcode byte: ``(bytes, bytes per stack item since the MARK, charge per byte read)``;
+  None for an opcode that is not read."""
+  costs = {}
+  for names, cost in (
+    ("STOP POP POP_MARK PROTO BUILD FRAME EXT1 EXT2 EXT4", (0, 0, 1)),
+    ("DUP NONE NEWTRUE NEWFALSE BININT1 EMPTY_TUPLE GET BINGET LONG_BINGET", (_SLOT, 0, 1)),
+    ("APPEND GLOBAL STACK_GLOBAL REDUCE", (_SLOT, 0, 1)),
+    ("INT BININT BININT2 FLOAT BINFLOAT EMPTY_LIST EMPTY_DICT MARK", (_OBJECT, 0, 1)),
+    ("TUPLE1 TUPLE2 TUPLE3 PERSID BINPERSID NEXT_BUFFER READONLY_BUFFER", (_OBJECT, 0, 1)),
+    ("BINBYTES SHORT_BINBYTES BINBYTES8 BYTEARRAY8", (_OBJECT, 0, 1)),
+    # the bytes read, then the int or str made of them
+    ("LONG LONG1 LONG4 STRING BINSTRING SHORT_BINSTRING", (_OBJECT, 0, 2)),
+    # a str that holds one 4-byte character takes 4 bytes for every character
+    ("UNICODE BINUNICODE SHORT_BINUNICODE BINUNICODE8", (_OBJECT, 0, 4)),
+    ("PUT BINPUT LONG_BINPUT MEMOIZE SETITEM", (_ENTRY, 0, 1)),
+    ("NEWOBJ NEWOBJ_EX", (2 * _OBJECT, 0, 1)),
+    ("EMPTY_SET", (4 * _OBJECT, 0, 1)),
+    ("TUPLE LIST", (_OBJECT, _SLOT, 1)),
+    ("APPENDS OBJ INST", (0, _SLOT, 1)),
+    ("DICT", (_OBJECT, _ENTRY // 2, 1)),  # keys and values alternate on the stack
+    ("SETITEMS", (0, _ENTRY // 2, 1)),
+    ("ADDITEMS", (0, _ENTRY, 1)),
+    ("FROZENSET", (4 * _OBJECT, _ENTRY, 1)),
+  ):
+    costs.update(dict.fromkeys(names.split(), cost))
+  table = [None] * 256
+  for op in pickletools.opcodes:
+    table[op.code.encode("latin-1")[0]] = costs.get(op.name)
+  return table
+
+
+_COSTS = _opcode_costs()
 
 
 def _int_tuple(source: str, what: str, value) -> tuple[int, ...]:
-  if not isinstance(value, (tuple, list)) or not all(
-    isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value
-  ):
-    raise BadFileError(f"{source}: {what} is {value!r}, expected non-negative ints")
+  if type(value) not in (tuple, list) or not all(type(v) is int and v >= 0 for v in value):
+    raise BadFileError(f"{source}: {what} is {_describe(value)}, expected non-negative ints")
   return tuple(value)
 
 
@@ -390,32 +547,46 @@ class _Capped:
 
 
 class _RestrictedUnpickler(pickle._Unpickler):
-  """The pure-Python unpickler with globals from the allowlist (plus ``extra_globals``) only,
-  sized allocations charged to a budget, and BUILD only for the stubs, numpy arrays and dtypes
-  (and the ignored ``_metadata`` of a torch state dict)."""
+  """The pure-Python unpickler rebuilding data only: globals from the allowlist (plus
+  ``extra_globals``), calls of those reconstructors only, containers filled with plain keys,
+  BUILD only for the stubs, numpy arrays and dtypes (and the ignored ``_metadata`` of a torch state
+  dict), and everything it makes charged to one budget before it is made."""
 
   dispatch = dict(pickle._Unpickler.dispatch)
 
-  def __init__(self, file, *, source, encoding, extra_globals, persistent_load, budget):
+  def __init__(self, file, size, *, source, encoding, extra_globals, persistent_load, budget):
     super().__init__(file, encoding=encoding)
     self._source = source
+    self._size = size
     self._budget = budget
-    self._pending = {}  # id -> array made by _reconstruct, waiting for its BUILD state
+    self._factor = 1  # charge per byte read, set per opcode
+    self._pending = {}  # id -> array or dtype made by a reconstructor, waiting for its BUILD
+    self._nesting = {}  # id -> (object array, how deep object arrays nest in it)
     self._globals = {
       ("numpy", "ndarray"): _ArrayClass(self._refuse),
       ("numpy", "dtype"): self._dtype,
-      ("builtins", "object"): object,
+      ("builtins", "object"): object,  # copyreg._reconstructor's base only: never called
       ("copyreg", "_reconstructor"): self._reconstructor,
       ("_codecs", "encode"): self._encode,
-      ("collections", "OrderedDict"): self._plain_call(OrderedDict),
+      ("collections", "OrderedDict"): self._empty(OrderedDict),
+      ("builtins", "dict"): self._empty(dict),
+      ("builtins", "list"): self._sequence(list),
+      ("builtins", "tuple"): self._sequence(tuple),
+      ("builtins", "set"): self._set(set),
+      ("builtins", "frozenset"): self._set(frozenset),
+      ("builtins", "str"): self._str,
+      ("builtins", "bytes"): self._bytes(bytes),
+      ("builtins", "bytearray"): self._bytes(bytearray),
     }
-    for t in _BUILTINS:
-      self._globals[("builtins", t.__name__)] = self._plain_call(t)
+    for t in (bool, int, float, complex):
+      self._globals[("builtins", t.__name__)] = self._number(t)
     for core in _NUMPY_CORES:
       self._globals[(f"{core}.multiarray", "_reconstruct")] = self._reconstruct_array
       self._globals[(f"{core}.multiarray", "scalar")] = self._scalar
-      self._globals[(f"{core}.numeric", "_frombuffer")] = _FROMBUFFER
+      self._globals[(f"{core}.numeric", "_frombuffer")] = self._frombuffer
     self._globals.update(extra_globals or {})
+    # What REDUCE, INST and OBJ may call (the dict keeps them alive, so their ids stay theirs).
+    self._callables = {id(v) for v in self._globals.values() if callable(v) and v is not object}
     if persistent_load is not None:
       self.persistent_load = persistent_load
 
@@ -423,7 +594,7 @@ class _RestrictedUnpickler(pickle._Unpickler):
     raise UnsafePickleError(
       f"{self._source}: refusing to unpickle {what}: only numpy arrays, builtin containers, chumpy "
       "objects, scipy.sparse matrices (and tensors, in a .pth) are allowed, so the file is corrupt "
-      "or malicious (nothing it names was called)"
+      "or malicious (nothing it names outside those was called)"
     )
 
   def _invalid(self, what: str):
@@ -435,116 +606,436 @@ class _RestrictedUnpickler(pickle._Unpickler):
       return self._globals[key]
     found = _stub_class(*key)
     if found is None:
-      self._refuse(f"global '{module}.{name}'")
+      self._refuse(f"global {_describe(f'{module}.{name}')}")
     return found
 
-  # ----------------------------------------------------------------- callables
+  # ----------------------------------------------------------------- the budget
 
-  def _plain_call(self, cls):
-    def call(*args):
-      for arg in args:
-        if type(arg) not in _PLAIN_TYPES:
-          self._refuse(f"{cls.__name__}() of a {type(arg).__name__} (builtins get plain values)")
-      # dict(pairs) turns every pair into a list, an array of 10**9 empty rows too; pickles fill
-      # dicts with opcodes and call OrderedDict() without arguments.
-      if cls in (dict, OrderedDict) and args:
-        self._refuse(f"{cls.__name__}() with arguments")
-      if cls in (bytes, bytearray) and args and type(args[0]) is int:
-        self._budget.charge(args[0], f"{cls.__name__}({args[0]})")
-      return cls(*args)
+  def load(self):
+    # pickle._Unpickler.load, with every opcode charged before it runs and every read as it is
+    # made (self.read and self.readline are what the opcodes read their arguments with).
+    self._unframer = pickle._Unframer(self._file_read, self._file_readline)
+    self.read, self.readline = self._read, self._readline
+    self.readinto = self._unframer.readinto  # BYTEARRAY8 only, which charges its size first
+    self.metastack, self.stack = [], []
+    self.append = self.stack.append
+    self.proto = 0
+    read, dispatch, budget = self._unframer.read, self.dispatch, self._budget
+    try:
+      while True:
+        key = read(1)
+        if not key:
+          raise EOFError
+        cost = _COSTS[key[0]]
+        if cost is None:
+          raise pickle.UnpicklingError(f"invalid load key, {key!r}")
+        fixed, per_item, self._factor = cost
+        nbytes = fixed + per_item * len(self.stack)
+        if nbytes > budget.left:
+          budget.charge(budget.limit - budget.left + nbytes, "what it builds")
+        budget.left -= nbytes
+        dispatch[key[0]](self)
+    except pickle._Stop as stop:
+      return stop.value
 
-    return call
+  def _read(self, n):
+    # A read returns at most the pickle's size, whatever length field asked for it.
+    self._budget.charge(min(n, self._size) * self._factor, "the data it holds")
+    return self._unframer.read(n)
 
-  def _reconstructor(self, cls, base, state):
-    # Protocols 0 and 1 create plain-class instances as copyreg._reconstructor(cls, object, None);
-    # only the stubs may be made this way (copyreg's own version calls base.__init__).
-    if not (isinstance(cls, type) and issubclass(cls, _STUB_BASES) and base is object):
-      self._refuse(f"copyreg._reconstructor({cls!r}, {base!r})")
-    return object.__new__(cls)
+  def _readline(self):
+    line = self._unframer.readline()
+    self._budget.charge(len(line) * self._factor, "the data it holds")
+    return line
 
-  def _encode(self, text, encoding="utf-8"):
-    # Python 3 pickles bytes at protocols < 3 as _codecs.encode(latin-1 text, 'latin1'); other
-    # codecs (zlib, base64, ...) are never needed.
-    if not isinstance(text, str) or str(encoding).lower() not in _TEXT_CODECS:
-      self._refuse(f"_codecs.encode(..., {encoding!r})")
-    return text.encode(encoding)
+  def _load_frame(self):
+    (size,) = struct.unpack("<Q", self.read(8))
+    self._budget.charge(min(size, self._size), "a frame")
+    self._unframer.load_frame(size)
 
-  def _dtype(self, code, align=False, copy=False):
-    if not (isinstance(code, str) and _DTYPE_CODE.fullmatch(code)):
-      self._refuse(f"numpy.dtype({code!r}) (numpy pickles a dtype as a type code such as 'f8')")
-    return np.dtype(code, bool(align), bool(copy))
-
-  def _scalar(self, dtype, *value):
-    if not isinstance(dtype, np.dtype):
-      self._invalid(f"a numpy scalar of dtype {type(dtype).__name__}")
-    self._budget.charge(dtype.itemsize, f"a numpy {dtype} scalar")
-    return _SCALAR(dtype, *value)
-
-  def _reconstruct_array(self, cls, shape, dtype):
-    # numpy pickles every array as _reconstruct(ndarray, (0,), 'b') plus a BUILD state holding
-    # the shape and the data, which _load_build checks; any other shape would be allocated here.
-    if (
-      not isinstance(cls, _ArrayClass)
-      or not isinstance(shape, (tuple, list))
-      or tuple(shape) != (0,)
-    ):
-      self._refuse(f"numpy's _reconstruct({cls!r}, {shape!r}) (numpy writes (ndarray, (0,)))")
-    array = _RECONSTRUCT(np.ndarray, (0,), dtype)
-    self._pending[id(array)] = array
-    return array
-
-  # ----------------------------------------------------------------- opcodes
-
-  def _load_build(self):
-    state = self.stack.pop()
-    inst = self.stack[-1]
-    if isinstance(inst, _STUB_BASES):
-      inst.__setstate__(state)
-      if isinstance(inst, SparseMatrixStub):
-        inst._origin = (self._source, self._budget.limit)
-    elif isinstance(inst, np.ndarray) and self._pending.pop(id(inst), None) is inst:
-      self._check_array_state(state)
-      inst.__setstate__(state)
-    elif isinstance(inst, np.dtype):
-      self._check_dtype_state(inst, state)
-      inst.__setstate__(state)
-    elif type(inst) is OrderedDict and isinstance(state, dict) and set(state) == {"_metadata"}:
-      # torch's state_dict() is an OrderedDict carrying a _metadata attribute (module versions),
-      # pickled as the instance's state: every saved state dict has it. It is dropped unread.
-      pass
-    else:
-      self._refuse(f"a state for a {type(inst).__name__} object (BUILD)")
-
-  dispatch[pickle.BUILD[0]] = _load_build
+  dispatch[pickle.FRAME[0]] = _load_frame
 
   def _load_bytearray8(self):
     (size,) = struct.unpack("<Q", self.read(8))
-    self._budget.charge(size, f"a bytearray of {size:,} bytes")
+    # The buffer, and the bytes read into it: the pure-Python unframer reads a copy first.
+    self._budget.charge(2 * size, f"a bytearray of {size:,} bytes")
     buf = bytearray(size)
     self.readinto(buf)
     self.append(buf)
 
   dispatch[pickle.BYTEARRAY8[0]] = _load_bytearray8
 
-  def _check_array_state(self, state):
+  def _memo_index(self) -> int:
+    line = self.readline()
+    if not re.fullmatch(rb"[0-9]{1,10}\r?\n", line) or int(line) >= _MEMO_INDEX:
+      self._invalid(f"memo index {_describe(line)} (0 to 2**32 - 1)")
+    return int(line)
+
+  def _load_get(self):
+    i = self._memo_index()
+    if i not in self.memo:
+      self._invalid(f"memo index {i} read before it was stored")
+    self.append(self.memo[i])
+
+  def _load_put(self):
+    self.memo[self._memo_index()] = self.stack[-1]
+
+  dispatch[pickle.GET[0]] = _load_get
+  dispatch[pickle.PUT[0]] = _load_put
+
+  def _load_ext(self):
+    # copyreg's extension registry is process-wide, and its cache hands out objects that were
+    # loaded without this unpickler's checks.
+    self._refuse("an extension code (EXT1, EXT2, EXT4: copyreg's registry)")
+
+  dispatch.update(dict.fromkeys((pickle.EXT1[0], pickle.EXT2[0], pickle.EXT4[0]), _load_ext))
+
+  # ----------------------------------------------------------------- calls
+
+  def _call(self, func, args):
+    """``func(*args)`` for an allowed reconstructor; a stub made for a stub class without
+    arguments; anything else refused."""
+    if type(args) is not tuple:
+      self._invalid(f"a call with arguments that are {_describe(args)}, not a tuple")
+    if id(func) in self._callables:
+      return func(*args)
+    stub = _make_stub(func)
+    if stub is None:
+      self._refuse(f"a call of {_describe(func)}")
+    if args:
+      self._invalid(f"{len(args)} arguments for {_describe(func)}, which takes none")
+    return stub
+
+  def _new(self, cls, args, kwargs):
+    stub = _make_stub(cls)
+    if stub is None:
+      self._refuse(f"a new instance of {_describe(cls)} (NEWOBJ makes stubs only)")
+    if type(args) is not tuple or args or type(kwargs) is not dict or kwargs:
+      self._invalid(f"arguments for a new {_describe(cls)}, which takes none")
+    return stub
+
+  def _load_reduce(self):
+    args = self.stack.pop()
+    self.stack[-1] = self._call(self.stack[-1], args)
+
+  def _load_newobj(self):
+    args = self.stack.pop()
+    cls = self.stack.pop()
+    self.append(self._new(cls, args, {}))
+
+  def _load_newobj_ex(self):
+    kwargs = self.stack.pop()
+    args = self.stack.pop()
+    cls = self.stack.pop()
+    self.append(self._new(cls, args, kwargs))
+
+  def _instantiate(self, klass, args):  # INST and OBJ
+    self.append(self._call(klass, tuple(args)))
+
+  dispatch[pickle.REDUCE[0]] = _load_reduce
+  dispatch[pickle.NEWOBJ[0]] = _load_newobj
+  dispatch[pickle.NEWOBJ_EX[0]] = _load_newobj_ex
+
+  # ----------------------------------------------------------------- containers
+
+  def _key(self, key):
+    if type(key) in _KEY_TYPES or (type(key) is int and -_KEY_INT < key < _KEY_INT):
+      return key
+    self._refuse(f"{_describe(key)} as a dict key or set item (only strings, bytes and numbers)")
+
+  def _keys(self, items):
+    for item in items:
+      self._key(item)
+    return items
+
+  def _pairs_into(self, target, items):
+    if len(items) % 2:
+      self._invalid(f"{len(items):,} items for a dict, which takes keys and values in pairs")
+    for i in range(0, len(items), 2):
+      target[self._key(items[i])] = items[i + 1]
+
+  def _target(self, kinds, opcode):
+    target = self.stack[-1]
+    if type(target) not in kinds:
+      names = " or ".join(k.__name__ for k in kinds)
+      self._invalid(f"{opcode} into {_describe(target)}, not a {names}")
+    return target
+
+  def _load_dict(self):
+    items = self.pop_mark()
+    d = {}
+    self._pairs_into(d, items)
+    self.append(d)
+
+  def _load_setitem(self):
+    value = self.stack.pop()
+    key = self.stack.pop()
+    self._target((dict, OrderedDict), "SETITEM")[self._key(key)] = value
+
+  def _load_setitems(self):
+    items = self.pop_mark()
+    self._pairs_into(self._target((dict, OrderedDict), "SETITEMS"), items)
+
+  def _load_append(self):
+    value = self.stack.pop()
+    self._target((list,), "APPEND").append(value)
+
+  def _load_appends(self):
+    items = self.pop_mark()
+    self._target((list,), "APPENDS").extend(items)
+
+  def _load_additems(self):
+    items = self.pop_mark()
+    self._target((set,), "ADDITEMS").update(self._keys(items))
+
+  def _load_frozenset(self):
+    items = self.pop_mark()  # before self.append, which pop_mark rebinds
+    self.append(frozenset(self._keys(items)))
+
+  dispatch[pickle.DICT[0]] = _load_dict
+  dispatch[pickle.SETITEM[0]] = _load_setitem
+  dispatch[pickle.SETITEMS[0]] = _load_setitems
+  dispatch[pickle.APPEND[0]] = _load_append
+  dispatch[pickle.APPENDS[0]] = _load_appends
+  dispatch[pickle.ADDITEMS[0]] = _load_additems
+  dispatch[pickle.FROZENSET[0]] = _load_frozenset
+
+  # ----------------------------------------------------------------- reconstructors
+
+  def _plain_items(self, kind, args):
+    if not args:
+      return ()
+    if len(args) == 1 and type(args[0]) in _SEQUENCES:
+      return args[0]
+    what = f"a {type(args[0]).__name__}" if len(args) == 1 else f"{len(args)} arguments"
+    self._refuse(f"{kind.__name__}() of {what} (builtins get plain values)")
+
+  def _sequence(self, kind):
+    def make(*args):
+      items = self._plain_items(kind, args)
+      self._budget.charge(_OBJECT + _SLOT * len(items), f"a {kind.__name__} of {len(items):,}")
+      return kind(items)
+
+    return make
+
+  def _set(self, kind):
+    def make(*args):
+      items = self._plain_items(kind, args)
+      self._budget.charge(4 * _OBJECT + _ENTRY * len(items), f"a {kind.__name__} of {len(items):,}")
+      return kind(self._keys(items))
+
+    return make
+
+  def _empty(self, kind):
+    # dict(pairs) unpacks every pair, from an array of 10**9 empty rows too; pickles fill dicts
+    # with opcodes and call OrderedDict() without arguments.
+    def make(*args):
+      if args:
+        self._refuse(f"{kind.__name__}() with arguments (pickles fill dicts with opcodes)")
+      self._budget.charge(2 * _OBJECT, f"a {kind.__name__}")
+      return kind()
+
+    return make
+
+  def _str(self, *args):
+    # str of anything but a str formats it: nested lists sharing references print as text
+    # exponentially longer than the pickle.
+    if not args:
+      return ""
+    if len(args) == 1 and type(args[0]) is str:
+      return args[0]
+    what = f"a {type(args[0]).__name__}" if len(args) == 1 else f"{len(args)} arguments"
+    self._refuse(f"str() of {what} (only a str is rebuilt as a str)")
+
+  def _bytes(self, kind):
+    def make(*args):
+      if not args:
+        return kind()
+      arg = args[0]
+      if len(args) == 1 and type(arg) in (bytes, bytearray):
+        self._budget.charge(_OBJECT + len(arg), f"{kind.__name__} of {len(arg):,} bytes")
+        return kind(arg)
+      if len(args) == 1 and type(arg) is int:  # zeros: sized before they are made
+        self._budget.charge(arg, f"{kind.__name__}({_describe(arg)})")
+        return kind(arg)
+      # bytearray at protocols < 3: its bytes as latin-1 text
+      codec = args[1] if len(args) == 2 else None
+      if kind is bytearray and type(arg) is str and type(codec) is str:
+        if codec.lower() in _LATIN_CODECS:
+          self._budget.charge(_OBJECT + len(arg), f"a bytearray of {len(arg):,} bytes")
+          return kind(arg, codec)
+      described = ", ".join(_describe(a) for a in args[:2])
+      self._refuse(f"{kind.__name__}({described}{', ...' if len(args) > 2 else ''})")
+
+    return make
+
+  def _number(self, kind):
+    most = 2 if kind is complex else 1
+
+    def make(*args):
+      if len(args) > most or not all(type(a) in _NUMBERS for a in args):
+        described = ", ".join(_describe(a) for a in args[:2])
+        self._refuse(f"{kind.__name__}({described}) (numbers are rebuilt from numbers)")
+      self._budget.charge(_OBJECT, f"a {kind.__name__}")
+      return kind(*args)
+
+    return make
+
+  def _reconstructor(self, cls, base, state):
+    # Protocols 0 and 1 create plain-class instances as copyreg._reconstructor(cls, object, None);
+    # only the stubs may be made this way (copyreg's own version calls base.__init__).
+    stub = _make_stub(cls) if base is object else None
+    if stub is None:
+      self._refuse(f"copyreg._reconstructor({_describe(cls)}, {_describe(base)})")
+    self._budget.charge(2 * _OBJECT, "an object")
+    return stub
+
+  def _encode(self, text, encoding="utf-8"):
+    # Python 3 pickles bytes at protocols < 3 as _codecs.encode(latin-1 text, 'latin1'); other
+    # codecs (zlib, base64, ...) are never needed.
+    if not (type(text) is str and type(encoding) is str and encoding.lower() in _TEXT_CODECS):
+      self._refuse(f"_codecs.encode({_describe(text)}, {_describe(encoding)})")
+    per_char = 1 if encoding.lower() in _LATIN_CODECS else 4
+    self._budget.charge(_OBJECT + per_char * len(text), f"{len(text):,} characters encoded")
+    return text.encode(encoding)
+
+  def _dtype(self, code, align=False, copy=False):
+    # Always a copy: the BUILD that follows sets its state, which must not touch numpy's own.
+    if not (type(code) is str and _DTYPE_CODE.fullmatch(code)):
+      self._refuse(f"numpy.dtype({_describe(code)}) (numpy pickles a dtype as a type code: 'f8')")
+    if type(align) not in (bool, int) or type(copy) not in (bool, int):
+      self._invalid(f"numpy.dtype({_describe(code)}, {_describe(align)}, {_describe(copy)})")
+    self._budget.charge(_ARRAY, "a numpy dtype")
+    dtype = np.dtype(code, bool(align), True)
+    self._pending[id(dtype)] = dtype
+    return dtype
+
+  def _scalar(self, dtype, *value):
+    if not isinstance(dtype, np.dtype) or len(value) != 1:
+      self._invalid(f"a numpy scalar of {_describe(dtype)} and {len(value)} values")
+    (data,) = value
+    if dtype.hasobject:  # what numpy's scalar() returns for an object dtype
+      return data
+    if type(data) not in (bytes, str) or len(data) != dtype.itemsize:
+      self._invalid(f"a numpy {dtype} scalar of {_describe(data)}, not its {dtype.itemsize} bytes")
+    self._budget.charge(_OBJECT + dtype.itemsize, f"a numpy {dtype} scalar")
+    return _SCALAR(dtype, data)
+
+  def _reconstruct_array(self, cls, shape, typecode):
+    # numpy pickles every array as _reconstruct(ndarray, (0,), b'b') plus a BUILD state holding
+    # the shape and the data, which _check_array_state checks; another shape would be allocated
+    # here, another type code parsed.
+    plain = (
+      isinstance(cls, _ArrayClass)
+      and type(shape) in (tuple, list)
+      and len(shape) == 1
+      and type(shape[0]) is int
+      and shape[0] == 0
+      and type(typecode) in (bytes, str)
+      and typecode in (b"b", "b")
+    )
+    if not plain:
+      self._refuse(
+        f"numpy's _reconstruct({_describe(cls)}, {_describe(shape)}, {_describe(typecode)}) "
+        "(numpy writes (ndarray, (0,), b'b'))"
+      )
+    self._budget.charge(_ARRAY, "an array")
+    array = _RECONSTRUCT(np.ndarray, (0,), b"b")
+    self._pending[id(array)] = array
+    return array
+
+  def _frombuffer(self, buf, dtype, shape, order, axis_order=None):
+    # numpy's _frombuffer (protocol 5): a view of the buffer the pickle holds, so nothing is copied.
+    if type(buf) not in (bytes, bytearray):
+      self._invalid(f"an array made from {_describe(buf)}, not from bytes")
+    self._check_dtype(dtype)
+    shape = _int_tuple(self._source, "a pickled array's shape", shape)
+    if not (type(order) is str and order in ("C", "F", "K")):
+      self._invalid(f"an array of order {_describe(order)}")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes != len(buf):
+      self._invalid(f"a {dtype} array of shape {shape} holds {len(buf):,} of its {nbytes:,} bytes")
+    self._budget.charge(_ARRAY, "an array")
+    array = np.frombuffer(buf, dtype=dtype)
+    if axis_order is None:
+      return array.reshape(shape, order=order)
+    axes = _int_tuple(self._source, "a pickled array's axis order", axis_order)
+    if order != "K" or sorted(axes) != list(range(len(shape))):
+      self._invalid(f"an array of order {order!r} with axis order {axes}")
+    return array.reshape(shape, order="C").transpose(axes)
+
+  # ----------------------------------------------------------------- BUILD
+
+  def _load_build(self):
+    state = self.stack.pop()
+    inst = self.stack[-1]
+    if isinstance(inst, (ChumpyStub, SparseMatrixStub)):
+      inst.__setstate__(state)
+      if isinstance(inst, SparseMatrixStub):
+        inst._budget = self._budget  # its dense array is charged when it is made
+    elif isinstance(inst, np.ndarray) and self._pending.get(id(inst)) is inst:
+      depth = self._check_array_state(state)
+      del self._pending[id(inst)]
+      inst.__setstate__(state)
+      if depth:
+        self._nesting[id(inst)] = (inst, depth)
+    elif isinstance(inst, np.dtype) and self._pending.get(id(inst)) is inst:
+      self._check_dtype_state(inst, state)
+      del self._pending[id(inst)]
+      inst.__setstate__(state)
+    elif type(inst) is OrderedDict and type(state) is dict and set(state) == {"_metadata"}:
+      # torch's state_dict() is an OrderedDict carrying a _metadata attribute (module versions),
+      # pickled as the instance's state: every saved state dict has it. It is dropped unread.
+      pass
+    else:
+      self._refuse(f"a state for a {type(inst).__name__[:80]} object (BUILD)")
+
+  dispatch[pickle.BUILD[0]] = _load_build
+
+  def _check_dtype(self, dtype):
+    if not isinstance(dtype, np.dtype) or dtype.subdtype is not None or dtype.names is not None:
+      self._invalid(f"an array of {_describe(dtype)}")
+    if dtype.hasobject or dtype.itemsize == 0:
+      self._invalid(f"an array of dtype {dtype} made from bytes (objects or zero-size items)")
+
+  def _check_array_state(self, state) -> int:
+    """Checks numpy's ``(version, shape, dtype, fortran, data)`` and charges the array; returns
+    how deep object arrays nest in it (0 when it holds no objects)."""
     # ndarray.__setstate__ reads past an object array's list when it is shorter than the shape.
-    if not (isinstance(state, tuple) and len(state) in (4, 5)):
+    if not (type(state) is tuple and len(state) in (4, 5)):
       self._invalid("an array state that is not numpy's (version, shape, dtype, order, data)")
     shape, dtype, _, data = state[-4:]
     shape = _int_tuple(self._source, "a pickled array's shape", shape)
-    if not isinstance(dtype, np.dtype) or dtype.subdtype is not None:
-      self._invalid(f"an array state with dtype {dtype!r}")
+    if not isinstance(dtype, np.dtype) or dtype.subdtype is not None or dtype.names is not None:
+      self._invalid(f"an array state with {_describe(dtype)}")
     count = math.prod(shape)
+    if dtype.itemsize == 0 and count:
+      self._invalid(f"{count:,} items of the zero-size dtype {dtype} (they hold nothing)")
     if dtype.hasobject:
-      ok, nbytes = isinstance(data, list) and len(data) == count, count * np.dtype(object).itemsize
+      ok, nbytes = type(data) is list and len(data) == count, count * _SLOT
     else:
       nbytes = count * dtype.itemsize
-      ok = isinstance(data, (bytes, bytearray, str)) and len(data) == nbytes
+      ok = type(data) in (bytes, bytearray, str) and len(data) == nbytes
     if not ok:
-      got = f"{len(data):,}" if isinstance(data, (bytes, bytearray, str, list)) else "no"
+      got = f"{len(data):,}" if type(data) in (bytes, bytearray, str, list) else "no"
       want = f"{count:,} items" if dtype.hasobject else f"{nbytes:,} bytes"
       self._invalid(f"a {dtype} array of shape {shape} holds {got} of its {want}")
     self._budget.charge(nbytes, f"a {dtype} array of shape {shape}")
+    if not dtype.hasobject:
+      return 0
+    # Freeing an object array frees the object arrays it holds from inside numpy's deallocator,
+    # with no limit on how deep: a chain 100,000 deep overflows the C stack. Lists between them
+    # reset the depth (CPython frees deep lists iteratively). Every array inside was built
+    # before this one, so its depth is final.
+    depth = 1
+    for item in data:
+      if isinstance(item, np.ndarray):
+        if id(item) in self._pending:
+          self._invalid("an object array that holds an array not yet built")
+        depth = max(depth, 1 + self._nesting.get(id(item), (None, 0))[1])
+    if depth > MAX_OBJECT_NESTING:
+      self._refuse(f"object arrays nested {depth} deep (at most {MAX_OBJECT_NESTING})")
+    return depth
 
   def _check_dtype_state(self, dtype, state):
     # dtype.__setstate__ takes flags, fields, subarrays and sizes on trust: forged states get numpy
@@ -552,7 +1043,7 @@ class _RestrictedUnpickler(pickle._Unpickler):
     # own states of plain dtypes pass: no subarray, names or fields, and the item size, alignment
     # and flags that the type code already gave (-1: keep).
     plain = (
-      isinstance(state, tuple)
+      type(state) is tuple
       and len(state) in (8, 9)
       and all(part is None for part in state[2:5])
       and all(type(part) is int for part in state[5:8])
@@ -570,7 +1061,8 @@ def _unpickle(
   if budget is None:
     budget = _Budget(source, pickle_limit(size), f"a pickle of {size:,} bytes")
   unpickler = _RestrictedUnpickler(
-    _Capped(file, size),
+    file if type(file) is io.BytesIO else _Capped(file, size),  # a BytesIO holds the pickle only
+    size,
     source=source,
     encoding=encoding,
     extra_globals=extra_globals,
@@ -579,10 +1071,10 @@ def _unpickle(
   )
   try:
     return unpickler.load()
-  except BadFileError:
+  except (BadFileError, MemoryError):  # a MemoryError is the machine's, not the file's
     raise
   except Exception as e:  # a malformed pickle can fail with almost any exception type
-    raise ValueError(f"{source}: not a readable pickle ({type(e).__name__}: {e})") from e
+    raise ValueError(f"{source}: not a readable pickle ({type(e).__name__}: {str(e)[:300]})") from e
 
 
 # --------------------------------------------------------------------------- public API
@@ -614,9 +1106,11 @@ def safe_load_pickle(
     ``SparseMatrixStub`` instances (both convert with ``np.asarray``).
 
   Raises:
-    UnsafePickleError: the pickle names a global outside the allowlist, or hands numpy a state
-      it would not write itself.
-    OversizeError: the pickle would allocate more than ``pickle_limit`` of its size.
+    UnsafePickleError: the pickle names a global outside the allowlist, calls anything but the
+      allowlist's reconstructors or hands them what they do not rebuild (``str`` of a list, a
+      tuple as a dict key), or hands numpy a state it would not write itself.
+    OversizeError: what the pickle builds would exceed ``pickle_limit`` of its size (every
+      object and byte is charged before it is made).
     ValueError: ``data`` is not a readable pickle (truncated, corrupt, not a pickle at all).
     TypeError: ``data`` is neither bytes-like nor a binary file object.
   """
@@ -659,13 +1153,23 @@ def _npy_header(f, where: str):
     if read_header is None:  # 3.0: structured dtypes with non-latin-1 field names only
       raise ValueError(f"unsupported format version {version[0]}.{version[1]}")
     return read_header(f)
-  except (ValueError, EOFError) as e:
-    raise BadFileError(f"{where}: not a readable .npy file ({e})") from e
+  except MemoryError:
+    raise
+  except Exception as e:  # also what ast.literal_eval raises on a header nested too deep
+    raise BadFileError(f"{where}: not a readable .npy file ({str(e)[:300]})") from e
 
 
 def _read_array(f, where: str, header, available: int) -> np.ndarray:
-  """The array of a ``.npy`` stream after its header, if its ``available`` bytes hold it."""
+  """The array of a ``.npy`` stream after its header, once its ``available`` bytes are known to
+  hold it (with the dtype's real item size: a zero-size dtype is refused, whatever its shape)."""
   shape, fortran, dtype = header
+  if any(n < 0 for n in shape):
+    raise BadFileError(f"{where}: not a readable .npy file: its header declares shape {shape}")
+  if dtype.itemsize == 0:
+    raise BadFileError(
+      f"{where}: not a readable .npy file: its header declares dtype {dtype.str!r}, whose items "
+      "have no size (an array of them claims any shape from no data)"
+    )
   count = math.prod(shape)
   nbytes = count * dtype.itemsize
   if nbytes > available:
@@ -675,7 +1179,10 @@ def _read_array(f, where: str, header, available: int) -> np.ndarray:
     )
   out = np.empty(count, dtype)
   _fill(f, out, where)
-  return out.reshape(shape[::-1]).transpose() if fortran else out.reshape(shape)
+  try:
+    return out.reshape(shape[::-1]).transpose() if fortran else out.reshape(shape)
+  except ValueError as e:  # more than 64 dimensions, a subarray dtype's extra axes
+    raise BadFileError(f"{where}: not a readable .npy file: shape {shape} ({e})") from e
 
 
 def _fill(f, out: np.ndarray, where: str) -> None:
@@ -691,12 +1198,30 @@ def _fill(f, out: np.ndarray, where: str) -> None:
     pos += n
 
 
+def _load_npy(path, field, objects: bool) -> object:
+  source = os.fspath(path)
+  where = source if field is None else f"{source}: field {field!r}"
+  with open_regular(source) as f:
+    size = _file_size(f)
+    header = _npy_header(f, where)
+    shape, _, dtype = header
+    if not dtype.hasobject:
+      return _read_array(f, where, header, size - f.tell())
+    if not objects:
+      raise BadFileError(f"{where}: it holds Python objects ({dtype}), which are never unpickled")
+    obj = _unpickle(f, size - f.tell(), source=source, encoding="latin1")
+  if not isinstance(obj, np.ndarray) or obj.shape != tuple(shape):
+    got = obj.shape if isinstance(obj, np.ndarray) else type(obj).__name__
+    raise BadFileError(f"{where}: the pickled payload ({got}) does not match the header's {shape}")
+  return obj[()] if obj.ndim == 0 else obj
+
+
 def load_pickled_npy(path, *, field: str | None = None) -> object:
   """Read a ``.npy`` file without ``np.load(allow_pickle=True)``, within size limits.
 
   Numeric arrays are read directly, once the header's shape is known to fit the bytes after it;
   an object array (e.g. ``np.save(path, some_dict)``, as MotionPRO's ``smpl.npy``) has its pickle
-  payload run through the restricted unpickler.
+  payload run through the restricted unpickler, within ``pickle_limit`` of its size.
 
   Args:
     path: the ``.npy`` file (a regular file).
@@ -708,23 +1233,25 @@ def load_pickled_npy(path, *, field: str | None = None) -> object:
 
   Raises:
     UnsafePickleError: the payload names a global outside the allowlist.
-    OversizeError: the payload would allocate more than ``pickle_limit`` of its size.
+    OversizeError: the payload would build more than ``pickle_limit`` of its size.
     ValueError: naming the file, when it is not a readable ``.npy`` file (a header whose shape
-      the file cannot hold included) or not a regular file.
+      the file cannot hold, or whose dtype has items of size zero, included) or not a regular file.
   """
-  source = os.fspath(path)
-  where = source if field is None else f"{source}: field {field!r}"
-  with open_regular(source) as f:
-    size = _file_size(f)
-    header = _npy_header(f, where)
-    shape, _, dtype = header
-    if not dtype.hasobject:
-      return _read_array(f, where, header, size - f.tell())
-    obj = _unpickle(f, size - f.tell(), source=source, encoding="latin1")
-  if not isinstance(obj, np.ndarray) or obj.shape != tuple(shape):
-    got = obj.shape if isinstance(obj, np.ndarray) else type(obj).__name__
-    raise BadFileError(f"{where}: the pickled payload ({got}) does not match the header's {shape}")
-  return obj[()] if obj.ndim == 0 else obj
+  return _load_npy(path, field, objects=True)
+
+
+def load_npy(path, *, field: str | None = None) -> np.ndarray:
+  """Read a ``.npy`` file of plain values (``np.load(allow_pickle=False)``) within size limits.
+
+  ``np.load`` allocates whatever the header declares before it reads a byte (7 TiB for a float64
+  ``(10**6, 10**6)`` header in a 128-byte file); here the header's shape and item size must fit
+  the bytes that follow it first.
+
+  Raises:
+    ValueError: naming the file (and ``field``): not a readable ``.npy`` file, a header the file
+      cannot hold, a zero-size dtype, an object array (never unpickled), not a regular file.
+  """
+  return _load_npy(path, field, objects=False)
 
 
 def _open_member(archive, info, where: str, archive_size: int, budget: _Budget):
@@ -858,9 +1385,8 @@ def _tensor_rebuilder(source: str, storages: dict, budget: _Budget):
 
   def rebuild(storage, storage_offset, size, stride, *_ignored):
     # requires_grad, backward hooks and metadata (the trailing arguments) mean nothing to NumPy.
-    if not any(storage is s for s in storages.values()):
-      got = type(storage).__name__
-      raise BadFileError(f"{source}: a tensor is rebuilt from a {got}, not a storage")
+    if id(storage) not in storages:
+      raise BadFileError(f"{source}: a tensor is rebuilt from {_describe(storage)}, not a storage")
     (offset,) = _int_tuple(source, "a tensor's storage offset", (storage_offset,))
     size = _int_tuple(source, "a tensor's size", size)
     stride = _int_tuple(source, "a tensor's stride", stride)
@@ -973,15 +1499,23 @@ def _read_pth(archive, source: str, size: int) -> object:
     source, pickle_limit(len(data)), f"a pickle of {len(data):,} bytes with its storages"
   )
   storages: dict[str, np.ndarray] = {}
+  by_id: dict[int, np.ndarray] = {}  # the same arrays, for the rebuild to know them
 
   def persistent_load(pid):
-    if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
-      raise BadFileError(f"{source}: unexpected persistent id {pid!r} (expected a torch storage)")
+    if not (type(pid) is tuple and len(pid) == 5 and type(pid[0]) is str and pid[0] == "storage"):
+      raise BadFileError(
+        f"{source}: unexpected persistent id {_describe(pid)} (expected a torch storage)"
+      )
     _, kind, key, _location, numel = pid
     if not isinstance(kind, _TorchStorageType):
-      raise BadFileError(f"{source}: storage {key!r} has type {kind!r}, not a torch storage type")
+      raise BadFileError(
+        f"{source}: storage {_describe(key)} has type {_describe(kind)}, not a torch storage type"
+      )
     if not isinstance(key, str) or "/" in key or not isinstance(numel, int) or numel < 0:
-      raise BadFileError(f"{source}: malformed storage id {pid!r}")
+      raise BadFileError(
+        f"{source}: malformed storage id ({_describe(key)}, {_describe(numel)}): expected a name "
+        "and an element count"
+      )
     if key not in storages:
       name = f"{prefix}data/{key}"
       declared = members[name].file_size if name in members else None
@@ -993,10 +1527,10 @@ def _read_pth(archive, source: str, size: int) -> object:
       stored = kind.dtype.newbyteorder("<" if order == "little" else ">")
       array = read(name, stored, numel).astype(kind.dtype.newbyteorder("="), copy=False)
       budget.grant(array.nbytes)  # the tensors viewing it may copy that much
-      storages[key] = array
+      storages[key] = by_id[id(array)] = array
     return storages[key]
 
-  rebuild = _tensor_rebuilder(source, storages, budget)
+  rebuild = _tensor_rebuilder(source, by_id, budget)
   extra = {
     ("torch._utils", "_rebuild_tensor_v2"): rebuild,
     ("torch._utils", "_rebuild_tensor"): rebuild,

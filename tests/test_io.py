@@ -14,6 +14,7 @@ import re
 import struct
 import subprocess
 import sys
+import time
 import tracemalloc
 import types
 import zipfile
@@ -25,13 +26,17 @@ import pytest
 import scipy.sparse as sp
 
 from frappe_jax._pickle import (
+  MAX_OBJECT_NESTING,
+  BadFileError,
   ChumpyStub,
   NpzArchive,
   OversizeError,
   SparseMatrixStub,
   UnsafePickleError,
+  load_npy,
   load_pickled_npy,
   load_pth,
+  plain_array,
   safe_load_pickle,
 )
 from frappe_jax._torch import state_dict_of
@@ -966,3 +971,252 @@ def test_state_dict_of_peels_the_first_wrapper_and_checks_names_and_tensors():
     state_dict_of([w], "ck.pth", wrappers=wrappers, wrapped="W")
   with pytest.raises(ValueError, match=r"ck\.pth: .* but 'step' holds a int"):
     state_dict_of({"a": w, "step": 3}, "ck.pth", wrappers=wrappers, wrapped="W")
+
+
+# --------------------------------------------------------------------------- amplification
+
+FAST, LEAN = 1.0, 100 << 20  # seconds and traced bytes within which an amplifier is refused
+
+
+def _shared_lists(levels, width=2, call=b"cbuiltins\nstr\n"):
+  """Protocol-2 opcodes, by hand: ``levels`` nested lists, each holding the one below ``width``
+  times (memo references, not copies), then ``call`` (a GLOBAL) of the top one. Each level is
+  ~10 bytes of pickle; the top one's text is ``width ** levels`` copies of the bottom's."""
+  out = b"\x80\x02" + call + b"]q\x000"  # the callable; L0 = [] into memo 0, popped
+  for i in range(1, levels + 1):
+    gets = (b"h" + bytes([i - 1])) * width  # BINGET the level below, width times
+    out += b"](" + gets + b"eq" + bytes([i]) + b"0"  # APPENDS into a new list, BINPUT, POP
+  return out + b"h" + bytes([levels]) + b"\x85R."  # (top,) then REDUCE, STOP
+
+
+def _self_appended(levels):
+  """A list appended to itself, then ``levels`` lists each holding the one below twice."""
+  out = b"\x80\x02cbuiltins\nstr\n]q\x00h\x00a0"  # L0 = [L0]
+  for i in range(1, levels + 1):
+    out += b"](h" + bytes([i - 1]) + b"h" + bytes([i - 1]) + b"eq" + bytes([i]) + b"0"
+  return out + b"h" + bytes([levels]) + b"\x85R."
+
+
+def _assert_quickly_refused(fn, error, match):
+  """``fn()`` raises ``error`` matching ``match`` within ``FAST`` seconds (timed untraced: tracing
+  slows Python's allocations several times over) and ``LEAN`` traced bytes."""
+  start = time.perf_counter()
+  with pytest.raises(error, match=match):
+    fn()
+  seconds = time.perf_counter() - start
+  assert seconds < FAST, f"refused after {seconds:.2f} s"
+  e, peak = _traced_peak(fn)
+  assert isinstance(e, error), repr(e)
+  assert peak < LEAN, f"{peak:,} bytes allocated before {e!r}"
+
+
+def _object_npy(path, payload: bytes):
+  """An .npy whose header declares a 0-d object array (what np.save writes for a dict)."""
+  with open(path, "wb") as f:
+    np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": ()})
+    f.write(payload)
+  return path
+
+
+def test_shared_lists_pickle_is_what_the_attack_was():
+  # 5 levels, by the unrestricted unpickler: 2**5 empty lists in the text of str().
+  data = _shared_lists(5)
+  assert pickle.loads(data).count("[]") == 2**5
+  assert len(_shared_lists(30)) < 330  # the reported attack: 268 bytes, 1.37 GB of text
+
+
+@pytest.mark.parametrize(
+  "data",
+  [_shared_lists(30), _shared_lists(60), _shared_lists(30, width=8), _self_appended(40)],
+  ids=["30-levels", "60-levels", "30-levels-8-wide", "self-appended"],
+)
+def test_str_of_shared_lists_is_refused_quickly_by_every_reader(data, tmp_path):
+  match = r"refusing to unpickle str\(\) of a list"
+  _assert_quickly_refused(
+    lambda: safe_load_pickle(data, source="a.pkl"), UnsafePickleError, rf"^a\.pkl: {match}"
+  )
+  pkl = _write(tmp_path / "SMPL_NEUTRAL.pkl", data)  # convert-smpl
+  _assert_quickly_refused(lambda: load_body_model(pkl), UnsafePickleError, match)
+  npy = _object_npy(tmp_path / "smpl.npy", data)  # label-contacts, prepare
+  _assert_quickly_refused(lambda: load_pickled_npy(npy), UnsafePickleError, rf"smpl\.npy: {match}")
+  pth = _pth(tmp_path / "feature_hrnet.pth", data, b"")  # features --weights, import-torch
+  _assert_quickly_refused(lambda: load_pth(pth), UnsafePickleError, rf"hrnet\.pth: {match}")
+
+
+@pytest.mark.parametrize(
+  "call, match",
+  [
+    (b"cbuiltins\nbytes\n", r"bytes\(a list"),
+    (b"cbuiltins\nbytearray\n", r"bytearray\(a list"),
+    (b"cbuiltins\nset\n", r"a list of 2 items as a dict key or set item"),
+    (b"cbuiltins\ncomplex\n", r"complex\(a list"),
+    (b"c_codecs\nencode\n", r"_codecs\.encode\(a list"),
+    (b"cnumpy\ndtype\n", r"numpy\.dtype\(a list"),
+    (b"c__builtin__\nunicode\n", r"str\(\) of a list"),
+  ],
+)
+def test_no_allowed_callable_formats_or_iterates_shared_lists(call, match):
+  _assert_quickly_refused(
+    lambda: safe_load_pickle(_shared_lists(40, call=call), source="a.pkl"), UnsafePickleError, match
+  )
+
+
+def test_list_copies_are_charged():
+  # list(L) of a 20,000-item list L, 4,000 times over by memo: 640 MB of copies from 64 KB.
+  data = b"\x80\x02cbuiltins\nlist\nq\x01]q\x00(" + b"K\x01" * 20_000 + b"e0"
+  data += b"(" + b"h\x01h\x00\x85R" * 4000 + b"l."
+  assert len(data) < 70_000
+  _assert_quickly_refused(
+    lambda: safe_load_pickle(data, source="a.pkl"),
+    OversizeError,
+    r"^a\.pkl: a list of 20,000 needs 160,064 bytes, more than a pickle of",
+  )
+
+
+def test_every_opcode_is_charged_before_it_runs():
+  # 200 KB of EMPTY_LIST and MEMOIZE: 100,000 lists and memo entries, 17.6 MB charged; refused
+  # once the budget (8 MB + 32 bytes a byte of pickle) is spent, 82,000 lists in.
+  data = b"\x80\x04" + b"]\x94" * 100_000 + b"."
+  _assert_quickly_refused(
+    lambda: safe_load_pickle(data, source="a.pkl"), OversizeError, r"^a\.pkl: what it builds needs"
+  )
+
+
+def test_keys_memo_indices_and_extensions_are_restricted():
+  cases = {
+    # {(1, 2): 0}: tuples hash recursively (a deep one overflows the C stack)
+    b"\x80\x02}K\x01K\x02\x86K\x00s.": r"\(1, 2\) as a dict key",
+    b"\x80\x02}}K\x00s.": r"a dict of 0 items as a dict key",
+    b"\x80\x02\x8f(]\x90.": r"\[\] as a dict key or set item",
+    b"\x80\x02(]\x91.": r"\[\] as a dict key or set item",
+    b"\x80\x02}\x8a\x09" + bytes(8) + b"\x01K\x00s.": r"an int of 65 bits as a dict key",
+    b"\x80\x02\x82\x01.": r"an extension code",
+  }
+  for data, match in cases.items():
+    with pytest.raises(UnsafePickleError, match=match):
+      safe_load_pickle(data, source="k.pkl")
+  # Text memo indices: ints of any size, which can be made to collide in the memo dict.
+  for data in (b"(lp4294967296\n.", b"(lp-1\n.", b"(lp1\ng" + b"9" * 30 + b"\n."):
+    with pytest.raises(ValueError, match=r"k\.pkl: not a readable pickle: memo index"):
+      safe_load_pickle(data, source="k.pkl")
+  assert safe_load_pickle(b"(lp4294967295\ng4294967295\n.", source="k.pkl") == []
+
+
+def test_deep_keys_and_object_array_chains_are_refused_without_a_crash(tmp_path):
+  # A tuple 100,000 deep as a dict key (hashing it overflows the C stack); object arrays nested
+  # directly in each other (freeing a chain 100,000 deep does; the checked depth is far less). A
+  # subprocess keeps a regression from taking the session down.
+  deep_key = b"\x80\x02}" + b")" + b"\x85" * 100_000 + b"K\x00s."
+  (tmp_path / "key.pkl").write_bytes(deep_key)
+  chain = np.empty(1, dtype=object)
+  for _ in range(MAX_OBJECT_NESTING + 5):
+    outer = np.empty(1, dtype=object)
+    outer[0], chain = chain, outer
+  (tmp_path / "chain.pkl").write_bytes(pickle.dumps(chain, protocol=2))
+  ok = np.empty(1, dtype=object)
+  for _ in range(MAX_OBJECT_NESTING - 1):
+    outer = np.empty(1, dtype=object)
+    outer[0], ok = ok, outer
+  (tmp_path / "ok.pkl").write_bytes(pickle.dumps(ok, protocol=2))
+  script = (
+    "import sys\n"
+    "from frappe_jax._pickle import safe_load_pickle\n"
+    "for path in sys.argv[1:]:\n"
+    "  try:\n"
+    "    safe_load_pickle(open(path, 'rb').read(), source=path)\n"
+    "    print('loaded', flush=True)\n"
+    "  except ValueError as e:\n"
+    "    print('refused', type(e).__name__, e, flush=True)\n"
+  )
+  paths = [str(tmp_path / n) for n in ("key.pkl", "chain.pkl", "ok.pkl")]
+  run = subprocess.run([sys.executable, "-c", script, *paths], capture_output=True, text=True)
+  assert run.returncode == 0, (run.returncode, run.stdout, run.stderr)
+  lines = run.stdout.splitlines()
+  assert "a tuple of 1 items as a dict key" in lines[0], lines
+  assert f"object arrays nested {MAX_OBJECT_NESTING + 1} deep" in lines[1], lines
+  assert lines[2] == "loaded", lines
+
+
+def test_pickled_values_become_arrays_only_when_they_are_arrays(tmp_path):
+  # np.asarray of 40 levels of [x, x] would be 2**40 elements: the consumers refuse lists.
+  nested = _shared_lists(40, call=b"cbuiltins\nlist\n")
+  assert len(safe_load_pickle(nested, source="a.pkl")) == 2
+  assert plain_array(np.float32(2), "x").dtype == np.float32
+  with pytest.raises(ValueError, match=r"^x: holds a list of 2 items, expected an array"):
+    plain_array(safe_load_pickle(nested, source="a.pkl"), "x")
+  with pytest.raises(ValueError, match=r"^x: holds an array of Python objects"):
+    plain_array(np.array([None]), "x")
+  arrays = _smpl_arrays()
+  body = pickle.dumps({**arrays, "v_template": "NESTED"}, protocol=2)
+  body = body.replace(b"X\x06\x00\x00\x00NESTED", nested[2:-1])
+  path = _write(tmp_path / "SMPL_LISTS.pkl", body)
+  _assert_quickly_refused(
+    lambda: load_body_model(path), ValueError, r"SMPL_LISTS\.pkl: key 'v_template': holds a list"
+  )
+  with _fake_chumpy():
+    chumpy_list = pickle.dumps({"x": _FakeCh([1.0, 2.0])}, protocol=2)
+  with pytest.raises(ValueError, match=r"chumpy\.ch\.Ch object: holds \[1\.0, 2\.0\], expected an"):
+    np.asarray(safe_load_pickle(chumpy_list, source="c.pkl")["x"])
+
+
+# --------------------------------------------------------------------------- zero-size items
+
+
+def _npy(path, descr, shape, payload=b"\0" * 8):
+  with open(path, "wb") as f:
+    np.lib.format.write_array_header_1_0(
+      f, {"descr": descr, "fortran_order": False, "shape": shape}
+    )
+    f.write(payload)
+  return path
+
+
+@pytest.mark.parametrize("descr", ["|S0", "|V0", "<U0", [("a", "|S0")]])
+def test_zero_size_dtypes_are_refused(descr, tmp_path):
+  # '|S0' of shape (10**12,): 128 bytes that passed the size check (0 bytes of data) and ended
+  # in "Unable to allocate 931. GiB" at the first conversion.
+  path = _npy(tmp_path / "smpl.npy", descr, (10**12,), b"")
+  assert path.stat().st_size == 128
+  for read in (load_pickled_npy, load_npy):
+    _assert_quickly_refused(
+      lambda read=read: read(path), ValueError, r"smpl\.npy: not a readable .npy file: .*no size"
+    )
+  _write_zip(tmp_path / "p.npz", [("pressure.npy", 0, path.read_bytes(), 128)])
+  with NpzArchive(tmp_path / "p.npz") as archive:
+    _assert_quickly_refused(lambda: archive["pressure"], ValueError, r"p\.npz: .*have no size")
+  # A pickled array of them: numpy's own state for it holds 0 bytes of data.
+  state = _Reduce(_RECONSTRUCT, (np.ndarray, (0,), b"b"), (1, (10**12,), np.dtype("S0"), 0, b""))
+  with pytest.raises(ValueError, match=r"s\.pkl: .*zero-size dtype"):
+    safe_load_pickle(pickle.dumps(state, 2), source="s.pkl")
+
+
+def test_npy_header_larger_than_the_file_is_refused_before_allocating(tmp_path):
+  path = _npy(tmp_path / "keypoints.npy", "<f8", (10**6, 10**6))
+  message = (
+    r"keypoints\.npy: not a readable \.npy file: its header declares a float64 array of shape "
+    r"\(1000000, 1000000\) \(8,000,000,000,000 bytes\) but only 8 bytes follow it"
+  )
+  for read in (load_pickled_npy, load_npy):
+    _assert_quickly_refused(lambda read=read: read(path), BadFileError, message)
+  negative = _npy(tmp_path / "neg.npy", "<f8", (-1, 8))
+  with pytest.raises(ValueError, match=r"neg\.npy: .*declares shape \(-1, 8\)"):
+    load_npy(negative)
+  np.save(tmp_path / "objects.npy", np.array([{"a": 1}]), allow_pickle=True)
+  with pytest.raises(ValueError, match=r"objects\.npy: field 'boxes': it holds Python objects"):
+    load_npy(tmp_path / "objects.npy", field="boxes")
+  np.save(tmp_path / "ok.npy", np.arange(6.0).reshape(2, 3))
+  np.testing.assert_array_equal(load_npy(tmp_path / "ok.npy"), np.arange(6.0).reshape(2, 3))
+
+
+@pytest.mark.parametrize(
+  "shape", ["(" + "-" * 3000 + "1,)", "[" * 3000], ids=["deep-unary", "unclosed"]
+)
+def test_npy_headers_that_break_the_parser_name_the_file(shape, tmp_path):
+  # numpy parses a header with ast.literal_eval: RecursionError and tokenize's TokenError escape.
+  text = ("{'descr': '<f8', 'fortran_order': False, 'shape': " + shape + "}").encode()
+  path = _write(
+    tmp_path / "keypoints.npy", b"\x93NUMPY\x01\x00" + struct.pack("<H", len(text)) + text
+  )
+  for read in (load_pickled_npy, load_npy):
+    with pytest.raises(BadFileError, match=r"keypoints\.npy: not a readable \.npy file"):
+      read(path)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import _checks
 from .._files import atomic_write
-from .._pickle import BadFileError, NpzArchive, open_regular, safe_load_pickle
+from .._pickle import BadFileError, NpzArchive, open_regular, plain_array, safe_load_pickle
 from .model import BodyModel, make_body_model
 
 FORMAT_VERSION = 1
@@ -71,13 +71,20 @@ def _read_npz(source: str) -> dict:
 
 
 def _array(source: str, key: str, value) -> np.ndarray:
-  # chumpy and scipy.sparse stubs convert through __array__, which raises for derived chumpy nodes.
+  # Arrays, numbers and the chumpy and scipy.sparse stubs only (plain_array): np.asarray of a
+  # pickle's nested lists would expand the references they share. A derived chumpy node has no
+  # array, and a sparse matrix is densified within its file's budget.
+  where = f"{source}: key {key!r}"
   try:
-    return np.asarray(value)
+    return plain_array(value, where)
   except BadFileError as e:  # e.g. a sparse matrix too large to densify: keep its type
-    raise type(e)(f"{source}: key {key!r}: {str(e).removeprefix(f'{source}: ')}") from e
-  except Exception as e:
-    raise ValueError(f"{source}: key {key!r} cannot be read as an array ({e})") from e
+    raise type(e)(f"{where}: {str(e).removeprefix(f'{source}: ')}") from e
+  except ValueError as e:
+    if str(e).startswith(where):
+      raise
+    raise ValueError(f"{where} cannot be read as an array ({e})") from e
+  except Exception as e:  # a malformed stub state fails in numpy with another type
+    raise ValueError(f"{where} cannot be read as an array ({type(e).__name__}: {e})") from e
 
 
 def _build(data: dict, source: str, num_betas: int | None) -> BodyModel:
@@ -99,16 +106,18 @@ def _build(data: dict, source: str, num_betas: int | None) -> BodyModel:
     )
   own = {}
   if _VERSION_KEY in data:
-    try:
-      version = int(np.asarray(data[_VERSION_KEY]))
-    except (TypeError, ValueError):
-      raise ValueError(f"{source}: key {_VERSION_KEY!r} is not an integer") from None
+    version = _array(source, _VERSION_KEY, data[_VERSION_KEY])
+    if version.shape != () or not np.issubdtype(version.dtype, np.integer):
+      raise ValueError(f"{source}: key {_VERSION_KEY!r} is not an integer")
+    version = int(version)
     if not 1 <= version <= FORMAT_VERSION:
       raise ValueError(
         f"{source}: body-model format version {version}; this frappe_jax reads versions up to "
         f"{FORMAT_VERSION}"
       )
     own = {k: _array(source, k, data[k]) for k in _OWN_KEYS if k in data}
+    if "name" in own and not (own["name"].shape == () and own["name"].dtype.kind == "U"):
+      raise ValueError(f"{source}: key 'name' must be a string")
   return make_body_model(
     a["v_template"],
     shapedirs,

@@ -40,7 +40,7 @@ import warnings
 import numpy as np
 
 from .. import _checks, body, mat
-from .._pickle import NpzArchive, load_pickled_npy, load_pth, open_regular
+from .._pickle import NpzArchive, load_npy, load_pickled_npy, load_pth, open_regular, plain_array
 from ..render.camera import Camera, camera_from_json, default_camera
 
 __all__ = [
@@ -305,10 +305,8 @@ def _shape_error(source, field, shape, expected):
 
 
 def _read_npy(path: pathlib.Path, field: str) -> np.ndarray:
-  data = load_pickled_npy(path, field=field)
-  if not isinstance(data, np.ndarray):
-    raise ValueError(f"{path}: field {field!r}: expected an array, got a {type(data).__name__}")
-  return data
+  # Numbers only: an array of Python objects is refused before its pickle is read.
+  return load_npy(path, field=field)
 
 
 def _read_pressure(path: pathlib.Path, geometry) -> np.ndarray:
@@ -345,7 +343,11 @@ def _read_smpl(path: pathlib.Path) -> dict:
       f"(expected {', '.join(_SMPL_KEYS)})"
     )
   src = str(path)
-  a = {k: _numeric(src, k, data[k]).astype(np.float32) for k in _SMPL_KEYS}
+  # plain_array first: np.asarray of a pickle's nested lists would expand the references they share.
+  a = {
+    k: _numeric(src, k, plain_array(data[k], f"{src}: field {k!r}")).astype(np.float32)
+    for k in _SMPL_KEYS
+  }
   betas = _betas(src, a["betas"])
   body_pose, orient, transl = a["body_pose"], a["global_orient"], a["transl"]
   if body_pose.ndim == 3 and body_pose.shape[1:] == (23, 3):
@@ -665,7 +667,7 @@ def read_recording(path, *, geometry) -> Recording:
     data = load_pickled_npy(betas_file)
     if not isinstance(data, dict) or "betas" not in data:
       raise ValueError(f"{betas_file}: expected a pickled dict with key 'betas'")
-    betas = _betas(str(betas_file), data["betas"])
+    betas = _betas(str(betas_file), plain_array(data["betas"], f"{betas_file}: field 'betas'"))
   return Recording(
     path=seq,
     pressure=pressure,
