@@ -57,9 +57,11 @@ def read_log(log, *, allow_empty: bool = False) -> list[dict]:
   if isinstance(log, (str, os.PathLike)):
     source = pathlib.Path(log)
     try:
-      text = source.read_text()
+      text = source.read_text(encoding="utf-8")
     except OSError as e:
       raise ValueError(f"{source}: cannot read the training log ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+      raise ValueError(f"{source}: not a training log (not UTF-8 text: {e.reason})") from None
     lines = text.split("\n")  # the writer ends every record with "\n"; the last item is the rest
     for lineno, line in enumerate(lines, 1):
       if not line.strip():
@@ -75,6 +77,8 @@ def read_log(log, *, allow_empty: bool = False) -> list[dict]:
           )
           continue
         raise ValueError(f"{where}: not valid JSON ({e.msg})") from None
+      except RecursionError:  # the decoder recurses once per nesting level
+        raise ValueError(f"{where}: JSON nested too deeply to be read") from None
       records.append(check_record(rec, where))
   elif isinstance(log, Iterable) and not isinstance(log, (bytes, Mapping)):
     source = "log"

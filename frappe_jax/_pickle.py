@@ -57,6 +57,7 @@ imports neither JAX nor any other frappe_jax unit.
 """
 
 import io
+import json
 import math
 import os
 import pickle
@@ -83,7 +84,10 @@ __all__ = [
   "load_pickled_npy",
   "load_pth",
   "open_regular",
+  "parse_json",
   "pickle_limit",
+  "read_json",
+  "read_json_object",
   "plain_array",
   "safe_load_pickle",
   "zip_limit",
@@ -1238,6 +1242,44 @@ def load_pickled_npy(path, *, field: str | None = None) -> object:
       the file cannot hold, or whose dtype has items of size zero, included) or not a regular file.
   """
   return _load_npy(path, field, objects=True)
+
+
+def parse_json(text, where: str):
+  """``text`` (bytes as UTF-8, or str) parsed as JSON; errors name ``where``.
+
+  Raises:
+    BadFileError: not UTF-8, not JSON, or nested too deeply for the decoder (it recurses once
+      per level; Python's ``RecursionError`` would otherwise escape).
+  """
+  try:
+    return json.loads(text.decode("utf-8") if isinstance(text, bytes) else text)
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise BadFileError(f"{where}: not valid JSON ({e})") from None
+  except RecursionError:
+    raise BadFileError(f"{where}: JSON nested too deeply to be read") from None
+
+
+def read_json(path):
+  """A JSON file (a regular file, UTF-8) parsed (``parse_json``); errors name the file.
+
+  Raises:
+    FileNotFoundError: ``path`` does not exist.
+    BadFileError: not a regular file, or what ``parse_json`` refuses.
+  """
+  with open_regular(path) as f:
+    return parse_json(f.read(), os.fspath(path))
+
+
+def read_json_object(path) -> dict:
+  """``read_json`` of a file that must hold an object.
+
+  Raises:
+    BadFileError: what ``read_json`` refuses, or another JSON value than an object.
+  """
+  info = read_json(path)
+  if not isinstance(info, dict):
+    raise BadFileError(f"{os.fspath(path)}: expected a JSON object, got {type(info).__name__}")
+  return info
 
 
 def load_npy(path, *, field: str | None = None) -> np.ndarray:

@@ -28,10 +28,8 @@ training run failed (its parameters or too many of its steps were not finite); 1
 import argparse
 import contextlib
 import importlib.metadata
-import json
 import math
 import os
-import pathlib
 import re
 import signal
 import sys
@@ -42,9 +40,9 @@ from frappe_jax import _env
 _env.apply_speed_settings()
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from frappe_jax import _files, body, data, mat, models, train, vision  # noqa: E402
+from frappe_jax._pickle import load_npy, read_json  # noqa: E402
 from frappe_jax.apps import body_report, quickstart  # noqa: E402
 from frappe_jax.apps.body_report import WINDOW_BATCH  # noqa: E402
 from frappe_jax.apps.reproduce import TABLES as REPRODUCE_TABLES  # noqa: E402
@@ -332,10 +330,7 @@ def parse_betas(text):
   if text is None:
     return None
   if text.endswith((".npy", ".json")):
-    if text.endswith(".json"):
-      values = json.loads(pathlib.Path(text).read_text(encoding="utf-8"))
-    else:
-      values = np.load(text, allow_pickle=False)
+    values = read_json(text) if text.endswith(".json") else load_npy(text, field="betas")
   else:
     try:
       values = [float(v) for v in text.split(",")]

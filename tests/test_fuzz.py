@@ -22,9 +22,8 @@ where the reader documents it, ``camera_from_json``'s ``TypeError`` for JSON tha
 and a prepared dataset's ``FileNotFoundError`` for an array its index implies -- within
 ``SECONDS`` and ``TRACED`` bytes (tracemalloc's peak, numpy's buffers included); never another
 exception (``KeyError``, ``IndexError``, ``struct.error``, ``RecursionError``, ``MemoryError``, a
-``UnicodeDecodeError`` that does not name the file). Unedited files must load. The JSON readers
-of other units still let ``KNOWN_LEAKS`` escape: their tests count those, fail on anything else,
-and end as xfail naming where the leaks come from, until the readers are fixed (then they pass).
+``UnicodeDecodeError`` that does not name the file). Unedited files must load. ``KNOWN_LEAKS``
+lists what a reader being fixed may still let escape (counted, reported as xfail): none now.
 
 Cost: ``FRAPPE_FUZZ_EXAMPLES`` examples per reader, 25 by default, with hypothesis's seed fixed
 (``derandomize``) so that CI reruns the same examples: about a minute for the file on 2 cores.
@@ -82,9 +81,9 @@ EXAMPLES = int(os.environ.get("FRAPPE_FUZZ_EXAMPLES", "25"))
 SECONDS = 2.0  # of the thread's CPU time: a busy CI machine does not fail an example
 HUNG = 30.0  # of wall time: a read that blocks
 TRACED = 200 << 20
-# What JSON readers in other units let escape today (a UnicodeDecodeError naming no file, the
-# decoder's RecursionError): tolerated in their tests and reported as xfail until fixed there.
-KNOWN_LEAKS = (UnicodeDecodeError, RecursionError)
+# Exceptions of readers in other units tolerated (reported as xfail) while they are being fixed:
+# none now (every JSON reader goes through _pickle.read_json, which names the file).
+KNOWN_LEAKS = ()
 FUZZ = settings(
   max_examples=EXAMPLES,
   deadline=None,
@@ -910,11 +909,10 @@ def test_config_json(tmp_path):
 
   doc = json.loads(base_config("frappe", "published").to_json())
   write = (tmp_path / "config.json").write_bytes
-  # A "model.size" that is not a string reaches base_config, whose set lookup raises TypeError;
-  # an unknown key with a dot is refused by ml_collections, in words that name no file.
-  known = ((TypeError, "models/nets.py"), (ValueError, "train/config.py"))
+  # A "model.size" that is not a string, or an unknown key with a dot (which ml_collections
+  # refuses in words of its own), are refused naming the file like every other edit.
   read = lambda: stored_config(tmp_path)  # noqa: E731
-  _fuzz_json(doc, write, read, [str(tmp_path)], known=known)
+  _fuzz_json(doc, write, read, [str(tmp_path)])
 
 
 @pytest.mark.filterwarnings("ignore:.*shape coefficients; keeping the first:UserWarning")

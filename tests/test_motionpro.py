@@ -33,7 +33,7 @@ from frappe_jax.data import (
   read_sequence,
   split_subjects,
 )
-from frappe_jax.data.motionpro import read_json_object
+from frappe_jax._pickle import read_json_object
 from frappe_jax.render.camera import camera_to_json, default_camera, look_at
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"

@@ -22,6 +22,7 @@ import os
 import numpy as np
 
 from frappe_jax import _files, metrics, train
+from frappe_jax._pickle import read_json_object
 from frappe_jax.configs import reproduce as experiment
 from frappe_jax.data.pipeline import PreparedDataset
 
@@ -256,8 +257,7 @@ def _finished(run_dir, request) -> bool:
 
 
 def _load(path) -> dict:
-  with open(path) as f:
-    return json.load(f)
+  return read_json_object(path)
 
 
 def _train_row(row, size, seed, steps, run_dir, data):

@@ -42,6 +42,7 @@ import numpy as np
 
 from .. import _checks, mat
 from .._files import check_inside, fsync_dir, process_alive
+from .._pickle import read_json_object
 from ..body import (
   BODY_DENSITY,
   BodyModel,
@@ -59,7 +60,6 @@ from .motionpro import (
   SequencePath,
   find_sequences,
   layout_of,
-  read_json_object,
   read_sequence,
   split_subjects,
 )

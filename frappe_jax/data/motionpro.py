@@ -31,7 +31,6 @@ never in both sets.
 """
 
 import dataclasses
-import json
 import os
 import pathlib
 import re
@@ -40,7 +39,14 @@ import warnings
 import numpy as np
 
 from .. import _checks, body, mat
-from .._pickle import NpzArchive, load_npy, load_pickled_npy, load_pth, open_regular, plain_array
+from .._pickle import (
+  NpzArchive,
+  load_npy,
+  load_pickled_npy,
+  load_pth,
+  plain_array,
+  read_json_object,
+)
 from ..render.camera import Camera, camera_from_json, default_camera
 
 __all__ = [
@@ -427,21 +433,6 @@ def _read_frames(path: pathlib.Path) -> np.ndarray:
   if f.dtype != np.uint8 or f.ndim != 3:
     raise ValueError(f"{path}: field 'frames' must be (T, h, w) uint8, got {f.shape} {f.dtype}")
   return f
-
-
-def read_json_object(path: pathlib.Path) -> dict:
-  """A JSON file (a regular file, UTF-8) that must hold an object; errors name the file."""
-  with open_regular(path) as f:
-    raw = f.read()
-  try:
-    info = json.loads(raw.decode("utf-8"))
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise ValueError(f"{path}: not valid JSON ({e})") from e
-  except RecursionError:  # the decoder recurses once per nesting level
-    raise ValueError(f"{path}: JSON nested too deeply to be read") from None
-  if not isinstance(info, dict):
-    raise ValueError(f"{path}: expected a JSON object, got {type(info).__name__}")
-  return info
 
 
 def _read_subject(path: pathlib.Path) -> dict:

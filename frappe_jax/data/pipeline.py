@@ -27,13 +27,13 @@ batch (``WindowSource.read``, the pipelines) stacks windows along a leading ``B`
 import copy
 import dataclasses
 import functools
-import json
 import os
 
 import grain
 import jax
 import numpy as np
 
+from frappe_jax._pickle import NpzArchive, read_json
 from frappe_jax.mat import MatGeometry, get_geometry, validate_frames
 from frappe_jax.render.camera import default_camera
 
@@ -105,11 +105,7 @@ class PreparedDataset:
     index_path = os.path.join(self._path, "index.json")
     if not os.path.isfile(index_path):
       raise FileNotFoundError(f"prepared dataset {self._path!r}: no index.json")
-    try:
-      with open(index_path, encoding="utf-8") as f:
-        index = json.load(f)
-    except json.JSONDecodeError as e:
-      raise ValueError(f"{index_path}: not valid JSON ({e})") from None
+    index = read_json(index_path)
     self._index = index
     self._parse_index(index, index_path)
     self._arrays = {}
@@ -286,13 +282,14 @@ class PreparedDataset:
     file = os.path.join(self._path, "mean_pose.npz")
     if not os.path.isfile(file):
       raise FileNotFoundError(f"prepared dataset {self._path!r}: missing mean_pose.npz")
-    with np.load(file, allow_pickle=False) as npz:
+    with NpzArchive(file) as npz:  # np.load would allocate what a member's header claims
       out = {}
       for key, shape in (("pose6d", (NUM_JOINTS, 6)), ("transl", (3,))):
-        if key not in npz or npz[key].shape != shape or npz[key].dtype != np.float32:
-          got = f"{npz[key].dtype.name} {npz[key].shape}" if key in npz else "nothing"
+        value = npz[key] if key in npz.files else None
+        if value is None or value.shape != shape or value.dtype != np.float32:
+          got = "nothing" if value is None else f"{value.dtype.name} {value.shape}"
           raise ValueError(f"{file}: {key} must be float32 {shape}, got {got}")
-        out[key] = npz[key]
+        out[key] = value
     return out
 
 

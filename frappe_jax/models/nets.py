@@ -30,6 +30,7 @@ import ml_collections
 import numpy as np
 
 from frappe_jax import body
+from frappe_jax._pickle import NpzArchive
 from frappe_jax.render import encoder
 
 from .attention import ATTENTION_AXES, FCAM, FFN_ACTIVATIONS, LSAM, attend
@@ -92,7 +93,7 @@ def load_mean_pose(path):
   Returns:
     nested tuples ``(24, 6)`` (6D, interleaved) and ``(3,)`` (metres).
   """
-  with np.load(path) as f:
+  with NpzArchive(path) as f:  # np.load would allocate what a member's header claims
     missing = {"pose6d", "transl"} - set(f.files)
     if missing:
       raise ValueError(f"{path}: mean_pose.npz lacks {sorted(missing)} (has {sorted(f.files)})")

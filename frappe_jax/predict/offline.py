@@ -18,8 +18,8 @@ import jax
 import numpy as np
 
 from frappe_jax import _checks, _files, body, viz
+from frappe_jax._pickle import read_json_object
 from frappe_jax.data import find_sequences, read_recording
-from frappe_jax.data.motionpro import read_json_object
 from frappe_jax.data.pipeline import InMemoryDataset
 from frappe_jax.train import predict_split, runinfo
 from frappe_jax.train.logs import Progress

@@ -7,7 +7,6 @@ so its centre is ``(j + 0.5, i + 0.5)``, and ``K`` holds the focal lengths and p
 those coordinates.
 """
 
-import json
 import os
 
 import jax.numpy as jnp
@@ -15,6 +14,7 @@ import numpy as np
 from flax import struct
 
 from frappe_jax import _checks
+from frappe_jax._pickle import read_json
 
 # The default frontal camera (docs/conventions.md#cameras): at (0, -3.5, 1.0) looking along world
 # +y. The focal length, as a multiple of the image size, makes the vertical field of view 2.24 m at
@@ -209,11 +209,7 @@ def camera_from_json(data, source: str = "camera.json") -> Camera:
   """
   if isinstance(data, (str, os.PathLike)):
     source = os.fspath(data)
-    try:
-      with open(source) as f:
-        data = json.load(f)
-    except json.JSONDecodeError as e:
-      raise ValueError(f"{source}: not valid JSON ({e})") from e
+    data = read_json(source)
   if not isinstance(data, dict):
     raise TypeError(f"{source}: expected a JSON object, got {type(data).__name__}")
   rot = _field(data, "R", (3, 3), source)

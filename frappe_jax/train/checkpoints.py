@@ -32,6 +32,7 @@ from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers
 
 from frappe_jax import _files
+from frappe_jax._pickle import read_json_object
 from frappe_jax.models import CONSTANTS
 
 from .step import TrainState
@@ -217,8 +218,7 @@ class Checkpoints:
     """Why checkpoint ``step`` cannot be trusted (None: its files match its manifest)."""
     folder = self._folder(step)
     try:
-      with open(os.path.join(folder, MANIFEST), "rb") as f:
-        files = json.load(f)["files"]
+      files = read_json_object(os.path.join(folder, MANIFEST))["files"]
       entries = [(rel, int(e["size"]), str(e["sha256"])) for rel, e in files.items()]
     except FileNotFoundError:
       if not self._has_manifests():

@@ -6,7 +6,6 @@ import copy
 import difflib
 import importlib
 import importlib.util
-import json
 import math
 import numbers
 import os
@@ -15,6 +14,7 @@ import jax
 import ml_collections
 
 from frappe_jax import _checks, _files
+from frappe_jax._pickle import read_json
 
 from .step import compute_dtype
 
@@ -233,23 +233,23 @@ def stored_config(workdir) -> ml_collections.ConfigDict:
   path = os.path.join(workdir, "config.json")
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{workdir!r} holds no config.json: not a frappe-jax work directory")
-  with open(path, encoding="utf-8") as f:
-    try:
-      raw = json.load(f)
-    except json.JSONDecodeError as e:
-      raise ValueError(f"{path}: not valid JSON ({e})") from None
+  raw = read_json(path)
   if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
     raise ValueError(f"{path}: not a frappe-jax config (no 'model' section)")
   model = raw["model"]
+  kind, size = model.get("kind", "frappe"), model.get("size", "published")
+  for field, value in (("kind", kind), ("size", size)):
+    if not isinstance(value, str):
+      raise ValueError(f"{path}: field model.{field} must be a string, got {type(value).__name__}")
   try:
-    config = base_config(model.get("kind", "frappe"), model.get("size", "published"))
-  except ValueError as e:
-    raise ValueError(f"{path}: {e}") from None
-  loss = raw.get("loss")
-  if isinstance(loss, dict) and isinstance(loss.get("rho"), str):
-    # Runs written before loss.rho became a per-term section held one penalty for every term.
-    loss["rho"] = dict.fromkeys(config.loss.rho, loss["rho"])
-  _merge(config, raw, "", path)
+    config = base_config(kind, size)
+    loss = raw.get("loss")
+    if isinstance(loss, dict) and isinstance(loss.get("rho"), str):
+      # Runs written before loss.rho became a per-term section held one penalty for every term.
+      loss["rho"] = dict.fromkeys(config.loss.rho, loss["rho"])
+    _merge(config, raw, "", path)
+  except (TypeError, ValueError) as e:  # ml_collections' and the model config's own words
+    raise ValueError(str(e) if str(e).startswith(path) else f"{path}: {e}") from None
   return config
 
 

@@ -20,6 +20,7 @@ import os
 import jax
 
 from frappe_jax import _files, body, mat
+from frappe_jax._pickle import read_json
 
 RUN_FILE = "run.json"
 FORMAT = "frappe_run"
@@ -77,11 +78,7 @@ def load_run_info(workdir, *, required=False) -> dict | None:
         "trained with): train it with this version of frappe-jax"
       )
     return None
-  try:
-    with open(path, encoding="utf-8") as f:
-      info = json.load(f)
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise ValueError(f"{path}: not valid JSON ({e})") from None
+  info = read_json(path)
   if not isinstance(info, dict) or info.get("format") != FORMAT:
     raise ValueError(f"{path}: field 'format' must be {FORMAT!r}")
   version = info.get("version")
@@ -127,11 +124,7 @@ def edited_fields(info: dict, workdir) -> list[str] | None:
   if recorded is None:
     return None
   path = os.path.join(workdir, "config.json")
-  try:
-    with open(path, encoding="utf-8") as f:
-      on_disk = json.load(f)
-  except (OSError, ValueError) as e:
-    raise ValueError(f"{path}: cannot be read ({e})") from None
+  on_disk = read_json(path)
   a, b = _flat(recorded), _flat(on_disk)
   return sorted(k for k in a.keys() | b.keys() if a.get(k, _MISSING) != b.get(k, _MISSING))
 

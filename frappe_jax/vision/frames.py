@@ -13,6 +13,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from frappe_jax._pickle import load_npy
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # The release's bbox.npy rows: [frame, x1, y1, x2, y2, score, 0.99, 0] (its gen_bbox.py).
 RELEASE_BOX_COLUMNS = 8
@@ -110,10 +112,7 @@ def read_boxes(path) -> np.ndarray:
       ``fill_missing_boxes`` refuses.
   """
   source = os.fspath(path)
-  try:
-    boxes = np.load(source, allow_pickle=False)
-  except (ValueError, EOFError) as e:
-    raise ValueError(f"{source}: not a numeric .npy file of boxes ({e})") from e
+  boxes = load_npy(source, field="boxes")
   if not (np.issubdtype(boxes.dtype, np.floating) or np.issubdtype(boxes.dtype, np.integer)):
     raise ValueError(f"{source}: field 'boxes' has dtype {boxes.dtype}, expected numbers")
   if boxes.ndim == 2 and boxes.shape[1] == RELEASE_BOX_COLUMNS:

@@ -52,6 +52,7 @@ import numpy as np
 
 from frappe_jax import _checks, body, mat
 from frappe_jax._files import atomic_write_bytes, fsync_dir
+from frappe_jax._pickle import read_json_object
 from frappe_jax.data.motionpro import CONTACT_JOINTS, SYNTHETIC_INCOMPLETE
 from frappe_jax.render import camera as camera_lib
 from frappe_jax.render import encode, encoder_params, rasterize
@@ -497,8 +498,8 @@ def _listing(target: pathlib.Path) -> tuple[set, set] | None:
     if path.is_symlink() or not path.is_file():
       continue  # the generator writes no links: a link there is not its file
     try:
-      written = json.loads(path.read_bytes()).get("written")
-    except (OSError, ValueError, AttributeError):  # unreadable, not JSON, not an object
+      written = read_json_object(path).get("written")
+    except (OSError, ValueError):  # unreadable, not JSON, not an object
       continue
     if not isinstance(written, dict):
       continue
