@@ -21,7 +21,13 @@ import numpy as np
 import pytest
 
 from frappe_jax import mat
-from frappe_jax._pickle import NpzArchive, UnsafePickleError, load_pickled_npy, load_pth
+from frappe_jax._pickle import (
+  NpzArchive,
+  UnsafePickleError,
+  load_pickled_npy,
+  load_pth,
+  read_json_object,
+)
 from frappe_jax.body import joints_only, load_body_model
 from frappe_jax.data import (
   CONTACT_JOINTS,
@@ -33,7 +39,6 @@ from frappe_jax.data import (
   read_sequence,
   split_subjects,
 )
-from frappe_jax._pickle import read_json_object
 from frappe_jax.render.camera import camera_to_json, default_camera, look_at
 
 DATA = pathlib.Path(__file__).resolve().parent / "data"
