@@ -278,7 +278,7 @@ def test_read_boxes_formats_and_errors(tmp_path):
   with pytest.raises(ValueError, match=r"bad\.npy: field 'boxes' has shape \(3, 5\)"):
     vision.read_boxes(tmp_path / "bad.npy")
   np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-  with pytest.raises(ValueError, match=r"obj\.npy: not a numeric \.npy"):
+  with pytest.raises(ValueError, match=r"obj\.npy: field 'boxes': it holds Python objects"):
     vision.read_boxes(tmp_path / "obj.npy")
 
 
