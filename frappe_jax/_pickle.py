@@ -224,6 +224,11 @@ def _describe(value) -> str:
   return f"a {name}"
 
 
+def _arguments(args: tuple) -> str:
+  """What a refused call was given, by type alone (never the values: see ``_describe``)."""
+  return f"a {type(args[0]).__name__}" if len(args) == 1 else f"{len(args)} arguments"
+
+
 def _is_small_number(value) -> bool:
   return type(value) in (bool, float) or (type(value) is int and value.bit_length() <= 64)
 
@@ -811,8 +816,7 @@ class _RestrictedUnpickler(pickle._Unpickler):
       return ()
     if len(args) == 1 and type(args[0]) in _SEQUENCES:
       return args[0]
-    what = f"a {type(args[0]).__name__}" if len(args) == 1 else f"{len(args)} arguments"
-    self._refuse(f"{kind.__name__}() of {what} (builtins get plain values)")
+    self._refuse(f"{kind.__name__}() of {_arguments(args)} (builtins get plain values)")
 
   def _sequence(self, kind):
     def make(*args):
@@ -848,8 +852,7 @@ class _RestrictedUnpickler(pickle._Unpickler):
       return ""
     if len(args) == 1 and type(args[0]) is str:
       return args[0]
-    what = f"a {type(args[0]).__name__}" if len(args) == 1 else f"{len(args)} arguments"
-    self._refuse(f"str() of {what} (only a str is rebuilt as a str)")
+    self._refuse(f"str() of {_arguments(args)} (only a str is rebuilt as a str)")
 
   def _bytes(self, kind):
     def make(*args):
