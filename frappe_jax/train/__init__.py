@@ -12,7 +12,8 @@ the order a run uses them:
   manifests, exact resume).
 - ``report``: baselines B1-B3, metric tables, ``compare``, ``evaluate_workdir`` (``frappe-jax eval``).
 - ``logs``: ``log.jsonl`` + TensorBoard, the progress bar.
-- ``loop``: ``train`` -> ``TrainResult`` (the work-directory layout is in its docstring).
+- ``loop``: ``train`` -> ``TrainResult`` (the work-directory layout is in its docstring);
+  ``train_seeds``: the seeds of one config in one compiled program.
 - ``compiles``: what compiling cost the process (programs, seconds, persistent-cache hits).
 
 Everything runs unchanged on one CPU, on every device of one host (data parallel: the batch is
@@ -30,7 +31,7 @@ from .config import (
   validate_config,
 )
 from .logs import RunLog
-from .loop import TrainingFailed, TrainingInterrupted, TrainResult, train
+from .loop import TrainingFailed, TrainingInterrupted, TrainResult, train, train_seeds
 from .report import (
   BASELINE_LABELS,
   baseline_predictions,
@@ -96,6 +97,7 @@ __all__ = [
   "stored_config",
   "targets",
   "train",
+  "train_seeds",
   "validate_config",
   "variables_of",
 ]

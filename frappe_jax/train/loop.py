@@ -22,8 +22,11 @@ import signal
 import sys
 import threading
 import time
+from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from frappe_jax import _checks, _files
 from frappe_jax.data import pipeline
@@ -35,7 +38,16 @@ from .logs import RECORD_KEYS, Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
 from .runinfo import RUN_FILE, edited_fields, load_run_info, run_info, save_run_info
-from .step import TrainState, plateau_update, replicated, shard_batch, tree_finite
+from .step import (
+  TrainState,
+  make_train_step,
+  plateau_update,
+  replicated,
+  shard_batch,
+  stack_seeds,
+  tree_finite,
+  unstack_seeds,
+)
 
 # Every step of this long a stretch skipped: the parameters (unchanged by skipped steps) fail on
 # every batch, so the run cannot recover.
@@ -50,19 +62,21 @@ class TrainingInterrupted(Exception):
   """SIGINT or SIGTERM stopped the run after a checkpoint of its current step.
 
   Attributes:
-    signum: the signal's number; step: the step saved; workdir: the run's directory.
+    signum: the signal's number; step: the step saved; workdir: the run's directory (of seeds
+    trained together, the folder above theirs); seeds: how many were trained together.
   """
 
-  def __init__(self, signum: int, step: int, workdir: str):
+  def __init__(self, signum: int, step: int, workdir: str, seeds: int = 1):
     name = signal.Signals(signum).name
+    together = f" --seeds {seeds}" if seeds > 1 else ""
     super().__init__(
       f"{name}: stopped at step {step}, checkpoint saved; continue with "
-      f"frappe-jax train --workdir {workdir} --resume"
+      f"frappe-jax train --workdir {workdir}{together} --resume"
     )
-    self.signum, self.step, self.workdir = signum, step, workdir
+    self.signum, self.step, self.workdir, self.seeds = signum, step, workdir, seeds
 
   def __reduce__(self):  # rebuilt from its fields when it crosses a process boundary
-    return type(self), (self.signum, self.step, self.workdir)
+    return type(self), (self.signum, self.step, self.workdir, self.seeds)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,32 +136,165 @@ def train(
     TrainingInterrupted: SIGINT or SIGTERM, after the checkpoint.
     DirectoryBusy: another process trains in ``workdir``.
   """
-  t0 = time.perf_counter()
-  validate_config(config)
-  initialize_distributed(config)
-  workdir = os.path.abspath(workdir)
-  os.makedirs(workdir, exist_ok=True)
-  with workdir_lock(workdir):
-    run = build_run(config, workdir, data=data, out=out)
-    with open_checkpoints(run, out) as checkpoints:
-      state, iterator = _start(run, checkpoints, resume, out)
-      state, last_eval = _loop(run, checkpoints, iterator, state, progress, stop_after)
-      best = checkpoints.best_step()
-  result = TrainResult(
-    workdir=workdir,
-    steps=int(state.step),
-    best_step=best,
-    final=last_eval,
-    seconds=time.perf_counter() - t0,
-    params=param_counts(state.params)["total"],
-    nonfinite=int(state.nonfinite),
-  )
-  if not bool(tree_finite(state.params)):
-    raise TrainingFailed(
-      f"training failed: the parameters are not finite after step {result.steps} "
-      f"({workdir}); lower optim.learning_rate or set optim.clip_norm"
+  return _train_together([config], [workdir], data, resume, out, progress, stop_after)[0]
+
+
+def train_seeds(
+  configs, workdirs, *, data=None, resume: bool = False, out=print, progress=True, stop_after=None
+) -> list[TrainResult]:
+  """Train the seeds of one config together: one process, ONE compiled train step.
+
+  The K states (parameters, BatchNorm statistics, optimizer and plateau states) are stacked
+  along a leading seed axis and stepped by ``make_train_step(..., seeds=True)`` (the train step
+  vmapped); each seed draws its own batches (its own iterator, ``data.seed``) and dropout masks
+  (``train.seed``). Each seed has its own work directory, written as ``train`` writes it, so
+  each is restorable, evaluable and resumable alone; its losses and parameters are those it
+  gets trained alone, to float32 rounding (the vmapped convolutions sum in another order).
+
+  Args:
+    configs: K configs that differ in ``train.seed`` and ``data.seed`` only.
+    workdirs: their K work directories.
+    data, resume, out, progress, stop_after: as for ``train``, for every seed; resumed seeds
+      must all be at the same step.
+
+  Returns:
+    the K seeds' ``TrainResult``s, in order.
+
+  Raises:
+    ValueError: the configs differ elsewhere, or resumed seeds stand at different steps.
+    TrainingFailed: one seed failed (as ``train`` says); the others stop with it.
+    TrainingInterrupted: SIGINT or SIGTERM, after a checkpoint of every seed.
+  """
+  if not configs or len(configs) != len(workdirs):
+    raise ValueError(
+      f"train_seeds needs one work directory per config, got {len(configs)} configs and "
+      f"{len(workdirs)} work directories"
     )
-  return result
+  _check_seeds_only(configs)
+  return _train_together(configs, workdirs, data, resume, out, progress, stop_after)
+
+
+SEED_FIELDS = ("train.seed", "data.seed")
+
+
+def _check_seeds_only(configs) -> None:
+  def flat(config):
+    return {k: v for k, v in _flat(json.loads(config.to_json())).items() if k not in SEED_FIELDS}
+
+  first = flat(configs[0])
+  for i, config in enumerate(configs[1:], 1):
+    other = flat(config)
+    differ = sorted(k for k in first.keys() | other.keys() if first.get(k) != other.get(k))
+    if differ:
+      raise ValueError(
+        f"seeds trained together differ in {', '.join(SEED_FIELDS)} only; config {i} also "
+        f"differs from config 0 in {_checks.first_few(differ, 8)}"
+      )
+
+
+def _flat(node, prefix="") -> dict:
+  if not isinstance(node, dict):
+    return {prefix[:-1]: node}
+  return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
+
+
+@dataclasses.dataclass
+class _Member:
+  """One run of those trained together: its run, checkpoints, data iterator, log, health."""
+
+  run: Run
+  checkpoints: Checkpoints
+  iterator: Any
+  log: RunLog | None = None
+  health: "_Health | None" = None
+  last_eval: dict | None = None
+
+
+class _Together:
+  """The runs trained together and how their states travel: one run's state as it is, several
+  stacked along a leading seed axis (``step.stack_seeds``) for the vmapped train step."""
+
+  def __init__(self, members: list[_Member]):
+    self.members = members
+    self.stacked = len(members) > 1
+    run = members[0].run
+    self.run = run
+    if self.stacked:
+      loss = run.config.loss.to_dict()
+      self.train_step = make_train_step(
+        run.model, run.optimizer, loss, run.mesh, run.config.train.precision, seeds=True
+      )
+    else:
+      self.train_step = run.train_step
+    keys = [jax.random.fold_in(jax.random.key(m.run.config.train.seed), 1) for m in members]
+    self.dropout = jnp.stack(keys) if self.stacked else keys[0]
+
+  def batch(self) -> dict:
+    """The next batch of every run (stacked along the seed axis), sharded for the step."""
+    batches = [next(m.iterator) for m in self.members]
+    if not self.stacked:
+      return shard_batch(batches[0], self.run.mesh, self.run.batch_keys)
+    keys = [k for k in self.run.batch_keys if k in batches[0]]
+    stacked = {k: np.stack([b[k] for b in batches]) for k in keys}
+    return shard_batch(stacked, self.run.mesh, keys, seeds=True)
+
+  def split(self, tree) -> list:
+    """The runs' own parts of a state or of device-fetched metrics."""
+    if not self.stacked:
+      return [tree]
+    if isinstance(tree, TrainState):
+      return unstack_seeds(tree, len(self.members))
+    return [jax.tree.map(lambda x, k=k: x[k], tree) for k in range(len(self.members))]
+
+  def join(self, states: list) -> TrainState:
+    return stack_seeds(states) if self.stacked else states[0]
+
+
+def _train_together(configs, workdirs, data, resume, out, progress, stop_after):
+  t0 = time.perf_counter()
+  for config in configs:
+    validate_config(config)
+  initialize_distributed(configs[0])
+  workdirs = [os.path.abspath(w) for w in workdirs]
+  with contextlib.ExitStack() as stack:
+    for workdir in workdirs:
+      os.makedirs(workdir, exist_ok=True)
+      stack.enter_context(workdir_lock(workdir))
+    members, states = [], []
+    for config, workdir in zip(configs, workdirs):
+      run = build_run(config, workdir, data=data, out=out)
+      checkpoints = stack.enter_context(open_checkpoints(run, out))
+      state, iterator = _start(run, checkpoints, resume, out)
+      members.append(_Member(run, checkpoints, iterator))
+      states.append(state)
+    steps = [int(s.step) for s in states]
+    if len(set(steps)) > 1:
+      at = ", ".join(f"{w} at step {s}" for w, s in zip(workdirs, steps))
+      raise ValueError(
+        f"seeds trained together must stand at the same step: {at}; resume them apart "
+        "(frappe-jax train --workdir W --resume)"
+      )
+    together = _Together(members)
+    state = _loop(together, together.join(states), progress, stop_after)
+    results = []
+    for member, own in zip(members, together.split(state)):
+      results.append(
+        TrainResult(
+          workdir=member.run.workdir,
+          steps=int(own.step),
+          best_step=member.checkpoints.best_step(),
+          final=member.last_eval,
+          seconds=time.perf_counter() - t0,
+          params=param_counts(own.params)["total"],
+          nonfinite=int(own.nonfinite),
+        )
+      )
+      if not bool(tree_finite(own.params)):
+        raise TrainingFailed(
+          f"training failed: the parameters are not finite after step {int(own.step)} "
+          f"({member.run.workdir}); lower optim.learning_rate or set optim.clip_norm"
+        )
+  return results
 
 
 def workdir_lock(workdir):
@@ -188,57 +335,74 @@ def _start(run: Run, checkpoints: Checkpoints, resume: bool, out):
   return state, iterator
 
 
-def _loop(run: Run, checkpoints: Checkpoints, iterator, state: TrainState, progress, stop_after):
-  """Steps from ``state.step`` to ``num_steps`` (or ``stop_after``): log, evaluate, checkpoint."""
+def _loop(together: _Together, state: TrainState, progress, stop_after) -> TrainState:
+  """Steps from the state's step to ``num_steps`` (or ``stop_after``): log, evaluate, checkpoint
+  every run of ``together`` (its ``last_eval``: the last evaluation's record, or None)."""
+  members, run = together.members, together.run
   tr = run.config.train
-  start = int(state.step)
-  log = RunLog(run.workdir, start)
-  dropout = jax.random.fold_in(jax.random.key(tr.seed), 1)
-  bar = (
-    Progress(tr.num_steps, label=run.config.model.kind, lines=progress == "lines")
-    if progress
-    else None
-  )
-  health = _Health(tr, start, int(state.nonfinite))
-  last_eval = None
+  start = int(np.ravel(jax.device_get(state.step))[0])
+  for member, skipped in zip(members, np.ravel(jax.device_get(state.nonfinite))):
+    member.log = RunLog(member.run.workdir, start)
+    member.health = _Health(tr, start, int(skipped))
+  label = run.config.model.kind + (f" x{len(members)} seeds" if together.stacked else "")
+  bar = Progress(tr.num_steps, label=label, lines=progress == "lines") if progress else None
   epoch = _epoch_steps(run)
   end = tr.num_steps if stop_after is None else min(tr.num_steps, stop_after)
   tick, tick_step = time.perf_counter(), start
   try:
     with _signals_stop() as stop:
       for step in range(start + 1, end + 1):
-        batch = shard_batch(next(iterator), run.mesh, run.batch_keys)
-        state, m = run.train_step(state, batch, dropout, run.body_model)
+        state, m = together.train_step(state, together.batch(), together.dropout, run.body_model)
         if step % tr.log_every == 0 or step == end:
-          m = jax.device_get(m)
           now = time.perf_counter()
           rate = (step - tick_step) / max(now - tick, 1e-9)
           tick, tick_step = now, step
-          rec = {k: v for k, v in m.items() if k != "finite"}
-          skipped = int(state.nonfinite)
-          log.write("train", step, {**rec, "nonfinite": skipped, "steps_per_s": rate})
+          skipped = np.ravel(jax.device_get(state.nonfinite))
+          losses = []
+          for member, own, k in zip(members, together.split(jax.device_get(m)), skipped):
+            rec = {key: v for key, v in own.items() if key != "finite"}
+            member.log.write("train", step, {**rec, "nonfinite": int(k), "steps_per_s": rate})
+            losses.append(f"{float(own['loss']):.4f}")
           if bar:
-            bar.update(step, f"loss {float(m['loss']):.4f}")
-          health.check(step, skipped, run.workdir)
+            bar.update(step, f"loss {' '.join(losses)}")
+          for member, k in zip(members, skipped):
+            member.health.check(step, int(k), member.run.workdir)
         evaluated = step % tr.eval_every == 0 or step == tr.num_steps
-        if evaluated:
-          last_eval, state = _evaluate(run, state, log, step)
-        if epoch and step % epoch == 0:
-          state = _epoch_plateau(run, state, last_eval["val/loss"] if evaluated else None)
-        if evaluated:
-          checkpoints.save(step, state, iterator, metrics=_eval_values(last_eval))
-        elif step % tr.checkpoint_every == 0 or step == end or stop:
-          # Between evaluations (on schedule, at stop_after, or interrupted): keep the work,
-          # evaluate nothing (an extra evaluation would move the plateau rule off the
-          # uninterrupted schedule).
-          checkpoints.save(step, state, iterator)
+        plateau = epoch and step % epoch == 0
+        saved = step % tr.checkpoint_every == 0 or step == end or stop
+        if evaluated or plateau or saved:
+          owns = together.split(state)
+          for i, member in enumerate(members):
+            owns[i] = _checkpoint_step(member, owns[i], step, evaluated, plateau, saved)
+          state = together.join(owns)
         if stop and step < end:
-          raise TrainingInterrupted(stop[0], step, run.workdir)
+          workdirs = [m.run.workdir for m in members]
+          where = os.path.commonpath(workdirs) if together.stacked else workdirs[0]
+          raise TrainingInterrupted(stop[0], step, where, len(members))
   finally:
     if bar:
       bar.close()
-    log.close()
-  return state, last_eval
+    for member in members:
+      if member.log is not None:
+        member.log.close()
+  return state
+
+
+def _checkpoint_step(member: _Member, state, step, evaluated, plateau, saved) -> TrainState:
+  """One run's work at a step that evaluates, feeds the epoch's plateau rule or checkpoints."""
+  run = member.run
+  if evaluated:
+    member.last_eval, state = _evaluate(run, state, member.log, step)
+  if plateau:
+    state = _epoch_plateau(run, state, member.last_eval["val/loss"] if evaluated else None)
+  if evaluated:
+    member.checkpoints.save(step, state, member.iterator, metrics=_eval_values(member.last_eval))
+  elif saved:
+    # Between evaluations (on schedule, at stop_after, or interrupted): keep the work,
+    # evaluate nothing (an extra evaluation would move the plateau rule off the
+    # uninterrupted schedule).
+    member.checkpoints.save(step, state, member.iterator)
+  return state
 
 
 class _Health:

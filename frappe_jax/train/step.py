@@ -292,22 +292,28 @@ def replicated(mesh):
   return NamedSharding(mesh, PartitionSpec())
 
 
-def shard_batch(batch: Mapping, mesh, keys=None) -> dict:
+def _batch_spec(seeds: bool) -> PartitionSpec:
+  """A batch's partition: along ``B``, the leading axis, or the second behind a seed axis."""
+  return PartitionSpec(None, DATA_AXIS) if seeds else PartitionSpec(DATA_AXIS)
+
+
+def shard_batch(batch: Mapping, mesh, keys=None, seeds: bool = False) -> dict:
   """This process's part of a global batch -> global arrays sharded along ``B`` over ``mesh``.
 
   Args:
-    batch: NumPy arrays with leading axis ``B / process_count`` (this process's windows).
+    batch: NumPy arrays with leading axis ``B / process_count`` (this process's windows), or
+      with ``seeds``, ``(K, B / process_count, ...)``: one batch per seed trained together.
     mesh: from ``data_mesh``; ``B`` must divide by its size.
     keys: the fields to keep, where present (default: all).
   """
-  sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+  sharding = NamedSharding(mesh, _batch_spec(seeds))
   keys = list(batch) if keys is None else [k for k in keys if k in batch]
   out = {}
   for k in keys:
     x = np.asarray(batch[k])
-    if (x.shape[0] * jax.process_count()) % mesh.size:
+    if (x.shape[int(seeds)] * jax.process_count()) % mesh.size:
       raise ValueError(
-        f"the global batch ({x.shape[0] * jax.process_count()} windows) must divide"
+        f"the global batch ({x.shape[int(seeds)] * jax.process_count()} windows) must divide"
         f" by the number of devices ({mesh.size})"
       )
     out[k] = jax.make_array_from_process_local_data(sharding, x)
@@ -339,7 +345,9 @@ def step_keys(model) -> tuple[str, ...]:
   return ("pressure",) + image + LOSS_FIELDS
 
 
-def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precision="float32"):
+def make_train_step(
+  model, optimizer: Optimizer, loss_config, mesh=None, precision="float32", seeds: bool = False
+):
   """``train_step(state, batch, rng, body_model) -> (state, metrics)``, jitted, state donated.
 
   ``rng`` is the run's dropout key: each step folds in ``state.step``, so a resumed run draws
@@ -359,14 +367,18 @@ def make_train_step(model, optimizer: Optimizer, loss_config, mesh=None, precisi
   With ``mesh``, the batch is sharded along ``B`` and everything else replicated.
   ``precision`` (``train.precision``): the layers' compute dtype (``loss_fn``); parameters,
   gradients, optimizer state and the loss stay float32.
+
+  ``seeds``: the step of several seeds trained together (``loop.train_seeds``), one program for
+  all: ``state``, ``batch`` (``(K, B, ...)``), ``rng`` (``(K,)`` keys) and every metric carry a
+  leading seed axis, ``body_model`` is shared; each seed's state evolves as it would alone.
   """
   compute_dtype(precision)
   options = loss_options_key(loss_config)
-  return _train_step(model.at_fallback_start(), optimizer.frozen, options, mesh, precision)
+  return _train_step(model.at_fallback_start(), optimizer.frozen, options, mesh, precision, seeds)
 
 
 @functools.lru_cache(maxsize=STEPS_KEPT)
-def _train_step(model, frozen, options, mesh, precision):
+def _train_step(model, frozen, options, mesh, precision, seeds=False):
   options = json.loads(options)
 
   def train_step(state, batch, rng, body_model):
@@ -423,15 +435,30 @@ def _train_step(model, frozen, options, mesh, precision):
     }
     return state, out
 
+  if seeds:
+    train_step = jax.vmap(train_step, in_axes=(0, 0, 0, None))
   if mesh is None:
     return jax.jit(train_step, donate_argnums=(0,))
-  repl, data = replicated(mesh), NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+  repl, data = replicated(mesh), NamedSharding(mesh, _batch_spec(seeds))
   return jax.jit(
     train_step,
     donate_argnums=(0,),
     in_shardings=(repl, data, repl, repl),
     out_shardings=(repl, repl),
   )
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def unstack_seeds(tree, count: int) -> list:
+  """The ``count`` states (any pytree) stacked along a leading seed axis, apart; one program."""
+  return [jax.tree.map(lambda x, k=k: x[k], tree) for k in range(count)]
+
+
+@jax.jit
+def stack_seeds(trees: list):
+  """Pytrees of one structure stacked along a new leading seed axis (``make_train_step``'s
+  ``seeds``); one program."""
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 @jax.jit
@@ -453,9 +480,15 @@ def init_variables(model, example_batch, seed: int) -> dict:
   """
   one = {k: np.asarray(v)[:1] for k, v in batch_inputs(model, example_batch).items()}
   params_key, dropout_key = jax.random.split(jax.random.key(seed))
-  init = jax.jit(model.at_fallback_start().init)
+  init = _jitted_init(model.at_fallback_start())
   variables = model_variables(init({"params": params_key, "dropout": dropout_key}, **one))
   return {**variables, CONSTANTS: jax.tree.map(jnp.asarray, model.constants())}
+
+
+@functools.lru_cache(maxsize=STEPS_KEPT)
+def _jitted_init(model):
+  # One jitted init per model: a new jit wrapper per call would trace and compile it again.
+  return jax.jit(model.init)
 
 
 def create_state(variables, optimizer: Optimizer, mesh=None, loss_weights=None) -> TrainState:
@@ -467,8 +500,18 @@ def create_state(variables, optimizer: Optimizer, mesh=None, loss_weights=None) 
   built by one jitted program: eagerly, every leaf's zeros and copy was a compile of its own.
   """
 
-  def build(variables, hyper):
-    variables = jax.tree.map(jnp.copy, variables)
+  hyper = hyperparameters(optimizer, loss_weights)
+  # The plateau rule's state holds no parameter-shaped leaf (its scale, best value, counts), so
+  # it is built outside: the builder stays one program per structure, whatever its numbers.
+  plateau = jax.device_get(optimizer.plateau.init(variables["params"]))
+  return _state_builder(optimizer.frozen, mesh)(variables, hyper, plateau)
+
+
+@functools.lru_cache(maxsize=STEPS_KEPT)
+def _state_builder(frozen, mesh):
+  # One jitted builder per structure: a new jit wrapper per call would trace and compile again.
+  def build(variables, hyper, plateau):
+    variables, plateau = jax.tree.map(jnp.copy, (variables, plateau))
     params = variables["params"]
     return TrainState(
       step=jnp.zeros((), jnp.int32),
@@ -476,15 +519,14 @@ def create_state(variables, optimizer: Optimizer, mesh=None, loss_weights=None) 
       batch_stats=variables["batch_stats"],
       constants=variables[CONSTANTS],
       hyper=hyper,
-      opt_state=update_rule(hyper, hyper["learning_rate"], optimizer.frozen).init(params),
-      plateau=optimizer.plateau.init(params),
+      opt_state=update_rule(hyper, hyper["learning_rate"], frozen).init(params),
+      plateau=plateau,
       nonfinite=jnp.zeros((), jnp.int32),
     )
 
-  hyper = hyperparameters(optimizer, loss_weights)
   if mesh is None:
-    return jax.jit(build)(variables, hyper)
-  return jax.jit(build, out_shardings=replicated(mesh))(variables, hyper)
+    return jax.jit(build)
+  return jax.jit(build, out_shardings=replicated(mesh))
 
 
 def plateau_update(state: TrainState, optimizer: Optimizer, value) -> TrainState:
