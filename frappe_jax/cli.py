@@ -83,10 +83,14 @@ def _prepared(path, workdir, config) -> str:
 
 
 def cmd_train(args):
+  if args.seeds < 1:
+    raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+  together = args.seeds > 1
   if args.config is None:
     if not args.resume:
       raise ValueError("train needs --config NAME_OR_PATH (or --resume in an existing --workdir)")
-    config = train.stored_config(args.workdir)
+    first = train.stored_seeds(args.workdir, args.seeds)[0] if together else args.workdir
+    config = train.stored_config(first)
   else:
     config = train.load_config(args.config)
   config = train.apply_overrides(config, args.set)
@@ -95,14 +99,21 @@ def cmd_train(args):
   train.initialize_distributed(config)
   with workdir_lock(args.workdir):  # from before a raw root is prepared into it
     data = _prepared(args.data, args.workdir, config)
-    result = train.train(config, args.workdir, data=data, resume=args.resume)
-  final = result.final or {}
-  shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
-  print(
-    f"trained {result.steps} steps in {result.seconds:.1f} s -> {result.workdir}"
-    f" (best step {result.best_step})"
-  )
-  print("  " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+    if together:
+      configs = train.seed_configs(config, args.seeds)
+      results = train.train_seeds(
+        configs, train.seed_workdirs(args.workdir, configs), data=data, resume=args.resume
+      )
+    else:
+      results = [train.train(config, args.workdir, data=data, resume=args.resume)]
+  for result in results:
+    final = result.final or {}
+    shown = {k: v for k, v in final.items() if k.startswith("val/") and v is not None}
+    print(
+      f"trained {result.steps} steps in {result.seconds:.1f} s -> {result.workdir}"
+      f" (best step {result.best_step})"
+    )
+    print("  " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
 
 
 def cmd_eval(args):
@@ -455,7 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
   )
   p.add_argument("--seeds", type=int, default=3, help="seeds per row (0 .. SEEDS-1)")
   p.add_argument(
-    "--jobs", type=int, default=2, help="runs trained at once, one process each (1 on a GPU)"
+    "--jobs",
+    type=int,
+    default=2,
+    help="rows trained at once, one process each, its seeds together (1 on a GPU)",
   )
   p.set_defaults(fn=cmd_reproduce)
   p = sub.add_parser("train", help="train a config in a work directory")
@@ -484,6 +498,13 @@ def build_parser() -> argparse.ArgumentParser:
     metavar="KEY=VALUE",
     help="override a config field, e.g. --set train.num_steps=1000 (repeatable; default: no "
     "overrides)",
+  )
+  p.add_argument(
+    "--seeds",
+    type=int,
+    default=1,
+    help="train K seeds together in one compiled program (train.seed and data.seed raised by "
+    "0 .. K-1), each in --workdir/s<train.seed>, an ordinary run (default: 1, in --workdir)",
   )
   p.set_defaults(fn=cmd_train)
   p = sub.add_parser("eval", help="evaluate a trained work directory and the baselines B1-B3")

@@ -1,6 +1,6 @@
-"""``reproduce``: the pressure table end to end at smoke size (one row x 2 seeds of 4 steps, in
-spawned processes), an interrupted run resumed, finished runs reused, the claim rule on hand
-numbers, bad arguments refused."""
+"""``reproduce``: the pressure table end to end at smoke size (one row x 3 seeds of 4 steps, in a
+spawned process: the two fresh seeds trained together, the interrupted one resumed), finished
+runs reused, the claim rule on hand numbers, bad arguments refused."""
 
 import json
 import math
@@ -29,12 +29,17 @@ def test_reproduce_resumes_an_interrupted_run_and_reuses_finished_ones(tiny_data
   train.train(config, runs / "pressure_only-s0", data=prepared, progress=False, stop_after=2)
 
   lines = []
-  result = reproduce.reproduce("pressure", raw, workdir, size="smoke", seeds=2, out=lines.append)
-  assert result["trained"] == ["pressure_only-s0", "pressure_only-s1"]
+  result = reproduce.reproduce("pressure", raw, workdir, size="smoke", seeds=3, out=lines.append)
+  assert result["trained"] == [f"pressure_only-s{s}" for s in (0, 1, 2)]
   assert result["prepared"] == prepared and result["synthetic"] is True
-  stored = [json.loads((runs / f"pressure_only-s{s}" / "result.json").read_text()) for s in (0, 1)]
-  assert [r["resumed_from"] for r in stored] == [2, None]
-  assert [r["train"]["steps"] for r in stored] == [4, 4]
+  stored = [
+    json.loads((runs / f"pressure_only-s{s}" / "result.json").read_text()) for s in range(3)
+  ]
+  assert [r["resumed_from"] for r in stored] == [2, None, None]
+  assert [r["train"]["steps"] for r in stored] == [4, 4, 4]
+  # Seeds 1 and 2 trained together: one group, so the same wall time; seed 0 apart, before.
+  seconds = [r["train"]["seconds"] for r in stored]
+  assert seconds[1] == seconds[2] != seconds[0]
 
   rows = result["rows"]
   assert list(rows) == ["pressure-only", *(train.BASELINE_LABELS[b] for b in ("B1", "B2", "B3"))]
@@ -64,12 +69,12 @@ def test_reproduce_resumes_an_interrupted_run_and_reuses_finished_ones(tiny_data
   # A second call trains nothing: every result file stays as it was.
   results = sorted(runs.glob("*/result.json"))
   mtimes = [p.stat().st_mtime_ns for p in results]
-  again = reproduce.reproduce("pressure", raw, workdir, size="smoke", seeds=2, out=lines.append)
+  again = reproduce.reproduce("pressure", raw, workdir, size="smoke", seeds=3, out=lines.append)
   assert again["trained"] == [] and again["rows"] == rows
   assert [p.stat().st_mtime_ns for p in results] == mtimes
   # Other settings in the same workdir would mix runs of two budgets.
   with pytest.raises(ValueError, match="trained with"):
-    reproduce.reproduce("pressure", raw, workdir, size="smoke", steps=5, seeds=2, out=_quiet)
+    reproduce.reproduce("pressure", raw, workdir, size="smoke", steps=5, seeds=3, out=_quiet)
 
 
 def _rows(a, sa, b, sb):

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from frappe_jax import train
+from frappe_jax import cli, train
 from frappe_jax._log import read_log
 from frappe_jax.train import checkpoints
 from frappe_jax.train.step import stack_seeds, unstack_seeds
@@ -171,3 +171,32 @@ def test_configs_that_differ_beyond_their_seeds_are_refused(tiny_dataset, tmp_pa
   with pytest.raises(ValueError, match="one work directory per config"):
     train.train_seeds([_seed(0)], [tmp_path / "a", tmp_path / "b"], data=tiny_dataset.path)
   assert not (tmp_path / "a").exists()
+
+
+def test_train_seeds_on_the_command_line(tiny_dataset, tmp_path, capsys):
+  def frappe_jax(*args):
+    code = cli.main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+  work = tmp_path / "w"
+  steps = ["--set", "train.num_steps=2", "--set", "train.eval_every=2"]
+  args = ["train", "--workdir", work, "--data", tiny_dataset.path, "--seeds", "2"]
+  code, out, err = frappe_jax(*args, "--config", "smoke", "--set", "train.seed=4", *steps)
+  assert code == 0, err
+  assert sorted(p.name for p in work.iterdir() if p.name.startswith("s")) == ["s4", "s5"]
+  assert "trained 2 steps in" in out and f"-> {work / 's4'}" in out and f"-> {work / 's5'}" in out
+  for seed in (4, 5):
+    stored = train.stored_config(work / f"s{seed}")
+    assert stored.train.seed == seed and stored.data.seed == seed - 4
+  # Resumed together from the stored configs (no --config), or each alone.
+  code, out, err = frappe_jax(*args, "--resume", "--set", "train.num_steps=3")
+  assert code == 0 and "resumed" in out and out.count("trained 3 steps") == 2, err
+  code, out, err = frappe_jax(
+    "train", "--workdir", work / "s5", "--resume", "--set", "train.num_steps=4"
+  )
+  assert code == 0 and "trained 4 steps" in out and "s4" not in out, err
+  code, _, err = frappe_jax(*args[:-1], "3", "--resume")
+  assert code == 2 and "holds 2 seed runs (s<seed>/config.json), not --seeds 3: s4, s5" in err
+  code, _, err = frappe_jax(*args[:-1], "0", "--config", "smoke")
+  assert code == 2 and "--seeds must be >= 1, got 0" in err

@@ -1,7 +1,8 @@
 """``frappe-jax reproduce TABLE``: the paper's tables with seeds, beside the published numbers.
 
 Every row of ``TABLES[table]`` is trained once per seed on the same data with the same budget
-(``configs/reproduce.py``), in ``<workdir>/runs/<row>-s<seed>``; a row's run is the same in every
+(``configs/reproduce.py``), in ``<workdir>/runs/<row>-s<seed>``; a row's seeds are trained
+together, in one process by one compiled program (``train.train_seeds``). A row's run is the same in every
 table (the ablation's full model is the fusion table's FRAPPE), so a second table reuses it. A
 run is finished once its ``result.json`` (the final model's report and its untrained twin's, B2,
 on the validation participants) is written, atomically, at its end: finished runs are skipped,
@@ -185,7 +186,7 @@ def reproduce(
     size: ``configs/reproduce.SIZES`` (``smoke``, ``small``, ``published``).
     steps: training steps per run (None: the size's).
     seeds: seeds 0 .. seeds - 1 per row.
-    jobs: runs trained at once, each in its own process.
+    jobs: rows trained at once, each in its own process (its seeds together).
 
   Returns:
     the ``<table>.json`` content plus ``"markdown"`` and ``"trained"`` (the runs this call
@@ -209,16 +210,20 @@ def reproduce(
   body_model = train.load_body("builtin")
   prepared = train.prepare_if_raw(data, workdir, body_model=body_model, out=out)
   request = {"size": size, "steps": next(iter(configs.values()))[2].train.num_steps}
-  todo = {}
+  todo, rows = [], {}
   for name, (row, seed, config) in configs.items():
     run_dir = os.path.join(workdir, "runs", name)
     if _finished(run_dir, _run_request(size, config, row, seed)):
       out(f"{name}: finished earlier, reused")
     else:
-      todo[name] = (row, size, seed, steps, run_dir, prepared)
+      todo.append(name)
+      rows.setdefault(row, (row, size, [], steps, workdir, prepared))[2].append(seed)
   if todo:
-    out(f"training {len(todo)} run(s), {jobs} at a time: {', '.join(todo)}")
-    in_processes(todo, _train_row, parallel=jobs)
+    out(
+      f"training {len(todo)} run(s), the seeds of a row together, {jobs} row(s) at a time: "
+      f"{', '.join(todo)}"
+    )
+    in_processes(rows, _train_row, parallel=jobs)
   dataset = PreparedDataset(prepared)
   fixed, _ = train.baseline_reports(dataset, body_model, ("B1", "B3"))
   results = {name: _load(os.path.join(workdir, "runs", name, RESULT)) for name in configs}
@@ -260,28 +265,46 @@ def _load(path) -> dict:
   return read_json_object(path)
 
 
-def _train_row(row, size, seed, steps, run_dir, data):
-  """One run (in its own process): train or resume, evaluate the final state and B2, write
-  ``result.json`` last."""
-  config = experiment.row_config(row, size, seed, steps)
-  os.makedirs(run_dir, exist_ok=True)
-  with train.Checkpoints(run_dir, config.train.best_metric) as checkpoints:
-    resumed_from = checkpoints.latest_step()
-  summary = train.train(
-    config, run_dir, data=data, resume=resumed_from is not None, progress="lines"
-  )
-  run = train.build_run(train.stored_config(run_dir), run_dir)
-  variables, _ = train.restore_variables(run, "latest")
-  reports, _ = train.compare(run, {LABELS[row]: variables}, baselines=("B2",))
-  result = {
-    "request": _run_request(size, config, row, seed),
-    "resumed_from": resumed_from,
-    "train": dataclasses.asdict(summary),
-    "model": reports[LABELS[row]].as_dict(),
-    "B2": reports[B2].as_dict(),
-  }
-  _files.atomic_write_bytes(os.path.join(run_dir, RESULT), json.dumps(result, indent=2).encode())
-  return summary.steps
+def _train_row(row, size, seeds, steps, workdir, data):
+  """The unfinished seeds of one row (in its own process): trained or resumed together
+  (``train.train_seeds``: one compiled program; seeds resumed from different steps in one group
+  per step), then each final state and its untrained twin (B2) evaluated, ``result.json``
+  written last in each run's folder."""
+  configs = {seed: experiment.row_config(row, size, seed, steps) for seed in seeds}
+  dirs = {seed: os.path.join(workdir, "runs", run_name(row, seed)) for seed in seeds}
+  resumed_from = {}
+  for seed in seeds:
+    os.makedirs(dirs[seed], exist_ok=True)
+    with train.Checkpoints(dirs[seed], configs[seed].train.best_metric) as checkpoints:
+      resumed_from[seed] = checkpoints.latest_step()
+  groups = {}
+  for seed in seeds:
+    groups.setdefault(resumed_from[seed], []).append(seed)
+  summaries = {}
+  for group in groups.values():
+    results = train.train_seeds(
+      [configs[s] for s in group],
+      [dirs[s] for s in group],
+      data=data,
+      resume=True,
+      progress="lines",
+    )
+    summaries.update(zip(group, results))
+  for seed in seeds:
+    run = train.build_run(train.stored_config(dirs[seed]), dirs[seed])
+    variables, _ = train.restore_variables(run, "latest")
+    reports, _ = train.compare(run, {LABELS[row]: variables}, baselines=("B2",))
+    result = {
+      "request": _run_request(size, configs[seed], row, seed),
+      "resumed_from": resumed_from[seed],
+      "train": dataclasses.asdict(summaries[seed]),
+      "model": reports[LABELS[row]].as_dict(),
+      "B2": reports[B2].as_dict(),
+    }
+    _files.atomic_write_bytes(
+      os.path.join(dirs[seed], RESULT), json.dumps(result, indent=2).encode()
+    )
+  return sorted(summaries)
 
 
 def _value(report: dict, table: str, column: str) -> float:

@@ -31,7 +31,16 @@ from .config import (
   validate_config,
 )
 from .logs import RunLog
-from .loop import TrainingFailed, TrainingInterrupted, TrainResult, train, train_seeds
+from .loop import (
+  TrainingFailed,
+  TrainingInterrupted,
+  TrainResult,
+  seed_configs,
+  seed_workdirs,
+  stored_seeds,
+  train,
+  train_seeds,
+)
 from .report import (
   BASELINE_LABELS,
   baseline_predictions,
@@ -92,9 +101,12 @@ __all__ = [
   "report_of",
   "restore_variables",
   "save_config",
+  "seed_configs",
+  "seed_workdirs",
   "sequence_arrays",
   "shard_batch",
   "stored_config",
+  "stored_seeds",
   "targets",
   "train",
   "train_seeds",

@@ -18,6 +18,8 @@ from frappe_jax._pickle import read_json
 
 from .step import compute_dtype
 
+CONFIG = "config.json"  # a work directory's resolved config
+
 
 def load_config(name_or_path: str) -> ml_collections.ConfigDict:
   """A config from ``frappe_jax.configs`` by name, or from a ``.py`` file with ``get_config()``.
@@ -217,9 +219,7 @@ def resolve_config(config, data_path=None) -> ml_collections.ConfigDict:
 def save_config(config, workdir) -> None:
   """Write ``config`` to ``<workdir>/config.json`` (atomically; process 0 of a multi-host run)."""
   if jax.process_index() == 0:
-    _files.atomic_write_bytes(
-      os.path.join(workdir, "config.json"), config.to_json(indent=2).encode()
-    )
+    _files.atomic_write_bytes(os.path.join(workdir, CONFIG), config.to_json(indent=2).encode())
 
 
 def stored_config(workdir) -> ml_collections.ConfigDict:
@@ -230,7 +230,7 @@ def stored_config(workdir) -> ml_collections.ConfigDict:
   """
   from frappe_jax.configs._base import base_config
 
-  path = os.path.join(workdir, "config.json")
+  path = os.path.join(workdir, CONFIG)
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{workdir!r} holds no config.json: not a frappe-jax work directory")
   raw = read_json(path)

@@ -15,9 +15,11 @@ A run's work directory::
 """
 
 import contextlib
+import copy
 import dataclasses
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -33,7 +35,7 @@ from frappe_jax.data import pipeline
 from frappe_jax.models import param_counts
 
 from .checkpoints import Checkpoints, abstract_state, open_checkpoints, variables_of
-from .config import save_config, stored_config, validate_config
+from .config import CONFIG, save_config, stored_config, validate_config
 from .logs import RECORD_KEYS, Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
@@ -175,6 +177,46 @@ def train_seeds(
 
 
 SEED_FIELDS = ("train.seed", "data.seed")
+SEED_FOLDER = re.compile(r"s(\d+)")
+
+
+def seed_configs(config, count: int) -> list:
+  """``count`` copies of ``config``, the k-th with ``train.seed`` and ``data.seed`` raised by k
+  (its own initialisation, dropout masks and window order), for ``train_seeds``."""
+  if count < 1:
+    raise ValueError(f"--seeds must be >= 1, got {count}")
+  out = []
+  for k in range(count):
+    seeded = copy.deepcopy(config)
+    seeded.train.seed += k
+    seeded.data.seed += k
+    out.append(seeded)
+  return out
+
+
+def seed_workdirs(workdir, configs) -> list[str]:
+  """The work directory of each of ``configs`` below ``workdir``: ``<workdir>/s<train.seed>``."""
+  return [os.path.join(workdir, f"s{c.train.seed}") for c in configs]
+
+
+def stored_seeds(workdir, count: int) -> list[str]:
+  """The ``count`` seed folders of a ``train --seeds`` run below ``workdir`` (``s<seed>``
+  holding a ``config.json``), by seed.
+
+  Raises:
+    ValueError: ``workdir`` holds another number of them.
+  """
+  found = sorted(
+    (int(m[1]), os.path.join(workdir, name))
+    for name in (os.listdir(workdir) if os.path.isdir(workdir) else ())
+    if (m := SEED_FOLDER.fullmatch(name)) and os.path.isfile(os.path.join(workdir, name, CONFIG))
+  )
+  if len(found) != count:
+    raise ValueError(
+      f"{workdir} holds {len(found)} seed runs (s<seed>/{CONFIG}), not --seeds {count}"
+      + (f": {', '.join(os.path.basename(p) for _, p in found)}" if found else "")
+    )
+  return [path for _, path in found]
 
 
 def _check_seeds_only(configs) -> None:
@@ -276,7 +318,7 @@ def _train_together(configs, workdirs, data, resume, out, progress, stop_after):
       )
     together = _Together(members)
     state = _loop(together, together.join(states), progress, stop_after)
-    results = []
+    results, seconds = [], time.perf_counter() - t0
     for member, own in zip(members, together.split(state)):
       results.append(
         TrainResult(
@@ -284,7 +326,7 @@ def _train_together(configs, workdirs, data, resume, out, progress, stop_after):
           steps=int(own.step),
           best_step=member.checkpoints.best_step(),
           final=member.last_eval,
-          seconds=time.perf_counter() - t0,
+          seconds=seconds,
           params=param_counts(own.params)["total"],
           nonfinite=int(own.nonfinite),
         )
