@@ -1,12 +1,19 @@
 """Test-session settings: the speed settings (docs/design.md#speed-settings) before JAX is imported,
 shared fixtures."""
 
+import os
+import subprocess
+import sys
+
 from frappe_jax import _env
 
 _env.apply_speed_settings()
 
 import jax  # noqa: E402  (after the settings, on purpose)
 import pytest  # noqa: E402
+
+# The tests that read the smoke quickstart (``smoke_quickstart``) share a worker, so it runs once.
+QUICKSTART_GROUP = "quickstart_smoke"
 
 
 @pytest.fixture(scope="session")
@@ -60,3 +67,22 @@ def config_diff():
     return out
 
   return diff
+
+
+@pytest.fixture(scope="session")
+def smoke_quickstart(tmp_path_factory):
+  """``frappe-jax quickstart --size smoke`` as a user runs it (a process of its own), once per
+  worker: ``(workdir, completed process)``. tests/test_cli.py checks what it printed and wrote;
+  notebook 03 reads the finished workdir (``FRAPPE_NB_QUICKSTART``). Tests that use it carry
+  ``pytest.mark.xdist_group(QUICKSTART_GROUP)``."""
+  root = tmp_path_factory.mktemp("quickstart")
+  workdir = root / "qs"
+  proc = subprocess.run(
+    [sys.executable, "-m", "frappe_jax.cli", "quickstart", "--size", "smoke", "--workdir", workdir],
+    capture_output=True,
+    text=True,
+    cwd=root,
+    env=dict(os.environ),
+    timeout=1200,
+  )
+  return workdir, proc

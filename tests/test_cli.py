@@ -1,4 +1,7 @@
-"""The frappe-jax command line, end to end in a subprocess (as a user runs it)."""
+"""The frappe-jax command line, end to end as a user runs it: through ``cli.main`` in this process
+(the same parser, commands and exit codes as ``python -m frappe_jax.cli``), and in a subprocess
+where a fresh interpreter is the point (the persistent compilation cache serving a second
+process, a kill, the configs package from another directory)."""
 
 import json
 import os
@@ -8,42 +11,65 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import QUICKSTART_GROUP
 
-from frappe_jax import body
+from frappe_jax import body, cli
 
 
-def _run(*args, cwd):
-  env = dict(os.environ)
+def _process(*args, cwd):
   return subprocess.run(
     [sys.executable, "-m", "frappe_jax.cli", *args],
     capture_output=True,
     text=True,
     cwd=cwd,
-    env=env,
+    env=dict(os.environ),
     timeout=600,
   )
 
 
-def test_body_report_small_batch(tmp_path):
-  r = _run("body", "--batch", "4", "--runs", "1", cwd=tmp_path)
+class Result:
+  def __init__(self, returncode, stdout, stderr):
+    self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+@pytest.fixture
+def run(capfd, monkeypatch, tmp_path):
+  """``run(*args)``: ``frappe-jax ARGS`` through ``cli.main`` in ``tmp_path`` -> its exit code and
+  what it printed (file descriptors: child processes' output included)."""
+  monkeypatch.chdir(tmp_path)
+
+  def frappe_jax(*args):
+    capfd.readouterr()
+    try:
+      code = cli.main([str(a) for a in args])
+    except SystemExit as e:  # argparse's usage errors
+      code = e.code
+    out, err = capfd.readouterr()
+    return Result(code, out, err)
+
+  return frappe_jax
+
+
+def test_body_report_small_batch(run):
+  r = run("body", "--batch", "4", "--runs", "1")
   assert r.returncode == 0, r.stderr
   assert "builtin-v1" in r.stdout and "centre of mass" in r.stdout and "frames/s" in r.stdout
   assert "70.2 kg" in r.stdout  # 69.5 L of body at 1010 kg/m^3
 
 
-def test_convert_smpl_round_trip_and_errors(tmp_path, builtin_model):
+def test_convert_smpl_round_trip_and_errors(run, tmp_path, builtin_model):
   src = tmp_path / "model.npz"
   body.save_body_model(builtin_model, src)
   out = tmp_path / "converted.npz"
-  r = _run("convert-smpl", str(src), str(out), cwd=tmp_path)
+  r = run("convert-smpl", str(src), str(out))
   assert r.returncode == 0, r.stderr
   back = body.load_body_model(out)
   np.testing.assert_array_equal(np.asarray(back.v_template), np.asarray(builtin_model.v_template))
   bad = tmp_path / "notes.txt"
   bad.write_text("not a model")
-  r = _run("convert-smpl", str(bad), str(out), cwd=tmp_path)
+  r = run("convert-smpl", str(bad), str(out))
   assert r.returncode == 2 and str(bad) in r.stderr and "Traceback" not in r.stderr
-  r = _run("body", "--batch", "0", cwd=tmp_path)
+  r = run("body", "--batch", "0")
   assert r.returncode == 2 and "--batch" in r.stderr
 
 
@@ -70,9 +96,9 @@ def test_configs_package_resolves_from_any_directory(tmp_path):
   assert r.returncode == 0 and r.stdout.strip() == "frappe_jax.configs", r.stderr
 
 
-def test_synth_then_prepare_end_to_end(tmp_path):
+def test_synth_then_prepare_end_to_end(run, tmp_path):
   raw, prepared = tmp_path / "raw", tmp_path / "prepared"
-  r = _run(
+  r = run(
     "synth",
     "--out",
     str(raw),
@@ -86,13 +112,12 @@ def test_synth_then_prepare_end_to_end(tmp_path):
     "40x30@0.05",
     "--no-frames",
     "--no-features",
-    cwd=tmp_path,
   )
   assert r.returncode == 0, r.stderr
   assert "SYNTHETIC" in r.stdout
   meta = json.loads((raw / "frappe_synthetic.json").read_text())
   assert meta["body_model"]["name"] == "builtin-v1"
-  r = _run("prepare", "--data", str(raw), "--out", str(prepared), cwd=tmp_path)
+  r = run("prepare", "--data", str(raw), "--out", str(prepared))
   assert r.returncode == 0, r.stderr
   assert "prepared 60 frames in 4 sequences (SYNTHETIC)" in r.stdout
   index = json.loads((prepared / "index.json").read_text())
@@ -101,15 +126,15 @@ def test_synth_then_prepare_end_to_end(tmp_path):
   assert "layout subject/date/motion: the generator's" in r.stdout
   # The release's contact files: kept where they exist, written where they do not.
   (raw / "S01" / "synth" / "jump" / "contact.npy").unlink()
-  r = _run("label-contacts", str(raw), cwd=tmp_path)
+  r = run("label-contacts", str(raw))
   assert r.returncode == 0, r.stderr
   assert "wrote 1 contact.npy files" in r.stdout and "kept 3 (--force" in r.stdout
   labels = np.load(raw / "S01" / "synth" / "jump" / "contact.npy")
   assert labels.shape == (15, 10) and labels.dtype == np.float64
-  r = _run("check-geometry", str(raw), "--geometry", "40x30@0.05", cwd=tmp_path)
+  r = run("check-geometry", str(raw), "--geometry", "40x30@0.05")
   assert r.returncode == 0, r.stderr
   assert "median (mm)" in r.stdout and "best fit: custom_40x30_0.05m" in r.stdout
-  r = _run(
+  r = run(
     "prepare",
     "--data",
     str(raw),
@@ -119,19 +144,18 @@ def test_synth_then_prepare_end_to_end(tmp_path):
     "date/subject/motion",
     "--repair",
     "drop-last",
-    cwd=tmp_path,
   )
   assert r.returncode == 0 and "layout date/subject/motion: as configured" in r.stdout, r.stderr
-  r = _run("prepare", "--data", str(raw), "--out", str(prepared), "--layout", "x", cwd=tmp_path)
+  r = run("prepare", "--data", str(raw), "--out", str(prepared), "--layout", "x")
   assert r.returncode == 2 and "invalid choice: 'x'" in r.stderr
-  r = _run("synth", "--out", str(raw), "--geometry", "40by30", cwd=tmp_path)
+  r = run("synth", "--out", str(raw), "--geometry", "40by30")
   assert r.returncode == 2 and "ROWSxCOLS@CELL" in r.stderr
 
 
-def _tiny_raw(tmp_path, motions):
+def _tiny_raw(run, tmp_path, motions):
   """A SYNTHETIC raw dataset: 6 subjects of 0.5 s on a 16 x 12 mat, features but no frames."""
   raw = tmp_path / "raw"
-  r = _run(
+  r = run(
     "synth",
     "--out",
     str(raw),
@@ -144,16 +168,15 @@ def _tiny_raw(tmp_path, motions):
     "--geometry",
     "16x12@0.125",
     "--no-frames",
-    cwd=tmp_path,
   )
   assert r.returncode == 0, r.stderr
   return raw
 
 
-def test_train_resume_eval_at_smoke_size(tmp_path):
-  raw, work = _tiny_raw(tmp_path, "stand,walk"), tmp_path / "run"
+def test_train_resume_eval_at_smoke_size(run, tmp_path):
+  raw, work = _tiny_raw(run, tmp_path, "stand,walk"), tmp_path / "run"
   # A raw dataset root is prepared into the workdir on first use.
-  r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
+  r = run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw))
   assert r.returncode == 0, r.stderr
   assert "trained 6 steps" in r.stdout and "val/mpjpe" in r.stdout
   assert (work / "prepared" / "index.json").is_file() and (work / "config.json").is_file()
@@ -162,16 +185,19 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   assert re.search(
     r"^\[compiled \d+ programs in [\d.]+ s of [\d.]+ s \(\+[\d.]+ s tracing", r.stdout, re.M
   )
-  r = _run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw), cwd=tmp_path)
+  r = run("train", "--config", "smoke", "--workdir", str(work), "--data", str(raw))
   assert r.returncode == 2 and "--resume" in r.stderr and "Traceback" not in r.stderr
-  r = _run("train", "--workdir", str(work), "--resume", "--set", "train.num_steps=9", cwd=tmp_path)
+  # A second process: the persistent compilation cache the first one filled serves it.
+  r = _process(
+    "train", "--workdir", str(work), "--resume", "--set", "train.num_steps=9", cwd=tmp_path
+  )
   assert r.returncode == 0, r.stderr
   assert "resumed" in r.stdout and "trained 9 steps" in r.stdout
   served = re.search(r"the persistent cache \(.*\) served (\d+) of (\d+)\]", r.stdout)
   assert served and 0 < int(served[1]) <= int(served[2]), r.stdout  # the first run filled it
   records = [json.loads(line) for line in (work / "log.jsonl").read_text().splitlines()]
   assert [r_["step"] for r_ in records if r_["kind"] == "train"] == list(range(1, 10))
-  r = _run("eval", "--workdir", str(work), "--checkpoint", "latest", cwd=tmp_path)
+  r = run("eval", "--workdir", str(work), "--checkpoint", "latest")
   assert r.returncode == 0, r.stderr
   for row in ("frappe (small, step 9)", "B1 mean pose", "B2 untrained", "B3 mean pose at CoP"):
     assert row in r.stdout, row
@@ -181,13 +207,13 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
   pngs = sorted(p.name for p in (work / "eval").glob("*.png"))
   # training.png, then 4 figures for each of the 2 validation sequences (S06's stand and walk)
   assert len(pngs) == 1 + 4 * 2 and "training.png" in pngs, pngs
-  r = _run("eval", "--workdir", str(work), "--checkpoint", "4", cwd=tmp_path)
+  r = run("eval", "--workdir", str(work), "--checkpoint", "4")
   assert (
     r.returncode == 2 and "step 4" in r.stderr
   )  # checkpoints are kept at evaluations (3, 6, 9) only
   # The trained run on the raw recordings, without their ground truth being read.
   out = tmp_path / "pred"
-  r = _run(
+  r = run(
     "predict",
     "--workdir",
     str(work),
@@ -198,24 +224,20 @@ def test_train_resume_eval_at_smoke_size(tmp_path):
     "--checkpoint",
     "latest",
     "--render",
-    cwd=tmp_path,
   )
   assert r.returncode == 0, r.stderr
   assert "predicted 2 sequences" in r.stdout and "(step 9)" in r.stdout
   assert sorted(p.name for p in (out / "synth" / "walk").iterdir()) == ["pred.gif", "pred_smpl.npz"]
   assert "walk [" in r.stderr  # a progress bar per sequence
-  r = _run(
-    "predict", "--workdir", str(tmp_path), "--data", str(raw), "--out", str(out), cwd=tmp_path
-  )
+  r = run("predict", "--workdir", str(tmp_path), "--data", str(raw), "--out", str(out))
   assert r.returncode == 2 and "config.json" in r.stderr and "Traceback" not in r.stderr
-  r = _run("train", "--config", "nope", "--workdir", str(tmp_path / "x"), cwd=tmp_path)
+  r = run("train", "--config", "nope", "--workdir", str(tmp_path / "x"))
   assert r.returncode == 2 and "unknown config" in r.stderr
 
 
-@pytest.mark.xdist_group("quickstart_smoke")  # with notebook 03 (tests/test_notebooks.py)
-def test_quickstart_at_smoke_size(tmp_path):
-  work = tmp_path / "qs"
-  r = _run("quickstart", "--size", "smoke", "--workdir", str(work), cwd=tmp_path)
+@pytest.mark.xdist_group(QUICKSTART_GROUP)  # with notebook 03 (tests/test_notebooks.py)
+def test_quickstart_at_smoke_size(run, tmp_path, smoke_quickstart):
+  work, r = smoke_quickstart
   assert r.returncode == 0, r.stderr
   out = r.stdout
   assert "SYNTHETIC" in out and "40 x 30 cells of 5 cm" in out
@@ -237,16 +259,16 @@ def test_quickstart_at_smoke_size(tmp_path):
   # A non-empty directory that is no earlier quickstart is refused.
   (tmp_path / "mine").mkdir()
   (tmp_path / "mine" / "keep.txt").write_text("x")
-  r = _run("quickstart", "--size", "smoke", "--workdir", str(tmp_path / "mine"), cwd=tmp_path)
+  r = run("quickstart", "--size", "smoke", "--workdir", str(tmp_path / "mine"))
   assert r.returncode == 2 and "not empty" in r.stderr
 
 
-def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(tmp_path):
+def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(run, tmp_path):
   """SIGKILL while checkpoints are being written (one per step), then ``--resume``."""
   import signal
   import time
 
-  raw, work = _tiny_raw(tmp_path, "stand"), tmp_path / "run"
+  raw, work = _tiny_raw(run, tmp_path, "stand"), tmp_path / "run"
   args = [
     "train",
     "--config",
@@ -277,7 +299,7 @@ def test_a_run_killed_mid_training_resumes_from_its_last_complete_checkpoint(tmp
   finally:
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-  r = _run("train", "--workdir", str(work), "--resume", cwd=tmp_path)
+  r = run("train", "--workdir", str(work), "--resume")
   assert r.returncode == 0, r.stderr
   assert "resumed" in r.stdout and "trained 16 steps" in r.stdout
   records = [json.loads(line) for line in (work / "log.jsonl").read_text().splitlines()]

@@ -975,7 +975,10 @@ def test_state_dict_of_peels_the_first_wrapper_and_checks_names_and_tensors():
 
 # --------------------------------------------------------------------------- amplification
 
-FAST, LEAN = 1.0, 100 << 20  # seconds and traced bytes within which an amplifier is refused
+# Seconds and traced bytes within which an amplifier is refused. Unrefused, the attacks below
+# run for minutes and gigabytes; refused they take milliseconds quiet, and about 3 s under a
+# line-coverage tracer on a loaded machine: the bound leaves room for both.
+FAST, LEAN = 10.0, 100 << 20
 
 
 def _shared_lists(levels, width=2, call=b"cbuiltins\nstr\n"):

@@ -10,6 +10,7 @@ import re
 
 import nbformat
 import pytest
+from conftest import QUICKSTART_GROUP
 from nbclient import NotebookClient
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
@@ -90,19 +91,22 @@ def test_notebooks_are_saved_without_outputs():
     assert 'SMOKE = os.environ.get("FRAPPE_NB_SMOKE") == "1"' in first
 
 
-# Notebook 03 runs the smoke quickstart, the very programs test_cli's quickstart test compiles:
-# on one worker, one after the other, the second finds them in the compilation cache (side by
-# side, both compiled them, a minute and a half each on CI's two cores).
+# Notebook 03 reads the smoke quickstart test_cli's quickstart test checks (it runs once, on the
+# worker of their group) rather than training it again.
 @pytest.mark.parametrize(
   "name",
   [
-    pytest.param(n, marks=pytest.mark.xdist_group("quickstart_smoke")) if n.startswith("03") else n
+    pytest.param(n, marks=pytest.mark.xdist_group(QUICKSTART_GROUP)) if n.startswith("03") else n
     for n in sorted(CHECKS)
   ],
 )
-def test_notebook_runs(name, tmp_path, monkeypatch):
+def test_notebook_runs(name, tmp_path, monkeypatch, request):
   monkeypatch.setenv("FRAPPE_NB_SMOKE", "1")
   monkeypatch.setenv("MPLBACKEND", "Agg")
+  if name.startswith("03"):
+    workdir, proc = request.getfixturevalue("smoke_quickstart")
+    assert proc.returncode == 0, proc.stderr
+    monkeypatch.setenv("FRAPPE_NB_QUICKSTART", str(workdir))
   nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
   client = NotebookClient(
     nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}

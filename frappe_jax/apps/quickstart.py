@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from frappe_jax import _files, body, mat, metrics, train
+from frappe_jax._pickle import read_json_object
 from frappe_jax.configs import quickstart as experiment
 from frappe_jax.data import prepare, synthetic
 from frappe_jax.data.pipeline import PreparedDataset
@@ -127,11 +128,25 @@ def quickstart(size: str = "default", workdir=None, out=print) -> dict:
     "frappe_beats_pressure": mpjpe["frappe"] < mpjpe["pressure_only"],
     "mpjpe": mpjpe,
   }
-  _files.atomic_write_bytes(
-    os.path.join(workdir, "quickstart_report.json"), json.dumps(result, indent=2).encode()
-  )
+  _files.atomic_write_bytes(os.path.join(workdir, REPORT), json.dumps(result, indent=2).encode())
   _files.atomic_write_bytes(os.path.join(workdir, "quickstart_report.md"), markdown.encode())
   return result
+
+
+REPORT = "quickstart_report.json"
+
+
+def load_report(workdir) -> dict:
+  """What ``quickstart`` returned for the finished quickstart in ``workdir`` (its
+  ``quickstart_report.json``), to look at a run again without training it again.
+
+  Raises:
+    FileNotFoundError: ``workdir`` holds no finished quickstart.
+  """
+  path = os.path.join(workdir, REPORT)
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{workdir} holds no finished quickstart (no {REPORT})")
+  return read_json_object(path)
 
 
 def _workdir(workdir) -> str:
