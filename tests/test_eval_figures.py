@@ -5,26 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from frappe_jax import body, mat, train
-from frappe_jax.data import prepare
-from frappe_jax.data.synthetic import generate_dataset
+from frappe_jax import body, train
 from frappe_jax.train import report
 
 
 @pytest.fixture(scope="module")
-def predicted(tmp_path_factory, builtin_model):
+def predicted(tmp_path_factory, tiny_dataset):
   root = tmp_path_factory.mktemp("eval_figures")
-  generate_dataset(
-    root / "raw",
-    num_subjects=6,
-    seconds=0.5,
-    motions=["stand", "walk"],
-    geometry=mat.centered_geometry(16, 12, 0.125),
-    body_model=builtin_model,
-    frames=False,
-  )
-  prepare(root / "raw", root / "prepared", body_model=builtin_model)
-  run = train.build_run(train.load_config("smoke"), root / "run", data=str(root / "prepared"))
+  run = train.build_run(train.load_config("smoke"), root / "run", data=tiny_dataset.path)
   return run, run.predict(run.untrained)
 
 

@@ -8,6 +8,7 @@ image-only run on the same data.
 
 import dataclasses
 import json
+import pathlib
 import shutil
 
 import av
@@ -18,7 +19,6 @@ from PIL import Image
 
 from frappe_jax import body, mat, predict, train, viz
 from frappe_jax.data import pipeline, read_sequence
-from frappe_jax.data.synthetic import generate_dataset
 from frappe_jax.train import runinfo
 
 GEOMETRY = mat.centered_geometry(16, 12, 0.125, name="test_16x12")
@@ -26,20 +26,12 @@ QUIET = dict(progress=False, log=lambda _: None)
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory, builtin_model):
-  """``(root, workdir)``: the raw SYNTHETIC data under ``root / "raw"`` and the trained run."""
-  root = tmp_path_factory.mktemp("predict")
-  generate_dataset(
-    root / "raw",
-    num_subjects=6,
-    seconds=0.5,
-    motions=["stand", "walk"],
-    geometry=GEOMETRY,
-    body_model=builtin_model,
-    frames=False,
-    features=True,
-  )
-  work = root / "run"
+def run(tmp_path_factory, tiny_dataset, builtin_model):
+  """``(root, workdir)``: the session's raw SYNTHETIC data under ``root / "raw"`` (read only) and
+  a run trained on it."""
+  root = pathlib.Path(tiny_dataset.path).parent
+  assert tiny_dataset.geometry == GEOMETRY
+  work = tmp_path_factory.mktemp("predict") / "run"
   data = train.prepare_if_raw(str(root / "raw"), work, body_model=builtin_model, out=lambda _: 0)
   config = train.load_config("smoke")
   config.train.update(num_steps=2, eval_every=2)
