@@ -7,6 +7,13 @@ import sys
 
 from frappe_jax import _env
 
+# The suite's programs are tiny and run for milliseconds, so compiling them is most of its time:
+# XLA's CPU backend at optimisation level 0 compiles them about twice as fast (the smoke train
+# step: 35 s against 70 s cold, its step 70 ms against 44 ms; its loss equal to 1e-7). For the
+# tests only (and the processes they start, which inherit it): users keep XLA's default.
+TEST_XLA_FLAG = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAG}".strip()
 _env.apply_speed_settings()
 
 import jax  # noqa: E402  (after the settings, on purpose)

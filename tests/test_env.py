@@ -17,6 +17,8 @@ def test_settings_reach_this_process_and_subprocesses():
   # The test extra holds jax to a release that takes the flag.
   assert _env.workaround_supported()
   assert _env.XLA_WORKAROUND in os.environ["XLA_FLAGS"].split()
+  # The suite's own compile-time setting (tests/conftest.py), inherited by the processes it starts.
+  assert "--xla_backend_optimization_level=0" in os.environ["XLA_FLAGS"].split()
   assert not jax.config.jax_threefry_partitionable
   assert _env.apply_speed_settings() is False  # jax is imported: only subprocesses are affected
 
