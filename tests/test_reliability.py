@@ -473,9 +473,11 @@ def test_humanoid_refuses_nan_predictions_before_tracking(trained, tmp_path, cap
     return {**variables, "params": params}, step
 
   monkeypatch.setattr(train, "restore_variables", diverged)
+  with train.Checkpoints(workdir, _trained_config().train.best_metric, keep_best=2) as c:
+    best = c.best_step()  # humanoid's default checkpoint (2 or 4, by float32 rounding)
   code, _, err = _cli(capsys, "humanoid", "--workdir", workdir)
   assert code == 2, err
-  assert f"{workdir}: checkpoint step 4 predicts NaN or inf for 2 of 2 validation sequences" in err
+  assert f"{workdir}: checkpoint step {best} predicts NaN or inf for 2 of 2 validation" in err
   assert "S06/synth/walk (15 of 15 frames); nothing was tracked" in err
   assert not (workdir / "humanoid").exists()
 

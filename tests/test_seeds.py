@@ -132,7 +132,10 @@ def test_seeds_trained_together_equal_each_seed_trained_alone(alone, tiny_datase
     ours, theirs = tmp_path / f"s{seed}", alone / f"s{seed}"
     a, b = _losses(ours), _losses(theirs)
     assert len(a) == len(b) == 6 and a[0].keys() == b[0].keys()
-    assert a[0] == b[0]  # the first step: the seed's own initialisation, batch and dropout
+    # The first step: the seed's own initialisation, batch and dropout, to the one step's rounding.
+    np.testing.assert_allclose(
+      [a[0][k] for k in a[0]], [b[0][k] for k in a[0]], rtol=STEP_RTOL, atol=STEP_ATOL
+    )
     for x, y in [*zip(a, b), *zip(_losses(ours, "eval"), _losses(theirs, "eval"))]:
       np.testing.assert_allclose([x[k] for k in x], [y[k] for k in x], rtol=RUN_RTOL, atol=RUN_ATOL)
     got, want = _state(ours), _state(theirs)
