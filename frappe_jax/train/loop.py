@@ -39,7 +39,14 @@ from .config import CONFIG, save_config, stored_config, validate_config
 from .logs import RECORD_KEYS, Progress, RunLog
 from .report import flat_metrics, report_of
 from .run import Run, build_run, initialize_distributed
-from .runinfo import RUN_FILE, edited_fields, load_run_info, run_info, save_run_info
+from .runinfo import (
+  RUN_FILE,
+  differing_fields,
+  edited_fields,
+  load_run_info,
+  run_info,
+  save_run_info,
+)
 from .step import (
   TrainState,
   make_train_step,
@@ -220,24 +227,21 @@ def stored_seeds(workdir, count: int) -> list[str]:
 
 
 def _check_seeds_only(configs) -> None:
-  def flat(config):
-    return {k: v for k, v in _flat(json.loads(config.to_json())).items() if k not in SEED_FIELDS}
+  def plain(config):
+    node = json.loads(config.to_json())
+    for field in SEED_FIELDS:
+      section, key = field.split(".")
+      node[section].pop(key, None)
+    return node
 
-  first = flat(configs[0])
+  first = plain(configs[0])
   for i, config in enumerate(configs[1:], 1):
-    other = flat(config)
-    differ = sorted(k for k in first.keys() | other.keys() if first.get(k) != other.get(k))
+    differ = differing_fields(first, plain(config))
     if differ:
       raise ValueError(
         f"seeds trained together differ in {', '.join(SEED_FIELDS)} only; config {i} also "
         f"differs from config 0 in {_checks.first_few(differ, 8)}"
       )
-
-
-def _flat(node, prefix="") -> dict:
-  if not isinstance(node, dict):
-    return {prefix[:-1]: node}
-  return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
 
 
 @dataclasses.dataclass

@@ -125,7 +125,13 @@ def edited_fields(info: dict, workdir) -> list[str] | None:
     return None
   path = os.path.join(workdir, "config.json")
   on_disk = read_json(path)
-  a, b = _flat(recorded), _flat(on_disk)
+  return differing_fields(recorded, on_disk)
+
+
+def differing_fields(a: dict, b: dict) -> list[str]:
+  """The dotted fields in which two plain (JSON) configs differ, sorted; a field only one of
+  them has counts as differing."""
+  a, b = _flat(a), _flat(b)
   return sorted(k for k in a.keys() | b.keys() if a.get(k, _MISSING) != b.get(k, _MISSING))
 
 
